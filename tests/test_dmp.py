@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchprim.dmp import DMP, CoupledDMP, canonical_basis
+from torchprim.dmp import DMP, CoupledDMP, canonical_basis, spatial_scale
 
 D64 = torch.float64
 T, DT = 200, 0.01
@@ -255,3 +255,36 @@ def test_batched_amplitude_scale():
         d.rollout(goal=goals, v0=torch.zeros(4, 2), steps=10, dt=DT)
     with pytest.raises(ValueError, match="empty"):
         DMP(2, 10).fit(torch.zeros(0, 10, 2), DT)
+
+
+def test_spatial_scale_stretches_the_pastor_forcing_term_to_a_new_goal():
+    """A goal moved along one DoF: with the scale the rollout is the demonstration stretched
+    affinely along that DoF (exact for the Pastor form, whose forcing term is then ``c f``)."""
+    d = DMP(2, 40, alpha=120.0, beta=20.0, dtype=D64).fit(demo(), DT)
+    x_demo, *_ = d.rollout(dt=DT)
+    new_goal = d.goal.clone()
+    new_goal[1] = d.x0[1] + 0.3 * (d.goal[1] - d.x0[1])
+    c = spatial_scale(d, d.x0, new_goal)
+    torch.testing.assert_close(c, torch.tensor([1.0, 0.3], dtype=D64))
+    x, *_ = d.rollout(d.x0, new_goal, dt=DT, scale=c)
+    stretched = d.x0[1] + 0.3 * (x_demo[:, 1] - d.x0[1])
+    torch.testing.assert_close(x[:, 1], stretched, atol=1e-10, rtol=0)
+    torch.testing.assert_close(x[:, 0], x_demo[:, 0])
+    unscaled, *_ = d.rollout(d.x0, new_goal, dt=DT)
+    assert float((unscaled[:, 1] - stretched).abs().max()) > 1e-2  # the absolute forcing term overshoots
+    flat = DMP(1, 5, dtype=D64).fit(torch.zeros(T, 1, dtype=D64) + 0.5, DT)
+    assert float(spatial_scale(flat, torch.zeros(1), torch.ones(1))) == 1.0  # no demonstrated amplitude
+    with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
+        spatial_scale(d, torch.zeros(3), torch.zeros(3))
+    with pytest.raises(ValueError, match="min_amplitude"):
+        spatial_scale(d, d.x0, d.goal, min_amplitude=0.0)
+
+
+def test_coupled_rollout_from_the_robots_position_with_motion_scale():
+    motion = DMP(2, 30, dtype=D64)
+    c = CoupledDMP(motion, DMP(1, 20, dtype=D64)).fit(demo(), torch.ones(T, 1, dtype=D64), DT)
+    start = c.motion.x0 + torch.tensor([0.01, -0.02], dtype=D64)
+    (x, _, _), _ = c.rollout(dt=DT, start=start, motion_scale=torch.tensor([1.0, 1.0], dtype=D64))
+    (x_ref, _, _) = c.motion.rollout(dt=DT, start=start)
+    torch.testing.assert_close(x, x_ref)
+    torch.testing.assert_close(x[0], start)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from mujoco_scenes import TWO_LINK
-from torchprim.kinematics import Kinematics
+from torchprim.kinematics import Kinematics, rotation_error
 
 D64 = torch.float64
 
@@ -143,3 +143,51 @@ def test_joint_positions_refs_and_free_bodies_off_the_chain(gen):
     tg = kin.position(torch.rand(4, 3, generator=gen, dtype=D64) * 0.4)
     res = kin.ik(tg, q0=torch.zeros(3, dtype=D64), tol=1e-9, damping=1e-4)
     assert res.q.shape == (4, 3)
+
+
+def test_rotation_error_matches_scipy_rotvec_including_near_pi(gen):
+    from scipy.spatial.transform import Rotation
+
+    rv = torch.randn(64, 3, generator=gen, dtype=D64)
+    rv = rv / rv.norm(dim=-1, keepdim=True) * torch.rand(64, 1, generator=gen, dtype=D64) * np.pi  # angles in [0, pi)
+    rv[0] = 0.0
+    rv[1] = torch.tensor([0.0, 0.0, np.pi - 1e-6], dtype=D64)  # the near-pi branch
+    rv[2] = torch.tensor([1e-8, 0.0, 0.0], dtype=D64)  # the series branch near 0
+    R_err = torch.as_tensor(Rotation.from_rotvec(rv.numpy()).as_matrix())
+    R = torch.as_tensor(Rotation.random(64, random_state=1).as_matrix())
+    got = rotation_error(R_err @ R, R)  # R_target R^T = R_err
+    torch.testing.assert_close(got, rv, atol=1e-7, rtol=0)
+
+
+def test_pose_ik_on_the_7dof_arm_reaches_position_and_orientation():
+    """Position + orientation IK against MuJoCo's own site pose (the board face down)."""
+    from torchprim.sim import arm7_xml
+
+    xml = arm7_xml("board")
+    kin = Kinematics.from_mjcf(xml, end="ee")
+    R_down = torch.tensor([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]], dtype=D64)
+    targets = torch.tensor([[0.5, 0.05, 0.40], [0.45, -0.2, 0.5]], dtype=D64)
+    q0 = torch.tensor([0.0, 0.6, 0.0, -1.3, 0.0, 0.9, 0.0], dtype=D64)
+    res = kin.ik(targets, q0, rotation=R_down, tol=1e-9, max_iter=300)
+    assert bool(res.converged.all()) and float(res.error.max()) < 1e-9
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    for q, p in zip(res.q, targets):
+        d.qpos[:7] = q.numpy()
+        mujoco.mj_kinematics(m, d)
+        np.testing.assert_allclose(d.site_xpos[m.site("ee").id], p.numpy(), atol=1e-8)
+        np.testing.assert_allclose(d.site_xmat[m.site("ee").id].reshape(3, 3), R_down.numpy(), atol=1e-7)
+    free = kin.ik(targets, q0, tol=1e-9, max_iter=300)  # position only: the orientation is left free
+    assert float(rotation_error(R_down, kin.fk(free.q)[..., :3, :3]).norm(dim=-1).max()) > 1e-3
+    path = kin.ik_trajectory(torch.stack([targets[0], targets[0] + 0.01]), q0, rotation=R_down, tol=1e-9)
+    assert path.q.shape == (2, 7) and bool(path.converged.all())
+    with pytest.raises(ValueError, match="proper rotation"):
+        kin.ik(targets, q0, rotation=2.0 * R_down)
+    with pytest.raises(ValueError, match=r"rotation must be finite \(\.\.\., 3, 3\)"):
+        kin.ik(targets, q0, rotation=torch.eye(2, dtype=D64))
+    with pytest.raises(ValueError, match="do not broadcast"):
+        kin.ik(targets, q0, rotation=R_down.expand(3, 3, 3))
+    with pytest.raises(ValueError, match="rot_weight"):
+        kin.ik(targets, q0, rotation=R_down, rot_weight=0.0)
+    with pytest.raises(ValueError, match="T = 2 steps"):
+        kin.ik_trajectory(torch.stack([targets[0], targets[0]]), q0, rotation=R_down.expand(3, 3, 3))

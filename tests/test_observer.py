@@ -265,3 +265,31 @@ def test_bad_inputs():
         kalman_filter(torch.zeros(10, 1), q=0.0, r=0.0)
     with pytest.raises(ValueError, match="process variance"):
         kalman_filter(torch.zeros(10, 1), q=-1.0, r=1.0)
+
+
+def test_mujoco_observer_full_wrench_recovers_an_off_site_load_on_the_7dof_arm():
+    """A force and a moment on the tool: ``wrench=True`` recovers both about the site (expected:
+    the applied force and ``M + (c - p) x F`` for a load at the centre of mass ``c``), while the
+    force-only fit explains the moment by a wrong force."""
+    from torchprim.sim import arm7_xml
+
+    m = mujoco.MjModel.from_xml_string(arm7_xml("board"))
+    d = mujoco.MjData(m)
+    d.qpos[:7] = [0.0, 0.6, 0.0, -1.3, 0.0, 0.9, 0.0]
+    mujoco.mj_forward(m, d)
+    obs = MujocoMomentumObserver(m, d, gain=100.0)
+    obs.reset()
+    body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "ee")
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ee")
+    q_hold = d.qpos[:7].copy()
+    F, M = np.array([3.0, -2.0, 15.0]), np.array([0.5, 1.0, -0.2])
+    for _ in range(1500):
+        d.ctrl[:] = 300 * (q_hold - d.qpos[:7]) - 20 * d.qvel[:7] + obs.dyn.gravity()
+        d.xfrc_applied[body] = np.concatenate([F, M])
+        mujoco.mj_step(m, d)
+        obs.update()
+    M_site = M + np.cross(d.xipos[body] - d.site_xpos[site], F)
+    w = obs.force("ee", wrench=True)
+    np.testing.assert_allclose(w[:3], F, atol=1e-3 * np.linalg.norm(F))
+    np.testing.assert_allclose(w[3:], M_site, atol=1e-3 * np.linalg.norm(F))
+    assert np.linalg.norm(obs.force("ee") - F) > 0.1 * np.linalg.norm(F)

@@ -18,12 +18,12 @@ from .gaussian import (
     to_mvn,
 )
 from .control import PD, CartesianImpedance, HybridForceMotion, selection_matrix
-from .dmp import DMP, CoupledDMP, canonical_basis
+from .dmp import DMP, CoupledDMP, canonical_basis, spatial_scale
 from .dtw import DTWResult, dtw, soft_dtw, soft_phase
 from .interaction import InteractionProMP, MixtureInteractionProMP, MixturePrediction, SpeedEstimate, estimate_speed
 from .mixture import GMR, EMResult, GaussianMixture, ModelSelection, select_n_components, time_bins
 from .modelfree import FeedbackGains, ModelFreeController, ModelFreeProMP
-from .kinematics import IKResult, Kinematics
+from .kinematics import IKResult, Kinematics, rotation_error
 from .observer import ModelMomentumObserver, MomentumObserver, MujocoMomentumObserver, contact_force, kalman_filter, kalman_smooth
 from .phase import canonical_phase, linear_phase, phase_grid, phase_speed, time_grid
 from .phrip import PHRIP, InteractionPrimitive, PHRIPq, TauModel, resample
@@ -81,6 +81,7 @@ __all__ = [
     # DMPs (papers 002, 004)
     "DMP",
     "CoupledDMP",
+    "spatial_scale",
     "canonical_basis",
     # interaction primitives on DMPs, pHRIP (paper 004)
     "InteractionPrimitive",
@@ -95,6 +96,7 @@ __all__ = [
     # kinematics (pytorch-kinematics)
     "Kinematics",
     "IKResult",
+    "rotation_error",
     # force observer and filtering (paper 002)
     "MomentumObserver",
     "ModelMomentumObserver",

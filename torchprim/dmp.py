@@ -33,7 +33,7 @@ from . import gaussian as G
 from .basis import GaussianBasis
 from .phase import canonical_phase
 
-__all__ = ["DMP", "CoupledDMP", "canonical_basis", "FORMULATIONS"]
+__all__ = ["DMP", "CoupledDMP", "canonical_basis", "spatial_scale", "FORMULATIONS"]
 
 FORMULATIONS = ("pastor", "ijspeert")
 INTEGRATORS = ("euler", "rk4")
@@ -418,9 +418,35 @@ class CoupledDMP(nn.Module):
         return self
 
     def rollout(self, tau=None, steps=None, dt=None, *, x0=None, goal=None, f0=None, f_goal=None,
-                force_scale=1.0, integrator: str = "euler"):
-        """``((x, xd, xdd), (F, Fd, Fdd))`` with one ``tau`` and phase; ``force_scale`` amplifies the force."""
+                force_scale=1.0, motion_scale=1.0, start=None, integrator: str = "euler"):
+        """``((x, xd, xdd), (F, Fd, Fdd))`` with one ``tau`` and phase (see :meth:`DMP.rollout`).
+
+        ``force_scale`` amplifies the force profile, ``motion_scale`` the motion's forcing term
+        (scalar or ``(..., D)``, e.g. :func:`spatial_scale` for a new start / goal); ``start`` is the
+        robot's actual position when it differs from the movement's ``x0``.
+        """
         tau = self.motion.tau if tau is None else tau  # one tau for both: one canonical system
-        motion = self.motion.rollout(x0, goal, tau, steps, dt, integrator=integrator)
+        motion = self.motion.rollout(x0, goal, tau, steps, dt, scale=motion_scale, start=start, integrator=integrator)
         force = self.force.rollout(f0, f_goal, tau, steps, dt, scale=force_scale, integrator=integrator)
         return motion, force
+
+
+def spatial_scale(dmp: DMP, x0: Tensor, goal: Tensor, min_amplitude: float = 1e-2) -> Tensor:
+    """Per-DoF forcing-term scale ``(g' - x0') / (g - x0)`` for a movement to a new start / goal.
+
+    The Pastor form (papers 002, 004) keeps its forcing term in absolute units, so a goal moved by a
+    large fraction of the demonstrated amplitude overshoots; scaling the forcing term like the
+    Ijspeert form does restores the demonstrated shape, stretched to the new amplitude.  DoFs whose
+    demonstrated amplitude is below ``min_amplitude`` keep scale 1 (the ratio is meaningless there).
+    ``x0, goal (..., D) -> (..., D)``; pass it as ``rollout(..., scale=...)``.
+    """
+    ref = dmp.alpha
+    x0 = torch.as_tensor(x0, dtype=ref.dtype, device=ref.device)
+    goal = torch.as_tensor(goal, dtype=ref.dtype, device=ref.device)
+    if x0.shape[-1:] != (dmp.n_dof,) or goal.shape[-1:] != (dmp.n_dof,):
+        raise ValueError(f"x0 and goal must be (..., {dmp.n_dof}); given {tuple(x0.shape)} and {tuple(goal.shape)}")
+    if not (min_amplitude > 0 and math.isfinite(min_amplitude)):
+        raise ValueError(f"min_amplitude must be finite and > 0; given {min_amplitude}")
+    demo = dmp.goal - dmp.x0  # (D,)
+    small = demo.abs() < min_amplitude
+    return torch.where(small, torch.ones_like(goal - x0), (goal - x0) / torch.where(small, torch.ones_like(demo), demo))

@@ -21,7 +21,7 @@ from typing import NamedTuple, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor
 
-__all__ = ["Kinematics", "IKResult"]
+__all__ = ["Kinematics", "IKResult", "rotation_error"]
 
 _PATCHED = False
 
@@ -39,7 +39,8 @@ def _patch_joint_type_map() -> None:
 
 
 class IKResult(NamedTuple):
-    """``q (..., n)``, ``converged (...)``, ``error (...)`` (final position error norm), ``iterations``."""
+    """``q (..., n)``, ``converged (...)``, ``error (...)`` (final task-error norm: position, plus the
+    weighted orientation error when a rotation was asked for), ``iterations``."""
 
     q: Tensor
     converged: Tensor
@@ -145,6 +146,30 @@ def _read(source: Union[str, os.PathLike]) -> Tuple[str, Optional[Path]]:
     if not p.is_file():
         raise ValueError(f"no such model file: {p} (pass a path or an XML string)")
     return p.read_text(), p
+
+
+def rotation_error(R_target: Tensor, R: Tensor) -> Tensor:
+    """Rotation vector (axis * angle, base frame) of ``R_target R^T``: ``(..., 3, 3) x2 -> (..., 3)``.
+
+    The orientation error that IK drives to zero; ``angle / (2 sin angle) vee(E - E^T)`` with its
+    series near 0 and the eigen-axis near ``pi`` (where ``vee`` vanishes).
+    """
+    E = R_target @ R.transpose(-1, -2)  # (..., 3, 3)
+    v = torch.stack([E[..., 2, 1] - E[..., 1, 2], E[..., 0, 2] - E[..., 2, 0], E[..., 1, 0] - E[..., 0, 1]], -1)
+    cos = ((E.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    angle = torch.acos(cos)  # (...,)
+    sin = torch.sin(angle)
+    small = angle < 1e-6
+    scale = torch.where(small, 0.5 + angle**2 / 12.0, angle / (2.0 * torch.where(small, torch.ones_like(sin), sin)))
+    out = scale.unsqueeze(-1) * v
+    near_pi = angle > math.pi - 1e-4  # vee(E - E^T) ~ 0: take the axis from E + I instead
+    if bool(near_pi.any()):
+        B = (E + torch.eye(3, dtype=E.dtype, device=E.device)) / 2.0  # ~ a a^T at angle pi
+        col = B.diagonal(dim1=-2, dim2=-1).argmax(-1)  # (...,) the best-conditioned column
+        axis = torch.gather(B, -1, col[..., None, None].expand(B.shape[:-1] + (1,))).squeeze(-1)
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        out = torch.where(near_pi.unsqueeze(-1), angle.unsqueeze(-1) * axis, out)
+    return out
 
 
 class Kinematics:
@@ -278,49 +303,78 @@ class Kinematics:
         J = self.chain.jacobian(qf, locations=self.tool_offset.expand(qf.shape[0], 3))  # (B, 6, n)
         return J.reshape(batch + J.shape[-2:])
 
-    def ik(self, target: Tensor, q0: Optional[Tensor] = None, *, max_iter: int = 200, tol: float = 1e-6,
+    def ik(self, target: Tensor, q0: Optional[Tensor] = None, *, rotation: Optional[Tensor] = None,
+           rot_weight: float = 0.1, max_iter: int = 200, tol: float = 1e-6,
            damping: float = 1e-2, step: float = 1.0, respect_limits: bool = True) -> IKResult:
-        """Damped-least-squares position IK, batched: ``dq = J^T (J J^T + lambda^2 I)^-1 e`` (Cholesky).
+        """Damped-least-squares IK, batched: ``dq = J^T (J J^T + lambda^2 I)^-1 e`` (Cholesky).
 
         Args:
             target: end positions ``(..., 3)``.
             q0: initial configurations ``(..., n)`` (default the middle of the joint range / zeros).
+            rotation: optional end orientations ``(..., 3, 3)`` (rotation matrices in the base frame);
+                without it the IK is position-only and the orientation is free.
+            rot_weight: metres per radian weighting the orientation error against the position error
+                (``0.1``: one radian counts like 10 cm).
             damping: ``lambda`` (metres): trades accuracy near singularities for bounded steps.
 
         Returns:
-            :class:`IKResult`; unreachable targets come back with ``converged = False``.
+            :class:`IKResult`; ``error`` is ``sqrt(|e_p|^2 + (rot_weight |e_r|)^2)`` with ``e_r`` the
+            rotation vector of ``R_target R^T``; unreachable targets come back with ``converged = False``.
         """
         target = torch.as_tensor(target, dtype=self.dtype, device=self.device)
         if target.dim() < 1 or target.shape[-1] != 3 or not bool(torch.isfinite(target).all()):
             raise ValueError(f"target must be finite (..., 3); given {tuple(target.shape)}")
+        if not (rot_weight > 0 and math.isfinite(rot_weight)):
+            raise ValueError(f"rot_weight must be finite and > 0; given {rot_weight}")
+        if rotation is not None:
+            rotation = torch.as_tensor(rotation, dtype=self.dtype, device=self.device)
+            if rotation.dim() < 2 or rotation.shape[-2:] != (3, 3) or not bool(torch.isfinite(rotation).all()):
+                raise ValueError(f"rotation must be finite (..., 3, 3); given {tuple(rotation.shape)}")
+            eye3 = torch.eye(3, dtype=self.dtype, device=self.device)
+            if float((rotation @ rotation.transpose(-1, -2) - eye3).abs().max()) > 1e-6 or bool((torch.linalg.det(rotation) < 0).any()):
+                raise ValueError("rotation must hold proper rotation matrices (R R^T = I, det R = +1)")
         if q0 is None:
             finite = torch.isfinite(self.lower) & torch.isfinite(self.upper) & (self.upper > self.lower)
             mid = torch.where(finite, 0.5 * (self.lower + self.upper), torch.zeros_like(self.lower))
             q0 = mid.expand(target.shape[:-1] + (self.n_joints,))
         q = torch.as_tensor(q0, dtype=self.dtype, device=self.device)
+        shapes = [q.shape[:-1] if q.dim() else torch.Size(), target.shape[:-1]]
+        if rotation is not None:
+            shapes.append(rotation.shape[:-2])
         try:
-            bshape = torch.broadcast_shapes(q.shape[:-1], target.shape[:-1]) if q.dim() else target.shape[:-1]
+            bshape = torch.broadcast_shapes(*shapes)
         except RuntimeError:
-            raise ValueError(f"q0 batch dims {tuple(q.shape[:-1])} do not broadcast against targets {tuple(target.shape[:-1])}") from None
+            raise ValueError(f"batch dims of q0 {tuple(shapes[0])}, target {tuple(shapes[1])}"
+                             + (f" and rotation {tuple(shapes[2])}" if rotation is not None else "") + " do not broadcast") from None
         q = q.expand(bshape + q.shape[-1:]).clone() if q.dim() else q
         q, batch = self._q(q)
         tgt = target.expand(batch + (3,)).reshape(-1, 3)
-        eye = torch.eye(3, dtype=self.dtype, device=self.device)
+        rot = None if rotation is None else rotation.expand(batch + (3, 3)).reshape(-1, 3, 3)
+        m = 3 if rot is None else 6
+        eye = torch.eye(m, dtype=self.dtype, device=self.device)
         lim = torch.isfinite(self.lower) & torch.isfinite(self.upper) & (self.upper > self.lower)
-        err = (tgt - self.position(q)).norm(dim=-1)
+
+        def residual(qq):  # (B, m) task error, orientation rows scaled to metres
+            T = self.fk(qq)
+            e = tgt - T[:, :3, 3]
+            if rot is None:
+                return e
+            return torch.cat([e, rot_weight * rotation_error(rot, T[:, :3, :3])], -1)
+
         it = 0
         for it in range(1, max_iter + 1):
-            e = tgt - self.position(q)  # (B, 3)
-            err = e.norm(dim=-1)
-            if bool((err < tol).all()):
+            e = residual(q)  # (B, m)
+            if bool((e.norm(dim=-1) < tol).all()):
                 break
-            J = self.jacobian(q)[:, :3]  # (B, 3, n)
+            J = self.jacobian(q)[:, :m]  # (B, m, n): linear rows, then angular rows (world frame)
+            if rot is not None:
+                J = torch.cat([J[:, :3], rot_weight * J[:, 3:]], 1)
             A = J @ J.transpose(-1, -2) + damping**2 * eye
             dq = (J.transpose(-1, -2) @ torch.cholesky_solve(e.unsqueeze(-1), torch.linalg.cholesky(A))).squeeze(-1)
             q = q + step * dq
             if respect_limits:
                 q = torch.where(lim, torch.minimum(torch.maximum(q, self.lower), self.upper), q)
-        err = (tgt - self.position(q)).norm(dim=-1)
+        err = residual(q).norm(dim=-1)
         return IKResult(q.reshape(batch + (self.n_joints,)), (err < tol).reshape(batch), err.reshape(batch), it)
 
     def ik_trajectory(self, targets: Tensor, q0: Tensor, **kwargs) -> IKResult:
@@ -339,9 +393,19 @@ class Kinematics:
             q = q.expand(targets.shape[:-2] + (self.n_joints,))
         except RuntimeError:
             raise ValueError(f"q0 batch dims {tuple(q.shape[:-1])} do not broadcast against {tuple(targets.shape[:-2])}") from None
+        rotation = kwargs.pop("rotation", None)
+        if rotation is not None:
+            rotation = torch.as_tensor(rotation, dtype=self.dtype, device=self.device)
+            if rotation.dim() < 2 or rotation.shape[-2:] != (3, 3):
+                raise ValueError(f"rotation must be (3, 3) or (..., T, 3, 3); given {tuple(rotation.shape)}")
+            if rotation.dim() == 2:  # one orientation for the whole path
+                rotation = rotation.expand(targets.shape[:-1] + (3, 3))
+            elif rotation.shape[-3] != targets.shape[-2]:
+                raise ValueError(f"rotation must have T = {targets.shape[-2]} steps; given {tuple(rotation.shape)}")
         qs, conv, err, iters = [], [], [], 0
         for t in range(targets.shape[-2]):  # sequential in time by construction (warm start)
-            res = self.ik(targets[..., t, :], q, **kwargs)
+            rot_t = None if rotation is None else rotation[..., t, :, :]
+            res = self.ik(targets[..., t, :], q, rotation=rot_t, **kwargs)
             q = res.q
             qs.append(q)
             conv.append(res.converged)

@@ -309,11 +309,16 @@ class MujocoMomentumObserver:
         r = self.obs.step(torch.as_tensor(M @ qvel), torch.as_tensor(gamma), torch.as_tensor(tau_c))
         return r.numpy().copy()
 
-    def force(self, site, r: Optional[np.ndarray] = None) -> np.ndarray:
-        """Cartesian force on the robot at ``site`` from ``r`` (default the latest), ``(3,)``."""
+    def force(self, site, r: Optional[np.ndarray] = None, wrench: bool = False) -> np.ndarray:
+        """Cartesian force on the robot at ``site`` from ``r`` (default the latest), ``(3,)``.
+
+        ``wrench=True`` maps ``r`` through the full ``(6, nv)`` Jacobian and returns the wrench
+        ``[f, m]`` ``(6,)`` about the site: use it when contacts can be off the site (a flat tool
+        pressed off-centre), where a force-only fit would explain the moment by a wrong force.
+        """
         r = self.obs.r.numpy() if r is None else r
-        J = self.dyn.site_jacobian(site)[:3]
-        return contact_force(torch.as_tensor(r), torch.as_tensor(J)).numpy()
+        J = self.dyn.site_jacobian(site)
+        return contact_force(torch.as_tensor(r), torch.as_tensor(J if wrench else J[:3])).numpy()
 
 
 def _kalman_check(z: Tensor, q, r, x0, p0) -> Tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -290,3 +290,28 @@ def test_plate_end_effector_bad_inputs():
         plate_end_effector(0.1, mass=0.0)
     with pytest.raises(ValueError, match="site named"):
         arm7_xml('<body name="tool"><geom type="sphere" size="0.01"/></body>')
+
+
+def test_scene_parts_options_and_their_errors():
+    import mujoco
+
+    from torchprim.sim import scene_xml
+
+    xml = scene_xml("arm7", end_effector="board", n_parts=1, parts_center=(0.5, -0.05), parts_spread=0.0,
+                    parts_size=(0.008, 0.008, 0.003), parts_mass=0.05, parts_friction=0.3, table_friction=0.2)
+    m = mujoco.MjModel.from_xml_string(xml)
+    g = m.geom(m.body("part0").geomadr[0])
+    np.testing.assert_allclose(g.size, [0.008, 0.008, 0.003])
+    assert m.body("part0").mass[0] == pytest.approx(0.05) and g.friction[0] == pytest.approx(0.3)
+    np.testing.assert_allclose(m.body("part0").pos[:2], [0.5, -0.05])  # no spread: at the centre
+    assert m.geom("table").friction[0] == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="positive parts_size"):
+        scene_xml("arm7", n_parts=1, parts_size=(0.01, 0.0, 0.01))
+    m = mujoco.MjModel.from_xml_string(scene_xml("arm7", n_parts=12, parts_spread=0.03, rng=np.random.default_rng(1)))
+    P = np.stack([m.body(f"part{k}").pos[:2] for k in range(12)])
+    gaps = np.linalg.norm(P[:, None] - P[None], axis=-1) + np.eye(12)
+    assert gaps.min() > 2 * np.hypot(0.01, 0.01)  # rejection sampling: no two parts overlap
+    with pytest.raises(ValueError, match="without overlap"):
+        scene_xml("arm7", n_parts=5, parts_spread=0.0)
+    with pytest.raises(ValueError, match="parts_spread >= 0"):
+        scene_xml("arm7", n_parts=1, parts_spread=-0.1)

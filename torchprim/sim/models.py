@@ -173,19 +173,28 @@ def point_mass_xml(*, mass: float = 1.0, radius: float = 0.02, start=(0.0, 0.0, 
 def scene_xml(robot: str = "arm7", *, end_effector: Optional[str] = "handle", table: bool = True,
               table_pos=(0.6, 0.0, 0.35), table_size=(0.4, 0.5, 0.02), pole: Optional[Tuple[float, float]] = None,
               targets: Sequence[Tuple[str, Sequence[float]]] = (), objects: Sequence[Tuple[str, Sequence[float]]] = (),
-              n_parts: int = 0, parts_center=(0.6, 0.0), rng=None, dt: float = 0.001) -> str:
+              n_parts: int = 0, parts_center=(0.6, 0.0), parts_spread=0.05, parts_size=(0.01, 0.01, 0.01),
+              parts_mass: float = 0.02, parts_friction: float = 0.4, table_friction: float = 0.8, rng=None,
+              dt: float = 0.001) -> str:
     """A scene around the 7-DoF arm: floor, table, optional pole ``(x, y)``, flat target surfaces
-    ``(name, (x, y, z))``, movable boxes ``(name, (x, y, z))`` and ``n_parts`` small parts near
-    ``parts_center`` on the table (positions jittered with ``rng``, a ``numpy.random.Generator``)."""
+    ``(name, (x, y, z))``, movable boxes ``(name, (x, y, z))`` and ``n_parts`` small boxes
+    ``part0..`` (half sizes ``parts_size``) near ``parts_center`` on the table, positions jittered by
+    ``parts_spread`` (m, standard deviation) with ``rng``, a ``numpy.random.Generator``, and
+    rejected until no two overlap.  Sliding
+    friction of a contact is the larger of the two geoms' (MuJoCo's default mixing)."""
     if robot != "arm7":
         raise ValueError(f"scene_xml builds scenes around robot='arm7'; given {robot!r}")
     tx, ty, tz = table_pos
     sx, sy, sz = table_size
     top = tz + sz
+    hx, hy, hz = (float(v) for v in parts_size)
+    if min(hx, hy, hz) <= 0 or not parts_mass > 0 or not parts_friction > 0 or not table_friction > 0 or parts_spread < 0:
+        raise ValueError(f"need positive parts_size, parts_mass, parts_friction, table_friction and parts_spread >= 0; "
+                         f"given {parts_size}, {parts_mass}, {parts_friction}, {table_friction}, {parts_spread}")
     world = '<light pos="0 0 3"/><geom name="floor" type="plane" size="3 3 0.1" rgba="0.9 0.9 0.9 1"/>'
     world += _arm7_body(end_effector, (0.0, 0.0, 0.0), 0.5, 0.05)
     if table:
-        world += f'<geom name="table" type="box" size="{sx} {sy} {sz}" pos="{tx} {ty} {tz}" rgba="0.6 0.4 0.3 1"/>'
+        world += f'<geom name="table" type="box" size="{sx} {sy} {sz}" pos="{tx} {ty} {tz}" friction="{table_friction} 0.005 0.0001" rgba="0.6 0.4 0.3 1"/>'
     if pole is not None:
         world += f'<geom name="pole" type="cylinder" size="0.03 0.3" pos="{pole[0]} {pole[1]} {top + 0.3}" rgba="0.2 0.2 0.8 1"/>'
     for name, (x, y, z) in targets:
@@ -196,10 +205,21 @@ def scene_xml(robot: str = "arm7", *, end_effector: Optional[str] = "handle", ta
         import numpy as np
 
         rng = rng if rng is not None else np.random.default_rng(0)
+        clearance = 2.0 * math.hypot(hx, hy)  # circumscribed circles apart: no overlap at any yaw
+        placed = []
         for k in range(n_parts):
-            px, py = parts_center[0] + 0.05 * rng.standard_normal(), parts_center[1] + 0.05 * rng.standard_normal()
-            world += (f'<body name="part{k}" pos="{px:.4f} {py:.4f} {top + 0.011:.4f}"><freejoint name="part{k}"/>'
-                      f'<geom type="box" size="0.01 0.01 0.01" mass="0.02" friction="0.4 0.005 0.0001" rgba="0.9 0.1 0.1 1"/></body>')
+            for _ in range(1000):  # rejection sampling: overlapping parts would be pushed apart explosively
+                px = parts_center[0] + parts_spread * rng.standard_normal()
+                py = parts_center[1] + parts_spread * rng.standard_normal()
+                if all(math.hypot(px - qx, py - qy) > clearance for qx, qy in placed):
+                    break
+            else:
+                raise ValueError(f"cannot place {n_parts} parts of half size {parts_size} without overlap within "
+                                 f"parts_spread={parts_spread}; increase the spread or use fewer parts")
+            placed.append((px, py))
+            world += (f'<body name="part{k}" pos="{px:.4f} {py:.4f} {top + hz + 0.001:.4f}"><freejoint name="part{k}"/>'
+                      f'<geom type="box" size="{hx} {hy} {hz}" mass="{parts_mass}" friction="{parts_friction} 0.005 0.0001" '
+                      f'rgba="0.9 0.1 0.1 1"/></body>')
     return (f'<mujoco model="scene">{_OPTION.format(dt=dt)}<worldbody>{world}</worldbody>'
             f'{_actuators(ARM7_JOINTS, limits=ARM7_TORQUE_LIMITS)}{_ft_sensors()}</mujoco>')
 

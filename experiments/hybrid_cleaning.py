@@ -11,9 +11,9 @@ press on the table and sweep the parts off the edge (paper 002 Figs. 6-7).
   between two identical arms) and does the task in contact.  Recorded: the slave's end-effector
   positions and the contact force estimated by the **momentum observer** (no force sensor in the
   method), smoothed offline by the **Kalman** smoother.  MuJoCo's own contact force is the ground
-  truth for the observer's error (Fig. 8).  MOVE ends at the teacher's pause beside the parts (the
-  slowest sample in the second half of the approach before the observer reports contact); CLEAN
-  (press, sweep, lift) follows.
+  truth for the observer's error (Fig. 8).  MOVE ends at the slowest sample in the second half of
+  the approach before the observer reports contact (the slave settling at the teacher's pause beside
+  the parts, ~0.3 s); CLEAN (press, sweep, lift) follows.
 * **Model.**  A 3-D motion DMP for MOVE, one for CLEAN and a 1-D force DMP for CLEAN's normal force,
   the latter two on one canonical system and ``tau`` (:class:`torchprim.CoupledDMP`; paper gains:
   motion ``alpha, beta = 120, 20``, 90 bases; force ``150, 25``, 100 bases).
@@ -55,7 +55,9 @@ TABLE_SIZE = (0.3, 0.35, 0.02)
 TOP = TABLE_POS[2] + TABLE_SIZE[2]
 TABLE_EDGE = TABLE_POS[1] - TABLE_SIZE[1]  # the edge the parts are swept over (y = -0.25)
 BOARD_HALF_DEPTH = 0.02  # the board tool is 0.20 (x) by 0.04 (y) by 0.02 m
-R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # board face down, long side along x
+# board face down, long side along x; of the two such orientations this one keeps the wrist (a7) far
+# from its limits along the whole sweep (the other rests a7 on its limit near the edge)
+R_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 Q_SEED = (0.0, 0.6, 0.0, -1.3, 0.0, 0.9, 0.0)
 
 
@@ -122,9 +124,11 @@ QUICK = {"n_demos": 1, "n_trials": 1, "n_parts": 3, "move_duration": 0.8, "clean
 def _scene(cfg: Config, rng: np.random.Generator, *, dz: float = 0.0, shift: float = 0.0, friction=None) -> str:
     center = (cfg.parts_center[0], cfg.parts_center[1] + shift)
     pos = (TABLE_POS[0], TABLE_POS[1], TABLE_POS[2] + dz)
+    # MuJoCo uses the larger friction of two geoms: a slippery table top (0.2) lets the parts' own
+    # friction (0.3-0.7) set the part-table contact; the board-table contact is the board's 0.6
     return scene_xml("arm7", end_effector="board", table_pos=pos, table_size=TABLE_SIZE, n_parts=cfg.n_parts,
                      parts_center=center, parts_spread=cfg.parts_spread, parts_size=cfg.parts_half_size,
-                     parts_friction=cfg.parts_friction[0] if friction is None else friction, rng=rng)
+                     parts_friction=cfg.parts_friction[0] if friction is None else friction, table_friction=0.2, rng=rng)
 
 
 class _Arm:
@@ -139,6 +143,9 @@ class _Arm:
         self.obs.reset()
         self.f_obs = np.zeros(3)
         self.top = TOP
+        # steps with a joint-limit constraint active: their torque is "external" to the observer
+        self.limit_steps = 0
+        self._LIMIT = int(self.env.mj.mjtConstraint.mjCNSTR_LIMIT_JOINT)
 
     def step(self, x_ref: np.ndarray, v_ref: np.ndarray) -> None:
         """One control period: ``tau = J^T [K (x_r - x) + D (v_r - v); K_r e_R - D_r w] + g``."""
@@ -153,6 +160,7 @@ class _Arm:
                                  c.rot_stiffness * e_rot - c.rot_damping * v[3:]])
         tau = J.T @ wrench + env.gravity()[0]
         env.step(tau)
+        self.limit_steps += int(np.any(d.efc_type[: d.nefc] == self._LIMIT))  # a joint on its limit
         r = self.obs.update()
         self.f_obs = self.obs.force("ee", r, wrench=True)[:3]  # force on the robot, world frame (N)
 
@@ -182,7 +190,7 @@ def _teacher_path(cfg: Config, rng, x0: np.ndarray, dt: float, depth: float) -> 
     p3 = np.array([cfg.parts_center[0], TABLE_EDGE, TOP - depth]) + n() * np.array([1, 0, 1])
     p4 = p3 + np.array([0.0, -0.03, depth + 0.05])
     tm, tc = cfg.move_duration, cfg.clean_duration
-    pause = np.repeat(p1[None], int(round(0.15 / dt)), 0)  # MOVE done: the teacher pauses beside the parts
+    pause = np.repeat(p1[None], int(round(0.3 / dt)), 0)  # MOVE done: the teacher pauses beside the parts
     return np.concatenate([_segment(x0, p1, 0.75 * tm, dt), pause, _segment(p1, p2, 0.25 * tm + 0.2 * tc, dt),
                            _segment(p2, p3, 0.65 * tc, dt), _segment(p3, p4, 0.15 * tc, dt),
                            np.repeat(p4[None], int(round(cfg.settle / dt)), 0)])
@@ -239,7 +247,7 @@ def _demonstrate(cfg: Config, rng, q0, dt) -> dict:
         F_obs.append(arm.f_obs)
         F_true.append(arm.true_force())
     return dict(x=np.array(X), f_obs=np.array(F_obs), f_true=np.array(F_true), master=path,
-                removed=arm.parts_removed(), depth=depth, split=0)
+                removed=arm.parts_removed(), depth=depth, split=0, limit_steps=arm.limit_steps)
 
 
 def _observer_accuracy(cfg: Config, demo: dict, dt: float) -> dict:
@@ -307,14 +315,18 @@ def _reproduce(cfg: Config, q0, dt, move, clean, rng, *, hybrid: bool, shift: fl
     ctrl = tp.HybridForceMotion.tuned(S, cfg.stiffness, cfg.force_bandwidth, dt, max_offset=cfg.max_offset)
     F_true, F_obs, X, F_des = [], [], [], []
     hold = int(round(cfg.settle / dt))
+    offset = np.zeros(3)  # the force loop's last offset, kept while the parts settle
     for k in range(len(ref) + hold):
         kk = min(k, len(ref) - 1)
         x_r, v_r = ref[kk], vref[kk] if k < len(ref) else np.zeros(3)
         fd = f_des[kk - n_move] if (n_move <= k < len(ref)) else 0.0
         if hybrid and n_move <= k < len(ref):
             # forces the robot exerts on the table point down (-z); the observer gives the force on the robot
-            x_r = ctrl.step(torch.as_tensor(x_r), torch.tensor([0.0, 0.0, -fd]),
-                            torch.as_tensor(-arm.f_obs)).numpy()
+            x_mod = ctrl.step(torch.as_tensor(x_r), torch.tensor([0.0, 0.0, -fd]),
+                              torch.as_tensor(-arm.f_obs)).numpy()
+            offset, x_r = x_mod - x_r, x_mod
+        elif k >= len(ref):
+            x_r = x_r + offset
         arm.step(x_r, v_r)
         X.append(arm.ee())
         F_true.append(arm.true_force()[2])
@@ -326,7 +338,7 @@ def _reproduce(cfg: Config, q0, dt, move, clean, rng, *, hybrid: bool, shift: fl
     ft, fdw = F_true[clean_win], F_des[clean_win]
     active = fdw > cfg.contact_threshold  # where the skill asks for contact
     removed = arm.parts_removed()
-    return dict(removed_fraction=float(removed.mean()), all_removed=bool(removed.all()),
+    return dict(removed_fraction=float(removed.mean()), all_removed=bool(removed.all()), limit_steps=arm.limit_steps,
                 mean_force=float(ft[active].mean()) if active.any() else 0.0,
                 force_rmse=float(np.sqrt(np.mean((ft[active] - fdw[active]) ** 2))) if active.any() else float("nan"),
                 table_dz_mm=1e3 * dz, friction=friction, x=np.array(X), f_true=F_true, f_des=F_des, n_move=n_move)
@@ -355,7 +367,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
                   ("new location: hybrid, original force", dict(hybrid=True, shift=cfg.shift_y)),
                   ("new location: hybrid, adapted force", dict(hybrid=True, shift=cfg.shift_y,
                                                                force_scale=(sweep_demo + cfg.shift_y) / sweep_demo))]
-    results, rows, examples = {}, [], {}
+    results, rows, examples, n_limit = {}, [], {}, 0
     per_trial = ["condition,trial,table_dz_mm,parts_friction,parts_removed,mean_force_n,force_rmse_n"]
     bar = tqdm(total=len(conditions) * cfg.n_trials, desc="reproductions", leave=False)
     for name, kw in conditions:
@@ -365,6 +377,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
             trials.append(_reproduce(cfg, q0, dt, move, clean, trial_rng, **kw))
             bar.update()
         examples[name] = trials[0]
+        n_limit += sum(t["limit_steps"] for t in trials)
         per_trial += [f"{name},{i},{t['table_dz_mm']:.2f},{t['friction']:.3f},{t['removed_fraction']:.3f},"
                       f"{t['mean_force']:.2f},{t['force_rmse']:.2f}" for i, t in enumerate(trials)]
         rf = np.array([t["removed_fraction"] for t in trials])
@@ -392,6 +405,8 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         },
         "demonstration": {"move_end_s": split * dt, "mean_force_n": demo_force, "sweep_length_m": sweep_demo,
                           "parts_removed": float(demos[0]["removed"].mean())},
+        "joint_limit_steps": {"demonstrations": int(sum(d["limit_steps"] for d in demos)),
+                              "reproductions": int(n_limit)},
         "conditions": results,
         "n_trials": cfg.n_trials,
         "table_jitter_m": cfg.table_jitter,

@@ -284,7 +284,11 @@ def test_coupled_rollout_from_the_robots_position_with_motion_scale():
     motion = DMP(2, 30, dtype=D64)
     c = CoupledDMP(motion, DMP(1, 20, dtype=D64)).fit(demo(), torch.ones(T, 1, dtype=D64), DT)
     start = c.motion.x0 + torch.tensor([0.01, -0.02], dtype=D64)
-    (x, _, _), _ = c.rollout(dt=DT, start=start, motion_scale=torch.tensor([1.0, 1.0], dtype=D64))
-    (x_ref, _, _) = c.motion.rollout(dt=DT, start=start)
+    scale = torch.tensor([1.0, 0.5], dtype=D64)
+    (x, _, _), _ = c.rollout(dt=DT, start=start, motion_scale=scale)
+    (x_ref, _, _) = c.motion.rollout(dt=DT, start=start, scale=scale)
     torch.testing.assert_close(x, x_ref)
     torch.testing.assert_close(x[0], start)
+    (x_unscaled, _, _), _ = c.rollout(dt=DT, start=start)
+    assert float((x - x_unscaled)[:, 1].abs().max()) > 1e-3  # the scale reaches the motion DMP
+    torch.testing.assert_close(x[:, 0], x_unscaled[:, 0])

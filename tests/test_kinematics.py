@@ -151,7 +151,13 @@ def test_rotation_error_matches_scipy_rotvec_including_near_pi(gen):
     rv = torch.randn(64, 3, generator=gen, dtype=D64)
     rv = rv / rv.norm(dim=-1, keepdim=True) * torch.rand(64, 1, generator=gen, dtype=D64) * np.pi  # angles in [0, pi)
     rv[0] = 0.0
-    rv[1] = torch.tensor([0.0, 0.0, np.pi - 1e-6], dtype=D64)  # the near-pi branch
+    rv[1] = torch.tensor([0.0, 0.0, np.pi - 1e-6], dtype=D64)  # the near-pi branch, every sign and an off-axis axis
+    rv[3] = torch.tensor([0.0, 0.0, -(np.pi - 5e-5)], dtype=D64)
+    rv[4] = torch.tensor([-1.0, 0.0, 0.0], dtype=D64) * (np.pi - 2e-5)
+    off = torch.tensor([0.3, -0.5, 0.8], dtype=D64)
+    rv[5] = off / off.norm() * (np.pi - 3e-5)
+    rv[6] = -off / off.norm() * (np.pi - 1e-4 + 1e-7)  # just inside the threshold
+    rv[7] = -off / off.norm() * (np.pi - 1e-4 - 1e-7)  # just outside: the two branches agree
     rv[2] = torch.tensor([1e-8, 0.0, 0.0], dtype=D64)  # the series branch near 0
     R_err = torch.as_tensor(Rotation.from_rotvec(rv.numpy()).as_matrix())
     R = torch.as_tensor(Rotation.random(64, random_state=1).as_matrix())

@@ -162,13 +162,17 @@ def rotation_error(R_target: Tensor, R: Tensor) -> Tensor:
     small = angle < 1e-6
     scale = torch.where(small, 0.5 + angle**2 / 12.0, angle / (2.0 * torch.where(small, torch.ones_like(sin), sin)))
     out = scale.unsqueeze(-1) * v
-    near_pi = angle > math.pi - 1e-4  # vee(E - E^T) ~ 0: take the axis from E + I instead
+    near_pi = angle > math.pi - 1e-4  # vee(E - E^T) ~ 2 sin(angle) a is tiny: take the axis from E + E^T
     if bool(near_pi.any()):
-        B = (E + torch.eye(3, dtype=E.dtype, device=E.device)) / 2.0  # ~ a a^T at angle pi
-        col = B.diagonal(dim1=-2, dim2=-1).argmax(-1)  # (...,) the best-conditioned column
+        # (E + E^T) / 2 = cos I + (1 - cos) a a^T: its best-conditioned column is a multiple of a
+        B = (E + E.transpose(-1, -2)) / 2.0 - cos[..., None, None] * torch.eye(3, dtype=E.dtype, device=E.device)
+        col = B.diagonal(dim1=-2, dim2=-1).argmax(-1)  # (...,)
         axis = torch.gather(B, -1, col[..., None, None].expand(B.shape[:-1] + (1,))).squeeze(-1)
-        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        out = torch.where(near_pi.unsqueeze(-1), angle.unsqueeze(-1) * axis, out)
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+        # the column fixes a only up to sign; vee(E - E^T) = 2 sin(angle) a still carries it (at
+        # exactly pi both signs are the same rotation)
+        sign = torch.where((axis * v).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(E.dtype)
+        out = torch.where(near_pi.unsqueeze(-1), angle.unsqueeze(-1) * sign * axis, out)
     return out
 
 

@@ -35,7 +35,8 @@ def test_the_observer_tracks_mujocos_contact_force_with_its_first_order_lag(lear
     assert bool(demo["removed"].all())  # the teacher's demonstration cleans the table
     assert acc["mean_true"] > 15.0  # it pressed: 2000 N/m x ~1 cm
     # the exact discrete observer is MuJoCo's contact force through the first-order filter K_e dt
-    assert acc["rmse_obs_vs_lagged"] < 0.15 * acc["mean_true"]
+    assert demo["limit_steps"] == 0  # no joint-limit torque (it would be "external" to the observer)
+    assert acc["rmse_obs_vs_lagged"] < 0.01 * acc["mean_true"]
     assert acc["rmse_obs_vs_lagged"] < 0.1 * acc["rmse_obs_raw"]  # the raw per-step force chatters
     assert acc["rmse_kf"] < acc["rmse_obs"] < 0.5 * acc["mean_true"]  # smoothing helps
     assert 0.0 <= acc["lag_obs"] <= 3.0 / cfg.observer_gain
@@ -61,6 +62,7 @@ def test_position_only_leaks_parts_on_a_lower_table_and_hybrid_control_cleans_it
     cfg, q0, _, acc, move, clean, _ = learned
     pos = hc._reproduce(cfg, q0, 0.001, move, clean, np.random.default_rng(3), hybrid=False, table_dz=-0.005)
     hyb = hc._reproduce(cfg, q0, 0.001, move, clean, np.random.default_rng(3), hybrid=True, table_dz=-0.005)
+    assert pos["limit_steps"] == hyb["limit_steps"] == 0
     assert pos["removed_fraction"] <= 0.5 and pos["mean_force"] < 2.0
     assert hyb["all_removed"]
     assert abs(hyb["mean_force"] - acc["mean_true"]) < 0.25 * acc["mean_true"]

@@ -1,0 +1,66 @@
+"""Paper 003 experiment 2's runner: frames, stiff / compliant components, reproductions."""
+
+import numpy as np
+import pytest
+import torch
+
+import torchprim as tp
+import tpgmm_assembly as ta
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="n_components >= 2"):
+        ta.Config(n_components=1)
+    with pytest.raises(ValueError, match="gmr_period"):
+        ta.Config(gmr_period=0)
+
+
+def test_leg_frame_rotates_wrench_and_position_and_shifts_the_position():
+    R = ta._yaw(40.0)
+    p = np.array([0.3, -0.1, 0.2])
+    A, b = ta._frames(p, R)
+    local = torch.randn(9, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    glob = A[0] @ local + b[0]
+    np.testing.assert_allclose(glob[:3].numpy(), R @ local[:3].numpy())  # force
+    np.testing.assert_allclose(glob[3:6].numpy(), R @ local[3:6].numpy())  # torque
+    np.testing.assert_allclose(glob[6:].numpy(), R @ local[6:].numpy() + p)  # position
+    torch.testing.assert_close(A[1], torch.eye(9, dtype=torch.float64))
+    back = tp.to_frames(glob, A, b)
+    torch.testing.assert_close(back[0], local)
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg = ta.Config(demos_per_leg=3, t_move=1.2, t_screw=0.8, samples_per_demo=40, components=(5,))  # 12 demos as the paper
+    rng = np.random.default_rng(0)
+    scen = [ta._scenario(cfg, rng, leg) for leg in range(4) for _ in range(cfg.demos_per_leg)]
+    demos = [ta.simulate(cfg, sc, teacher=True, rng=np.random.default_rng([0, i])) for i, sc in enumerate(scen)]
+    learned = ta.learn(cfg, demos, torch.Generator().manual_seed(0))
+    return cfg, rng, learned
+
+
+def test_four_stiff_components_and_one_compliant(small):
+    """Paper 003 Sec. IV-B: the SDP gives one compliant component (the table being moved) and four
+    stiff ones (one per leg's screwing), whose vertical stiffness explains the demonstrations' push."""
+    cfg, _, learned = small
+    tr = torch.diagonal(learned["stiffness"], dim1=-2, dim2=-1).sum(-1)
+    order = torch.sort(tr).values
+    assert float(order[0]) < 0.05 * float(order[-1])  # "very low values"
+    assert float(order[1]) > 0.5 * float(order[-1])
+    zz = learned["stiffness"][..., 2, 2]
+    assert float(zz.max()) == pytest.approx(cfg.k0, rel=0.05)  # consistent with eq. 3's initial guess
+
+
+def test_reproduction_holds_for_a_leg_and_stays_compliant_for_a_wrongly_oriented_one(small):
+    cfg, rng, learned = small
+    plan = ta.make_plan(learned)
+    n_move = int(round(cfg.t_move / cfg.dt))
+    r = ta.simulate(cfg, ta._scenario(cfg, rng, 2), teacher=False, plan=plan, rng=np.random.default_rng(7))
+    tr = np.trace(r["K"], axis1=-2, axis2=-1)
+    assert tr[: n_move - 50].mean() < 50.0 and tr[n_move + 50:].mean() > 300.0  # compliant, then stiff
+    assert r["hold_drift"] < cfg.hold_tol
+    low = ta.simulate(cfg, ta._scenario(cfg, np.random.default_rng(1), 2), teacher=False, plan=plan, stiffness="low")
+    assert low["hold_drift"] > 0.1  # 100 I cannot hold the screwing push
+    wrong = ta.simulate(cfg, ta._scenario(cfg, rng, 1, wrong="orientation"), teacher=False, plan=plan,
+                        rng=np.random.default_rng(8))
+    assert np.trace(wrong["K"], axis1=-2, axis2=-1)[n_move + 50:].mean() < 50.0

@@ -1,0 +1,62 @@
+"""Paper 003 experiment 1's runner: the simulated interaction model and the learned behaviour."""
+
+import numpy as np
+import pytest
+
+import tpgmm_transport as tt
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="n_demos >= 2"):
+        tt.Config(n_demos=1)
+    with pytest.raises(ValueError, match="k0 must be > 0"):
+        tt.Config(k0=0.0)
+    with pytest.raises(ValueError, match="components"):
+        tt.Config(components=())
+
+
+def test_the_controlled_end_effector_obeys_eq_2_with_the_ft_reading():
+    """MuJoCo's acceleration equals K (y - x) - K^V x' + f^e (unit mass), with f^e read from the
+    F/T sensor while a load and the partner act on the object: the identity eq. 3 inverts."""
+    cfg = tt.Config()
+    sim = tt._Sim(cfg)
+    K, y = np.diag([300.0, 500.0, 800.0]), tt.HOME + np.array([0.05, -0.03, 0.02])
+    worst = 0.0
+    for k in range(300):
+        x, v = sim.x(), sim.v()
+        a_cmd = K @ (y - x) - cfg.kv * v
+        load = np.array([2.0 * np.sin(0.05 * k), -1.0, -9.81])
+        sim.step(sim.mass * a_cmd, load=load)
+        f = sim.f_ext() / sim.mass
+        worst = max(worst, float(np.abs(sim.d.qacc[:3] - (a_cmd + f)).max()))
+    assert worst < 1e-8
+
+
+def test_frames_and_task_path_are_consistent():
+    cfg = tt.Config()
+    frames = tt._sample_frames(cfg, np.random.default_rng(0))
+    x, xd, carrying = tt.task_path(cfg, frames)
+    n = int(round((cfg.t_approach + cfg.t_carry + cfg.t_retreat) / cfg.dt))
+    assert x.shape == xd.shape == (n, 3) and carrying.sum() == int(round(cfg.t_carry / cfg.dt))
+    np.testing.assert_allclose(x[0], tt.HOME)
+    np.testing.assert_allclose(x[np.argmax(carrying)], frames["S"][0], atol=1e-9)  # pick-up at S
+    np.testing.assert_allclose(np.gradient(x, cfg.dt, axis=0)[5:-5], xd[5:-5], atol=0.05)  # velocities match
+
+
+def test_a_small_run_ignores_the_irrelevant_frame_and_beats_the_constant_stiffness_baselines(tmp_path):
+    """Seeded small run: moving the irrelevant frame changes the reproduced attractor far less
+    than moving S or T; learned stiffness commands lower peak accelerations than 2000 I and tracks
+    the attractor better than 100 I (paper 003 Figs. 6 and 9)."""
+    cfg = tt.Config(n_demos=4, n_tests=1, components=(3, 5, 7), samples_per_demo=60, timing_repeats=20)
+    res = tt.run(cfg, tmp_path)
+    m = res.metrics
+    inf = m["frame_influence_mm"]
+    assert inf["I"] < 0.3 * min(inf["S"], inf["T"])
+    rep = m["reproduction"]
+    assert rep["learned"]["acc"] < 0.5 * rep["high"]["acc"]
+    assert rep["learned"]["att"] < rep["low"]["att"]
+    assert rep["learned_perturbed"]["dev"] < rep["low_perturbed"]["dev"]
+    assert set(m["bic"]) == {"3", "5", "7"} or set(m["bic"]) == {3, 5, 7}
+    assert m["n_components"] in (3, 5, 7)
+    assert len(m["stiffness_eigenvalues"]) == m["n_components"] and min(min(e) for e in m["stiffness_eigenvalues"]) >= -1e-6
+    assert (tmp_path / "tpgmm_transport_model.png").exists()

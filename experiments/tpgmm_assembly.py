@@ -148,7 +148,7 @@ def _human(cfg: Config, sc: dict, t: float, x, v, human, reach, x_hold):
     """The human's wrench on the table: moving it (spring-damper to the intent), then screwing."""
     if t < cfg.t_move:
         return human.force(reach, t, x, v), np.zeros(3)
-    # screwing: push down at the thread and turn; the hand also keeps the table where it was put
+    # screwing: push down at the thread and turn
     F = np.array([0.0, 0.0, -cfg.screw_force])
     turn = np.array([0.0, 0.0, cfg.screw_torque * math.sin(2 * math.pi * 2.0 * (t - cfg.t_move))])
     return F, np.cross(sc["thread"], F) + turn
@@ -189,11 +189,12 @@ def simulate(cfg: Config, sc: dict, *, teacher: bool, plan=None, stiffness: str 
             rec["K"].append(Kc)
             rec["h"].append(h)
         sim.step(u, F, tau, hand)
+        after = sim.ft()  # the wrench that acted during this step (with the acceleration it produced)
         rec["x"].append(x)
         rec["xd"].append(v)
         rec["xdd"].append(sim.d.qacc[:3].copy())
-        rec["f"].append(wrench[:3] / sim.mass)
-        rec["ft"].append(wrench)
+        rec["f"].append(after[:3] / sim.mass)
+        rec["ft"].append(after)
         rec["leg_p"].append(leg_p)
         rec["leg_R"].append(leg_R)
     out = {k: np.array(v) for k, v in rec.items() if v}
@@ -231,7 +232,8 @@ def learn(cfg: Config, demos, generator) -> dict:
     A, b = _frames(col("leg_p").numpy(), col("leg_R").numpy())  # (B, n, 2, 9, 9)
     X = tp.to_frames(xi, A, b)  # (B, n, 2, 9)
     flat = X.reshape(-1, 2, 9)
-    sel = tp.TPGMM.select_n_components(flat, list(cfg.components), "bic", generator=generator, reg_covar=cfg.reg_covar)
+    sel = tp.TPGMM.select_n_components(flat, list(cfg.components), "bic", generator=generator, reg_covar=cfg.reg_covar,
+                                       n_init=5)
     model = tp.TPGMM(cfg.n_components, 2, 9, reg_covar=cfg.reg_covar, n_init=5, dtype=D64).fit(flat, generator=generator)
     K = cfg.n_components
     resp = model.responsibilities(X).reshape(-1, K).T  # (K, N)

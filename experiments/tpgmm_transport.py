@@ -47,6 +47,7 @@ from _common import pyplot
 
 D64 = torch.float64
 G = 9.81
+STIFFNESS = ("learned", "high", "low", "k0")  # learned K^P_t, 2000 I, 100 I, and eq. 3's K^P_0 I
 HOME = np.array([0.3, 0.0, 0.55])
 APPROACH = np.array([-0.12, 0.0, 0.10])  # approach / retreat offsets in the S / T frames
 RETREAT = np.array([-0.12, 0.0, 0.12])
@@ -97,7 +98,7 @@ class Config:
     partner_stiffness: float = 200.0
     partner_damping: float = 20.0
     partner_detour: float = 0.02
-    time_jitter: float = 0.1  # relative std of each phase's duration per demonstration
+    time_jitter: float = 0.1  # std of the log of each phase's duration factor per demonstration (~10 %)
     push_force: float = 15.0  # N: external pushes on the robot (perturbation runs)
     push_duration: float = 0.3
     reg_covar: float = 1e-5
@@ -269,7 +270,10 @@ def learn(cfg: Config, demos, frames_list, generator) -> dict:
     Kv = cfg.kv * torch.eye(3, dtype=D64)
     cols = {k: torch.as_tensor(np.stack([d[k][i] for d, i in zip(demos, idx)]), dtype=D64) for k in ("x", "xd", "xdd", "f")}
     y = tp.attractor(cols["x"], cols["xd"], cols["xdd"], cols["f"], K0, Kv)  # (B, n, 3)  eq. 3
-    t = torch.as_tensor(np.stack(idx) * cfg.dt, dtype=D64)  # (B, n)
+    # the GMR input is time normalised by each demonstration's duration (on the nominal time axis):
+    # with raw time, demonstrations of different speed would split the late components by demo
+    T_nom = cfg.t_approach + cfg.t_carry + cfg.t_retreat - cfg.dt
+    t = torch.as_tensor(np.stack([i / (len(d["x"]) - 1) for d, i in zip(demos, idx)]) * T_nom, dtype=D64)  # (B, n)
     xi = torch.cat([t[..., None], y], -1)  # (B, n, 4) world frame
     A, b = _frames_tensor(frames_list)  # (B, P, 4, 4), (B, P, 4)
     X = tp.to_frames(xi, A[:, None], b[:, None])  # (B, n, P, 4): every sample seen from its demo's frames
@@ -315,7 +319,7 @@ def reproduce(cfg: Config, rng_seed, frames, plan: dict, stiffness: str, pushes=
     human, reach = _partner(cfg, np.random.default_rng(rng_seed), frames)
     n0 = int(np.argmax(carrying))
     y, Kt = plan["y"], plan["K"]
-    const = {"high": cfg.k_high, "low": cfg.k_low}
+    const = {"high": cfg.k_high, "low": cfg.k_low, "k0": cfg.k0}
     X, acc = [], []
     for k in range(len(path)):
         x, v = sim.x(), sim.v()
@@ -366,28 +370,38 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     metrics_timing = {"learning_s": learned["learn_s"], "gmr_stiffness_step_ms_p50": float(np.percentile(lat, 50)),
                       "gmr_stiffness_step_ms_p99": float(np.percentile(lat, 99))}
 
-    # influence of each frame: move one by 0.3 m (in the x2 x3 plane, as paper Fig. 6) and compare paths
-    shift = np.array([0.0, 0.3, 0.0])
-    influence = {}
+    # influence of each frame (paper Fig. 6): move one frame by 0.3 m along x1 or x2 and measure how
+    # far the reproduced attractor moves (mean and worst over time), over every test configuration
+    influence, influence_max = {}, {}
     for name in "STI":
-        moved = {k: (v[0] + (shift if k == name else 0.0), v[1]) for k, v in frames_test[0].items()}
-        influence[name] = float(np.linalg.norm(reproduction_plan(cfg, learned, moved)["y"] - plan0["y"], axis=-1).mean())
+        d_mean, d_max = [], []
+        for frames in frames_test:
+            base_y = reproduction_plan(cfg, learned, frames)["y"]
+            for shift in (np.array([0.3, 0.0, 0.0]), np.array([0.0, 0.3, 0.0])):
+                moved = {k: (v[0] + (shift if k == name else 0.0), v[1]) for k, v in frames.items()}
+                d = np.linalg.norm(reproduction_plan(cfg, learned, moved)["y"] - base_y, axis=-1)
+                d_mean.append(float(d.mean()))
+                d_max.append(float(d.max()))
+        influence[name], influence_max[name] = float(np.mean(d_mean)), float(np.max(d_max))
 
     rows, per = [], {}
-    bar = tqdm(total=cfg.n_tests * 6, desc="reproductions", leave=False)
+    bar = tqdm(total=cfg.n_tests * 2 * len(STIFFNESS), desc="reproductions", leave=False)
     examples = {}
     for j, frames in enumerate(frames_test):
         plan = plan0 if j == 0 else reproduction_plan(cfg, learned, frames)
         path, _, carrying = task_path(cfg, frames)
         for perturbed in (False, True):
-            for name in ("learned", "high", "low"):
+            for name in STIFFNESS:
                 pushes = _pushes(cfg) if perturbed else ()
                 res = reproduce(cfg, 1000 + j, frames, plan, name, pushes)
                 bar.update()
                 key = (name, perturbed)
-                rec = per.setdefault(key, {"att": [], "task": [], "acc": [], "acc_carry": [], "dev": []})
+                rec = per.setdefault(key, {"att": [], "task": [], "task_carry": [], "end": [], "acc": [], "acc_carry": [],
+                                           "dev": []})
                 rec["att"].append(float(np.sqrt(np.mean(np.sum((res["x"] - plan["y"]) ** 2, -1)))))
                 rec["task"].append(float(np.sqrt(np.mean(np.sum((res["x"] - path) ** 2, -1)))))
+                rec["task_carry"].append(float(np.sqrt(np.mean(np.sum((res["x"][carrying] - path[carrying]) ** 2, -1)))))
+                rec["end"].append(float(np.linalg.norm(res["x"][-1] - path[-1])))
                 rec["acc"].append(float(np.linalg.norm(res["a"], axis=-1).max()))
                 rec["acc_carry"].append(float(np.linalg.norm(res["a"][carrying], axis=-1).max()))
                 if perturbed:
@@ -395,12 +409,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
                     rec["dev"].append(float(np.linalg.norm(res["x"] - base, axis=-1).max()))
                 examples[(j, name, perturbed)] = res
     bar.close()
-    label = {"learned": "learned K^P_t", "high": f"constant {cfg.k_high:g} I", "low": f"constant {cfg.k_low:g} I"}
+    label = {"learned": "learned K^P_t", "high": f"constant {cfg.k_high:g} I", "low": f"constant {cfg.k_low:g} I",
+             "k0": f"constant K^P_0 = {cfg.k0:g} I"}
     summary = {}
     for (name, perturbed), rec in per.items():
         row = {"stiffness": label[name], "perturbed": "yes" if perturbed else "no",
                "attractor RMSE (mm)": round(1e3 * float(np.mean(rec["att"])), 1),
                "task-path RMSE (mm)": round(1e3 * float(np.mean(rec["task"])), 1),
+               "while carrying (mm)": round(1e3 * float(np.mean(rec["task_carry"])), 1),
+               "end-point error (mm)": round(1e3 * float(np.mean(rec["end"])), 1),
                "peak commanded acc (m/s^2)": round(float(np.mean(rec["acc"])), 2),
                "peak acc while carrying (m/s^2)": round(float(np.mean(rec["acc_carry"])), 2),
                "max push deviation (mm)": round(1e3 * float(np.mean(rec["dev"])), 1) if perturbed else "-"}
@@ -413,14 +430,17 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     spread = torch.diagonal(cov[..., 1:, 1:], dim1=-2, dim2=-1).sum(-1).min(0).values.numpy()  # (K,)
     from scipy.stats import spearmanr
 
-    rho = float(spearmanr(-spread, np.trace(stiff.numpy(), axis1=-2, axis2=-1)).statistic)
+    sr = spearmanr(-spread, np.trace(stiff.numpy(), axis1=-2, axis2=-1))
+    rho, rho_p = float(sr.statistic), float(sr.pvalue)
     metrics = {
         "bic": bic, "n_components": model.n_components,
         "stiffness_eigenvalues": eig.tolist(),
         "stiffness_diag": [np.diag(k).tolist() for k in stiff.numpy()],
         "frame_influence_mm": {k: 1e3 * v for k, v in influence.items()},
+        "frame_influence_max_mm": {k: 1e3 * v for k, v in influence_max.items()},
         "component_spread_m2": spread.tolist(),
         "spearman_stiffness_vs_precision": rho,
+        "spearman_p_value": rho_p,
         "timing": metrics_timing,
         "reproduction": summary,
         "n_demos": cfg.n_demos, "n_tests": cfg.n_tests,
@@ -489,14 +509,14 @@ def _plots(cfg, out_dir, learned, demos, frames_train, frames_test, plan0, examp
         ax = axes[0, col]
         ax.plot(path[:, 1], path[:, 2], "k:", lw=1, label="task path")
         ax.plot(plan0["y"][:, 1], plan0["y"][:, 2], "k--", lw=1, label="attractor")
-        for name, c in (("learned", "C0"), ("high", "C2"), ("low", "C3")):
+        for name, c in (("learned", "C0"), ("high", "C2"), ("low", "C3"), ("k0", "C1")):
             ax.plot(examples[(0, name, perturbed)]["x"][:, 1], examples[(0, name, perturbed)]["x"][:, 2], c, label=name)
         ax.set_xlabel("x2 (m)")
         ax.set_ylabel("x3 (m)")
         ax.set_title(("with pushes" if perturbed else "no perturbation") + " (Fig. 9)")
         ax.legend(fontsize=7)
         ax2 = axes[1, col]
-        for name, c in (("learned", "C0"), ("high", "C2"), ("low", "C3")):
+        for name, c in (("learned", "C0"), ("high", "C2"), ("low", "C3"), ("k0", "C1")):
             ax2.plot(t, np.linalg.norm(examples[(0, name, perturbed)]["a"], axis=-1), c, lw=0.8, label=name)
         if perturbed:
             for t_p, _ in _pushes(cfg):

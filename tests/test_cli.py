@@ -66,3 +66,16 @@ def test_list_shows_every_config(capsys, monkeypatch):
     out = capsys.readouterr().out
     for c in CONFIGS:
         assert c.stem in out
+
+
+def test_tune_command_writes_checkpoints_metrics_and_tuned_values(tmp_path, capsys):
+    """A 2-epoch tuning run from a config (the tuning issue's smoke test)."""
+    out = tmp_path / "tune"
+    assert main(["tune", str(ROOT / "configs" / "tune_dmp.yaml"), "--quick", "--out", str(out)]) == 0
+    assert (out / "checkpoints" / "last.ckpt").is_file()
+    assert (out / "logs" / "metrics.csv").read_text().count("\n") >= 2
+    m = json.loads((out / "metrics.json").read_text())["metrics"]
+    assert m["epochs"] == 2 and set(m["after"]) >= {"alpha", "tau", "val_mse_mm2"}
+    assert json.loads((out / "tuned.json").read_text())["values"]["tau"] > 0
+    assert main(["tune", str(ROOT / "configs" / "promp_demo.yaml"), "--out", str(tmp_path / "x")]) == 2
+    assert "not a tuning runner" in capsys.readouterr().err

@@ -1,6 +1,7 @@
 """The ``torchprim`` command: run config-driven experiments.
 
     torchprim run CONFIG.yaml [key=value ...] [--quick] [--out DIR] [--overwrite] [--seed N]
+    torchprim tune CONFIG.yaml [...same options]   # a tuning config (its runner sets TUNING = True)
     torchprim list [--configs DIR]
 
 ``run`` validates the config, runs its experiment, prints the results table, and writes
@@ -43,12 +44,16 @@ def _cmd_run(args) -> int:
         overrides["seed"] = args.seed
     spec = load_experiment(args.config, quick=args.quick, overrides=overrides,
                            experiments_dir=Path(args.experiments) if args.experiments else None)
+    is_tuning = bool(getattr(spec.module, "TUNING", False))
+    if args.command == "tune" and not is_tuning:
+        raise ValueError(f"{args.config} runs experiment {spec.experiment!r}, which is not a tuning runner "
+                         f"(no TUNING = True); use `torchprim run`")
     out = make_run_dir(spec.name, root=args.runs_root, out=args.out, overwrite=args.overwrite)
     cfg_dict = dataclasses.asdict(spec.config)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(
         {"experiment": spec.experiment, "paper": spec.paper, "reproduces": spec.reproduces, **cfg_dict},
         sort_keys=False))
-    print(f"torchprim run {spec.name} ({spec.experiment}{', quick' if args.quick else ''}) -> {out}")
+    print(f"torchprim {args.command} {spec.name} ({spec.experiment}{', quick' if args.quick else ''}) -> {out}")
     if spec.paper or spec.reproduces:
         print(f"  reproduces: {spec.paper} {spec.reproduces}".rstrip())
     t0 = time.time()
@@ -94,17 +99,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="torchprim", description=__doc__.split("\n\n")[0])
     ap.add_argument("--version", action="version", version=f"torchprim {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run an experiment config")
-    r.add_argument("config", help="path to a YAML config (see configs/)")
-    r.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="override config values (YAML syntax)")
-    r.add_argument("--seed", type=int, default=None, help="override the config's seed")
-    r.add_argument("--quick", action="store_true", help="shrink every size (CI smoke run)")
-    r.add_argument("--out", default=None, help="write here instead of runs/<name>/<timestamp>/")
-    r.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (YAML syntax)")
-    r.add_argument("--runs-root", default="runs", help="parent folder of timestamped runs (default: runs)")
-    r.add_argument("--experiments", default=None, help="folder with the experiment runners (default: beside configs/)")
-    r.set_defaults(func=_cmd_run)
+    for name, text in (("run", "run an experiment config"),
+                       ("tune", "run a tuning config (gradient-based tuning with Lightning; see torchprim.tuning)")):
+        r = sub.add_parser(name, help=text)
+        r.add_argument("config", help="path to a YAML config (see configs/)")
+        r.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="override config values (YAML syntax)")
+        r.add_argument("--seed", type=int, default=None, help="override the config's seed")
+        r.add_argument("--quick", action="store_true", help="shrink every size (CI smoke run)")
+        r.add_argument("--out", default=None, help="write here instead of runs/<name>/<timestamp>/")
+        r.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
+        r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (YAML syntax)")
+        r.add_argument("--runs-root", default="runs", help="parent folder of timestamped runs (default: runs)")
+        r.add_argument("--experiments", default=None, help="folder with the experiment runners (default: beside configs/)")
+        r.set_defaults(func=_cmd_run)
     ls = sub.add_parser("list", help="list the experiment configs")
     ls.add_argument("--configs", default="configs")
     ls.set_defaults(func=_cmd_list)
@@ -118,9 +125,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     # key=value overrides may also follow options (argparse stops collecting positionals at them)
     overrides = [e for e in extra if "=" in e and not e.startswith("-")]
     unknown = [e for e in extra if e not in overrides]
-    if unknown or (overrides and args.command != "run"):
+    if unknown or (overrides and args.command not in ("run", "tune")):
         parser.error(f"unrecognized arguments: {' '.join(unknown or overrides)}")
-    if args.command == "run":
+    if args.command in ("run", "tune"):
         args.overrides = list(args.overrides or []) + overrides
     try:
         return args.func(args)

@@ -1,0 +1,176 @@
+"""torchprim.tuning: recovery of known DMP parameters, reparameterisation, data split, persistence."""
+
+import json
+import math
+
+import pytest
+import torch
+
+import torchprim as tp
+from torchprim import tuning
+from torchprim.phrip import TauModel
+
+D64 = torch.float64
+DT = 0.01
+
+
+def hidden_demos(n=12, alpha=120.0, tau=0.7, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    hidden = tp.DMP(2, 12, alpha=alpha, beta=2 * alpha**0.5, dtype=D64)
+    with torch.no_grad():
+        hidden.weights.copy_(20 * torch.randn(2, 12, generator=gen, dtype=D64))
+    x0 = 0.2 * torch.randn(n, 2, generator=gen, dtype=D64)
+    goal = x0 + 1.0 + 0.5 * torch.randn(n, 2, generator=gen, dtype=D64)
+    with torch.no_grad():
+        x, _, _ = hidden.rollout(x0, goal, tau=tau, steps=int(round(tau / DT)) + 1, dt=DT)
+    return x, goal, hidden
+
+
+def fit(tuner, dm, tmp_path, epochs):
+    trainer = tuning.make_trainer(tmp_path, max_epochs=epochs, patience=None, progress_bar=False)
+    return tuning.fit(trainer, tuner, dm)
+
+
+def test_tuning_recovers_known_gain_and_tau_from_a_wrong_start(tmp_path):
+    """Demonstrations of a DMP with K = 120 and tau = 0.7; start at K = 60, tau = 1.2."""
+    demos, goals, hidden = hidden_demos()
+    start = tp.DMP(2, 12, alpha=60.0, beta=2 * 60**0.5, dtype=D64)
+    with torch.no_grad():
+        start.weights.copy_(hidden.weights)
+    tuner = tuning.DMPTuner(start, tune=("alpha", "tau"), critical_damping=True, tau=1.2, dt=DT, lr=0.5, optimizer="lbfgs")
+    fit(tuner, tuning.DemoDataModule(demos, goals, batch_size=16), tmp_path, 15)
+    got = tuner.tuned()
+    assert got["alpha"] == pytest.approx(120.0, rel=1e-3) and got["tau"] == pytest.approx(0.7, rel=1e-3)
+    assert got["beta"] == pytest.approx(2 * math.sqrt(got["alpha"]), rel=1e-12)  # critical damping tied
+    assert float(start.alpha) == 60.0  # the original DMP is untouched
+    tuned = tuner.to_dmp()
+    x, _, _ = tuned.rollout(demos[0, 0], goals[0], steps=demos.shape[1], dt=DT)
+    torch.testing.assert_close(x, demos[0], atol=1e-4, rtol=0)
+
+
+def test_soft_dtw_loss_and_adam_reduce_the_loss_of_width_and_beta(tmp_path):
+    demos, goals, hidden = hidden_demos(n=8)
+    start = tp.DMP(2, 12, alpha=120.0, beta=15.0, dtype=D64)
+    with torch.no_grad():
+        start.weights.copy_(hidden.weights)
+    tuner = tuning.DMPTuner(start, tune=("beta", "width", "tau"), loss="soft_dtw", tau=0.7, dt=DT, lr=0.05)
+    with torch.no_grad():
+        before = float(tuner.loss(demos, goals))
+    fit(tuner, tuning.DemoDataModule(demos, goals, batch_size=8), tmp_path, 30)
+    with torch.no_grad():
+        assert float(tuner.loss(demos, goals)) < before
+    assert float(tuner.values()["width"].detach().min()) > 0
+
+
+def test_batched_loss_equals_the_mean_of_single_demonstration_losses():
+    demos, goals, hidden = hidden_demos(n=5)
+    tuner = tuning.DMPTuner(hidden, tune=("alpha", "tau"), tau=0.6, dt=DT)
+    single = torch.stack([tuner.loss(demos[i:i + 1], goals[i:i + 1]) for i in range(5)])
+    torch.testing.assert_close(tuner.loss(demos, goals), single.mean())
+
+
+def test_loss_gradcheck_in_float64():
+    demos, goals, hidden = hidden_demos(n=2, tau=0.2)
+    tuner = tuning.DMPTuner(hidden, tune=("alpha", "tau", "alpha_s", "centers"), tau=0.25, dt=DT, loss="mse")
+
+    class Loss(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.t = tuner
+
+        def forward(self, d, g):
+            return self.t.loss(d, g)
+
+    wrapper, names = Loss(), [f"t.raw.{n}" for n in tuner.raw]
+
+    def f(*raws):  # the loss as a function of the raw (unconstrained) parameters
+        return torch.func.functional_call(wrapper, dict(zip(names, raws)), (demos, goals))
+
+    inputs = tuple(p.detach().clone().requires_grad_(True) for p in tuner.raw.values())
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
+
+
+def test_positive_values_stay_positive_and_centres_stay_in_the_unit_interval():
+    demos, goals, hidden = hidden_demos(n=2)
+    tuner = tuning.DMPTuner(hidden, tune=("alpha", "tau", "centers"), dt=DT)
+    with torch.no_grad():
+        tuner.raw["alpha"].fill_(-50.0)
+        tuner.raw["tau"].fill_(-80.0)
+        tuner.raw["centers"].fill_(40.0)
+    with torch.no_grad():
+        v = tuner.values()
+    assert float(v["alpha"]) > 0 and float(v["tau"]) > 0 and float(v["centers"].max()) <= 1.0
+
+
+def test_tau_models():
+    paper = TauModel().double()
+    pos = tuning.PositiveTauModel(paper)
+    g = torch.linspace(0, 800, 50, dtype=D64)
+    torch.testing.assert_close(pos(g), paper(g))  # starts at the paper's coefficients
+    net = tuning.MonotoneTau(6, increasing=True, scale=300.0)
+    y = net(g)
+    assert bool((y > 0).all()) and bool((y[1:] >= y[:-1]).all())
+    dec = tuning.MonotoneTau(6, increasing=False, scale=300.0)(g)
+    assert bool((dec[1:] <= dec[:-1]).all())
+    back = pos.as_tau_model()
+    assert float(back.a.detach()) == pytest.approx(2.22) and float(back.d.detach()) == pytest.approx(-0.001595)
+
+
+def test_data_split_is_by_demonstration_and_seeded():
+    demos = torch.randn(10, 5, 2, dtype=D64)
+    a = tuning.DemoDataModule(demos, val_fraction=0.3, seed=3)
+    b = tuning.DemoDataModule(demos, val_fraction=0.3, seed=3)
+    assert torch.equal(a.train_idx, b.train_idx) and len(a.val_idx) == 3
+    assert set(a.train_idx.tolist()).isdisjoint(a.val_idx.tolist())
+    assert set(a.train_idx.tolist()) | set(a.val_idx.tolist()) == set(range(10))
+
+
+def test_save_load_apply_round_trip(tmp_path):
+    demos, goals, hidden = hidden_demos(n=2)
+    tuner = tuning.DMPTuner(hidden, tune=("alpha", "tau"), tau=0.9, dt=DT)
+    path = tuning.save_tuned(tmp_path / "t.json", tuner.tuned(), note="x")
+    assert json.loads(path.read_text())["note"] == "x"
+    d = tuning.apply_tuned(tp.DMP(2, 12, dtype=D64), tuning.load_tuned(path))
+    assert float(d.alpha) == pytest.approx(tuner.tuned()["alpha"]) and float(d.tau) == pytest.approx(0.9)
+    with pytest.raises(ValueError, match="unknown tuned names"):
+        tuning.apply_tuned(d, {"gain": 1.0})
+    with pytest.raises(ValueError, match="shape"):
+        tuning.apply_tuned(d, {"alpha": [1.0, 2.0, 3.0]})
+    with pytest.raises(ValueError, match="no tuned-parameters file"):
+        tuning.load_tuned(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ValueError, match="not a tuned-parameters file"):
+        tuning.load_tuned(tmp_path / "bad.json")
+
+
+def test_bad_inputs():
+    d = tp.DMP(2, 5, dtype=D64)
+    with pytest.raises(ValueError, match="non-empty subset"):
+        tuning.DMPTuner(d, tune=("gain",))
+    with pytest.raises(ValueError, match="do not tune beta"):
+        tuning.DMPTuner(d, tune=("alpha", "beta"), critical_damping=True)
+    with pytest.raises(ValueError, match="loss must be one of"):
+        tuning.DMPTuner(d, loss="l1")
+    with pytest.raises(ValueError, match="optimizer must be one of"):
+        tuning.DMPTuner(d, optimizer="rmsprop")
+    with pytest.raises(ValueError, match="lr must be"):
+        tuning.DMPTuner(d, lr=0.0)
+    with pytest.raises(ValueError, match="must be > "):
+        tuning.DMPTuner(d, tau=-1.0)
+    with pytest.raises(ValueError, match="torchprim.DMP"):
+        tuning.DMPTuner(torch.nn.Linear(2, 2))
+    tuner = tuning.DMPTuner(d, dt=DT)
+    with pytest.raises(ValueError, match=r"demos must be \(B, T, 2\)"):
+        tuner.loss(torch.zeros(3, 4))
+    with pytest.raises(ValueError, match="goals must be"):
+        tuner.loss(torch.zeros(2, 5, 2), torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="val_fraction"):
+        tuning.DemoDataModule(torch.zeros(4, 3, 2), val_fraction=1.0)
+    with pytest.raises(ValueError, match="at least 2 demonstrations"):
+        tuning.DemoDataModule(torch.zeros(1, 3, 2))
+    with pytest.raises(ValueError, match="goals must be"):
+        tuning.DemoDataModule(torch.zeros(4, 3, 2), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="tau targets"):
+        tuning.TauLengthTuner(tuning.MonotoneTau()).loss(torch.ones(2), torch.tensor([1.0, -1.0]))
+    with pytest.raises(ValueError, match="max_epochs"):
+        tuning.make_trainer("/tmp/unused", max_epochs=0)

@@ -1,0 +1,505 @@
+"""Gradient-based tuning of DMP parameters, tau and the tau-from-length model, with Lightning.
+
+Paper 004 names its hand-picked DMP parameters (``K, D, tau, alpha``) and its empirically fitted
+tau-from-length model (eq. 16) as its main limitation; here they are learned by gradient descent
+through the differentiable rollout (:meth:`torchprim.DMP.rollout`) and soft-DTW.
+
+* :class:`DMPTuner` -- a ``LightningModule`` around a :class:`~torchprim.DMP` that learns any of
+  ``alpha`` (``K``), ``beta`` (``D``), ``tau``, ``alpha_s`` (canonical decay), the basis ``width`` /
+  ``centers`` and the ``weights``.  Constraints by reparameterisation: positive quantities are
+  ``lower + exp(raw)`` (log-scale steps), centres ``sigmoid(raw)`` (phases in (0, 1)); ``critical_damping``
+  ties ``D = 2 sqrt(K)`` (Pastor form) or ``beta = alpha / 4`` (Ijspeert form).  Losses:
+  trajectory MSE or soft-DTW against demonstrations, each rolled out from its own start to its
+  own goal.
+* :class:`TauLengthTuner` -- learns ``tau`` from the trajectory length ``gamma``, either paper
+  004's eq. 16 form ``a e^(b gamma) + c e^(d gamma)`` (``a, c > 0``) or a small monotone network
+  (:class:`MonotoneTau`), on a log-tau squared error.
+* :class:`DemoDataModule` / :class:`LengthTauDataModule` -- train/validation split *by
+  demonstration* (seeded), ``num_workers = 0`` (CPU tensors, tiny batches).
+* :func:`make_trainer` -- a ``lightning.Trainer`` with CSV logging (TensorBoard too when it is
+  installed), checkpoints and early stopping on ``val_loss``, and ``accelerator`` / ``devices`` /
+  ``strategy`` passed through (``"ddp"`` on several GPUs is Lightning's, not a home-made launcher).
+* :func:`save_tuned` / :func:`load_tuned` -- the tuned values as JSON, for the experiment runners.
+
+The module imports ``lightning`` (about 3 s), so ``import torchprim`` does not import it; use
+``import torchprim.tuning``.  The plain ``nn.Module``s work without a ``Trainer``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from .dmp import DMP
+from .dtw import soft_dtw
+from .phrip import TauModel
+
+__all__ = [
+    # modules
+    "DMPTuner",
+    "TauLengthTuner",
+    "MonotoneTau",
+    "PositiveTauModel",
+    # data
+    "DemoDataModule",
+    "LengthTauDataModule",
+    # training and persistence
+    "make_trainer",
+    "fit",
+    "save_tuned",
+    "load_tuned",
+    "apply_tuned",
+    "TUNABLE",
+    "LOSSES",
+]
+
+TUNABLE = ("alpha", "beta", "tau", "alpha_s", "width", "centers", "weights")
+LOSSES = ("mse", "soft_dtw")
+OPTIMIZERS = ("adam", "sgd", "lbfgs")
+
+
+def _inv_softplus(y: Tensor) -> Tensor:
+    """``softplus^-1``, stable for large ``y``: ``y + log(-expm1(-y))``."""
+    return y + torch.log(-torch.expm1(-y))
+
+
+def _positive_raw(value: Tensor, lower: float) -> nn.Parameter:
+    """Raw parameter of ``lower + exp(raw)``: log-scale steps suit gains, tau and widths, whose
+    magnitudes span decades (an optimiser step is then a relative change)."""
+    v = torch.as_tensor(value).detach().clone()
+    if bool((v <= lower).any()):
+        raise ValueError(f"initial value must be > {lower}; given {v.tolist() if v.numel() < 10 else tuple(v.shape)}")
+    return nn.Parameter(torch.log(v - lower))
+
+
+def _make_optimizer(params, name: str, lr: float, weight_decay: float):
+    if name == "adam":
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    if name == "sgd":
+        return torch.optim.SGD(params, lr=lr, momentum=0.9, weight_decay=weight_decay)
+    return torch.optim.LBFGS(params, lr=lr, max_iter=20, line_search_fn="strong_wolfe")
+
+
+def _check_common(lr, optimizer):
+    if not (isinstance(lr, (int, float)) and lr > 0 and math.isfinite(lr)):
+        raise ValueError(f"lr must be a finite number > 0; given {lr!r}")
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}; given {optimizer!r}")
+
+
+# ---------------------------------------------------------------------------------------------- DMP
+
+
+class DMPTuner(L.LightningModule):
+    """Learn chosen parameters of a DMP by gradient descent through its rollout.
+
+    Args:
+        dmp: the :class:`~torchprim.DMP` to tune (copied; the original is untouched).  Its weights
+            are used as they are unless ``"weights"`` is tuned.
+        tune: names among :data:`TUNABLE`.
+        loss: ``"mse"`` (mean squared position error) or ``"soft_dtw"`` (shape, tolerant to timing).
+        soft_dtw_gamma: soft-DTW smoothing.
+        critical_damping: tie ``beta`` to ``alpha`` (then ``"beta"`` must not be in ``tune``).
+        tau: initial ``tau`` (default the DMP's fitted one).
+        dt: integration / sampling period of the demonstrations.
+        lr, optimizer, weight_decay: the optimiser (``"adam"``, ``"sgd"`` or ``"lbfgs"``).
+        min_value: lower bound of the positive quantities.
+
+    A batch is demonstrations ``(B, T, D)`` sampled at ``dt``, optionally with their goals
+    ``(B, D)`` (``(demos, goals)``); each demonstration is compared with the rollout from its first
+    sample to its goal (default its last sample, the usual DMP convention) over ``T`` samples.
+    """
+
+    def __init__(self, dmp: DMP, tune: Sequence[str] = ("alpha", "tau"), *, loss: str = "mse",
+                 soft_dtw_gamma: float = 0.01, critical_damping: bool = False, tau: Optional[float] = None,
+                 dt: float = 0.01, lr: float = 1e-2, optimizer: str = "adam", weight_decay: float = 0.0,
+                 min_value: float = 1e-3) -> None:
+        super().__init__()
+        if not isinstance(dmp, DMP):
+            raise ValueError(f"dmp must be a torchprim.DMP; given {type(dmp).__name__}")
+        tune = tuple(tune)
+        bad = sorted(set(tune) - set(TUNABLE))
+        if bad or not tune:
+            raise ValueError(f"tune must be a non-empty subset of {TUNABLE}; given {list(tune)}")
+        if loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}; given {loss!r}")
+        if critical_damping and "beta" in tune:
+            raise ValueError("critical_damping ties beta to alpha: do not tune beta as well")
+        if not (dt > 0 and math.isfinite(dt)) or not (soft_dtw_gamma > 0) or not (min_value > 0):
+            raise ValueError(f"need dt > 0, soft_dtw_gamma > 0 and min_value > 0; given {dt}, {soft_dtw_gamma}, {min_value}")
+        _check_common(lr, optimizer)
+        self.save_hyperparameters(ignore=["dmp"])
+        self.dmp = copy.deepcopy(dmp)
+        self.tune_names, self.loss_name, self.gamma = tune, loss, float(soft_dtw_gamma)
+        self.critical, self.dt, self.min_value = bool(critical_damping), float(dt), float(min_value)
+        self.lr, self.optimizer_name, self.weight_decay = float(lr), optimizer, float(weight_decay)
+        ref = self.dmp.alpha.detach()
+        tau0 = self.dmp.tau.detach() if tau is None else torch.as_tensor(float(tau), dtype=ref.dtype)
+        self.raw = nn.ParameterDict()
+        for name in tune:
+            if name in ("alpha", "beta", "alpha_s"):
+                self.raw[name] = _positive_raw(getattr(self.dmp, name), self.min_value)
+            elif name == "tau":
+                self.raw[name] = _positive_raw(tau0, self.min_value)
+            elif name == "width":
+                self.raw[name] = _positive_raw(self.dmp.basis.width, 0.0)
+            elif name == "centers":
+                c = self.dmp.basis.centers.detach().clamp(1e-6, 1 - 1e-6)
+                self.raw[name] = nn.Parameter(torch.log(c) - torch.log1p(-c))  # logit
+            else:  # weights
+                self.raw[name] = nn.Parameter(self.dmp.weights.detach().clone())
+        self.register_buffer("tau0", tau0.clone())
+        for name in ("weights", "alpha", "beta", "alpha_s"):  # learnable DMP parameters become plain values here
+            if isinstance(getattr(self.dmp, name), nn.Parameter):
+                value = getattr(self.dmp, name).detach().clone()
+                delattr(self.dmp, name)
+                self.dmp.register_buffer(name, value)
+        for name in ("width", "centers"):
+            if isinstance(getattr(self.dmp.basis, name), nn.Parameter):
+                value = getattr(self.dmp.basis, name).detach().clone()
+                delattr(self.dmp.basis, name)
+                self.dmp.basis.register_buffer(name, value)
+
+    # ------------------------------------------------------------------ constrained values
+
+    def values(self) -> Dict[str, Tensor]:
+        """The current constrained values (differentiable): every tuned name, plus ``beta`` when tied."""
+        out = {}
+        for name, raw in self.raw.items():
+            if name == "centers":
+                out[name] = torch.sigmoid(raw)
+            elif name == "weights":
+                out[name] = raw
+            elif name == "width":
+                out[name] = torch.exp(raw)
+            else:
+                out[name] = self.min_value + torch.exp(raw)
+        if self.critical:
+            a = out.get("alpha", self.dmp.alpha)
+            out["beta"] = 2.0 * torch.sqrt(a) if self.dmp.formulation == "pastor" else a / 4.0
+        return out
+
+    def _install(self) -> Tensor:
+        """Write the constrained values into the DMP (its buffers); returns ``tau``."""
+        v = self.values()
+        for name in ("alpha", "beta", "alpha_s", "weights"):
+            if name in v:
+                self.dmp._buffers[name] = v[name]
+        for name in ("width", "centers"):
+            if name in v:
+                self.dmp.basis._buffers[name] = v[name]
+        return v.get("tau", self.tau0)
+
+    # ------------------------------------------------------------------ model
+
+    def forward(self, x0: Tensor, goal: Tensor, steps: int) -> Tensor:
+        """Rollout positions ``(B, steps, D)`` from ``x0, goal (B, D)`` with the current values."""
+        tau = self._install()
+        x, _, _ = self.dmp.rollout(x0, goal, tau=tau, steps=steps, dt=self.dt)
+        return x
+
+    def loss(self, demos: Tensor, goals: Optional[Tensor] = None) -> Tensor:
+        """Loss of demonstrations ``(B, T, D)`` against rollouts from their starts to ``goals (B, D)``
+        (default their last samples)."""
+        demos = torch.as_tensor(demos, dtype=self.tau0.dtype, device=self.tau0.device)
+        if demos.dim() != 3 or demos.shape[-1] != self.dmp.n_dof or demos.shape[1] < 2:
+            raise ValueError(f"demos must be (B, T, {self.dmp.n_dof}) with T >= 2; given {tuple(demos.shape)}")
+        goals = demos[:, -1] if goals is None else torch.as_tensor(goals, dtype=demos.dtype, device=demos.device)
+        if goals.shape != demos[:, -1].shape:
+            raise ValueError(f"goals must be ({demos.shape[0]}, {self.dmp.n_dof}); given {tuple(goals.shape)}")
+        x = self(demos[:, 0], goals, demos.shape[1])
+        if self.loss_name == "mse":
+            return ((x - demos) ** 2).sum(-1).mean()
+        return soft_dtw(demos, x, self.gamma).mean() / demos.shape[1]
+
+    @staticmethod
+    def _batch(batch):
+        """``(demos, goals or None)`` from a batch."""
+        if isinstance(batch, (list, tuple)):
+            return batch[0], (batch[1] if len(batch) > 1 else None)
+        return batch, None
+
+    def training_step(self, batch, batch_idx):
+        demos, goals = self._batch(batch)
+        loss = self.loss(demos, goals)
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(demos))
+        for name, v in self.values().items():
+            if v.numel() == 1:
+                self.log(f"param/{name}", v.detach().reshape(()), on_step=False, on_epoch=True)
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        demos, goals = self._batch(batch)
+        loss = self.loss(demos, goals)
+        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(demos))
+        return loss
+
+    def configure_optimizers(self):
+        return _make_optimizer(self.raw.parameters(), self.optimizer_name, self.lr, self.weight_decay)
+
+    # ------------------------------------------------------------------ results
+
+    def tuned(self) -> Dict[str, object]:
+        """JSON-able tuned values (scalars as floats, vectors / matrices as lists)."""
+        with torch.no_grad():
+            return {k: (float(v) if v.numel() == 1 else v.tolist()) for k, v in self.values().items()}
+
+    def to_dmp(self) -> DMP:
+        """A fresh :class:`~torchprim.DMP` with the tuned values (``tau`` as its default)."""
+        with torch.no_grad():
+            tau = self._install()
+            out = copy.deepcopy(self.dmp)
+            for name in ("alpha", "beta", "alpha_s", "weights"):
+                out._buffers[name] = getattr(self.dmp, name).detach().clone()
+            for name in ("width", "centers"):
+                out.basis._buffers[name] = getattr(self.dmp.basis, name).detach().clone()
+            out.tau = tau.detach().clone()
+        return out
+
+
+# ---------------------------------------------------------------------------------------------- tau(length)
+
+
+class PositiveTauModel(nn.Module):
+    """Paper 004 eq. 16 with ``a, c > 0`` by softplus (so ``tau > 0``): ``a e^(b gamma) + c e^(d gamma)``.
+
+    Starts from a :class:`~torchprim.phrip.TauModel`'s coefficients (the paper's by default).
+    """
+
+    def __init__(self, start: Optional[TauModel] = None) -> None:
+        super().__init__()
+        start = start or TauModel()
+        self.raw_a = nn.Parameter(_inv_softplus(start.a.detach().double()))
+        self.raw_c = nn.Parameter(_inv_softplus(start.c.detach().double()))
+        self.b = nn.Parameter(start.b.detach().double().clone())
+        self.d = nn.Parameter(start.d.detach().double().clone())
+
+    def forward(self, gamma: Tensor) -> Tensor:
+        g = torch.as_tensor(gamma, dtype=self.b.dtype, device=self.b.device)
+        return F.softplus(self.raw_a) * torch.exp(self.b * g) + F.softplus(self.raw_c) * torch.exp(self.d * g)
+
+    def as_tau_model(self) -> TauModel:
+        with torch.no_grad():
+            return TauModel(float(F.softplus(self.raw_a)), float(self.b), float(F.softplus(self.raw_c)), float(self.d))
+
+
+class MonotoneTau(nn.Module):
+    """``tau = softplus(c + s sum_k v_k tanh(w_k gamma / scale + b_k))`` with ``v_k, w_k > 0``:
+    monotone in ``gamma`` (increasing for ``s = +1``, decreasing for ``-1``), positive.
+
+    Args:
+        n_hidden: number of ``tanh`` units.
+        increasing: the direction of the monotonicity.
+        scale: a typical ``gamma`` (the inputs are divided by it).
+    """
+
+    def __init__(self, n_hidden: int = 8, increasing: bool = True, scale: float = 1.0, seed: int = 0) -> None:
+        super().__init__()
+        if not isinstance(n_hidden, int) or n_hidden < 1 or not (scale > 0):
+            raise ValueError(f"need an int n_hidden >= 1 and scale > 0; given {n_hidden!r}, {scale!r}")
+        g = torch.Generator().manual_seed(seed)
+        self.sign, self.scale = 1.0 if increasing else -1.0, float(scale)
+        self.raw_w = nn.Parameter(torch.randn(n_hidden, generator=g, dtype=torch.float64) * 0.5)
+        self.b = nn.Parameter(torch.linspace(-2.0, 2.0, n_hidden, dtype=torch.float64))
+        self.raw_v = nn.Parameter(torch.full((n_hidden,), -1.0, dtype=torch.float64))
+        self.c = nn.Parameter(torch.tensor(0.5, dtype=torch.float64))
+
+    def forward(self, gamma: Tensor) -> Tensor:
+        g = torch.as_tensor(gamma, dtype=self.c.dtype, device=self.c.device).unsqueeze(-1) / self.scale  # (..., 1)
+        h = torch.tanh(F.softplus(self.raw_w) * g + self.b)  # (..., H)
+        return F.softplus(self.c + self.sign * (h * F.softplus(self.raw_v)).sum(-1))
+
+
+class TauLengthTuner(L.LightningModule):
+    """Learn ``tau(gamma)``: ``model`` is :class:`PositiveTauModel` (eq. 16 form) or :class:`MonotoneTau`.
+
+    Batches are ``(gamma (B,), tau (B,))``; the loss is the mean squared error of ``log tau``
+    (relative errors, positive by construction).
+    """
+
+    def __init__(self, model: nn.Module, *, lr: float = 1e-2, optimizer: str = "adam", weight_decay: float = 0.0) -> None:
+        super().__init__()
+        if not isinstance(model, nn.Module):
+            raise ValueError(f"model must be an nn.Module mapping gamma -> tau; given {type(model).__name__}")
+        _check_common(lr, optimizer)
+        self.save_hyperparameters(ignore=["model"])
+        self.model, self.lr, self.optimizer_name, self.weight_decay = model, float(lr), optimizer, float(weight_decay)
+
+    def forward(self, gamma: Tensor) -> Tensor:
+        return self.model(gamma)
+
+    def loss(self, gamma: Tensor, tau: Tensor) -> Tensor:
+        tau = torch.as_tensor(tau, dtype=torch.float64)
+        if bool((tau <= 0).any()) or not bool(torch.isfinite(tau).all()):
+            raise ValueError("tau targets must be finite and > 0")
+        return ((torch.log(self(gamma)) - torch.log(tau)) ** 2).mean()
+
+    def training_step(self, batch, batch_idx):
+        loss = self.loss(*batch)
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        loss = self.loss(*batch)
+        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        return loss
+
+    def configure_optimizers(self):
+        return _make_optimizer(self.model.parameters(), self.optimizer_name, self.lr, self.weight_decay)
+
+
+# ---------------------------------------------------------------------------------------------- data
+
+
+def _split(n: int, val_fraction: float, seed: int):
+    if not (0 < val_fraction < 1):
+        raise ValueError(f"val_fraction must be in (0, 1); given {val_fraction}")
+    n_val = max(1, int(round(val_fraction * n)))
+    if n - n_val < 1:
+        raise ValueError(f"need at least 2 demonstrations to split into training and validation; given {n}")
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    return perm[n_val:], perm[:n_val]
+
+
+class DemoDataModule(L.LightningDataModule):
+    """Demonstrations ``(B, T, D)`` (and optionally their goals ``(B, D)``) split into training /
+    validation sets *by demonstration* (seeded)."""
+
+    def __init__(self, demos: Tensor, goals: Optional[Tensor] = None, *, val_fraction: float = 0.25,
+                 batch_size: int = 8, seed: int = 0) -> None:
+        super().__init__()
+        demos = torch.as_tensor(demos)
+        if demos.dim() != 3 or not bool(torch.isfinite(demos).all()):
+            raise ValueError(f"demos must be finite (B, T, D); given {tuple(demos.shape)}")
+        if goals is not None:
+            goals = torch.as_tensor(goals, dtype=demos.dtype)
+            if goals.shape != demos[:, -1].shape:
+                raise ValueError(f"goals must be {tuple(demos[:, -1].shape)}; given {tuple(goals.shape)}")
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive int; given {batch_size!r}")
+        self.train_idx, self.val_idx = _split(demos.shape[0], val_fraction, seed)
+        self.demos, self.goals, self.batch_size = demos, goals, batch_size
+
+    def _dataset(self, idx):
+        parts = (self.demos[idx],) if self.goals is None else (self.demos[idx], self.goals[idx])
+        return torch.utils.data.TensorDataset(*parts)
+
+    def train_dataloader(self):
+        return torch.utils.data.DataLoader(self._dataset(self.train_idx), batch_size=self.batch_size, shuffle=True,
+                                           num_workers=0, generator=torch.Generator().manual_seed(0))
+
+    def val_dataloader(self):
+        return torch.utils.data.DataLoader(self._dataset(self.val_idx), batch_size=self.batch_size, num_workers=0)
+
+
+class LengthTauDataModule(L.LightningDataModule):
+    """``(gamma (n,), tau (n,))`` pairs (one per demonstration) split by demonstration."""
+
+    def __init__(self, gamma: Tensor, tau: Tensor, *, val_fraction: float = 0.25, batch_size: int = 32, seed: int = 0) -> None:
+        super().__init__()
+        gamma, tau = torch.as_tensor(gamma, dtype=torch.float64), torch.as_tensor(tau, dtype=torch.float64)
+        if gamma.dim() != 1 or gamma.shape != tau.shape:
+            raise ValueError(f"gamma and tau must be (n,) of the same length; given {tuple(gamma.shape)}, {tuple(tau.shape)}")
+        self.train_idx, self.val_idx = _split(len(gamma), val_fraction, seed)
+        self.gamma, self.tau, self.batch_size = gamma, tau, int(batch_size)
+
+    def train_dataloader(self):
+        ds = torch.utils.data.TensorDataset(self.gamma[self.train_idx], self.tau[self.train_idx])
+        return torch.utils.data.DataLoader(ds, batch_size=self.batch_size, shuffle=True, num_workers=0,
+                                           generator=torch.Generator().manual_seed(0))
+
+    def val_dataloader(self):
+        ds = torch.utils.data.TensorDataset(self.gamma[self.val_idx], self.tau[self.val_idx])
+        return torch.utils.data.DataLoader(ds, batch_size=self.batch_size, num_workers=0)
+
+
+# ---------------------------------------------------------------------------------------------- trainer
+
+
+def make_trainer(out_dir, *, max_epochs: int = 100, patience: Optional[int] = 20, accelerator: str = "cpu",
+                 devices="auto", strategy: str = "auto", progress_bar: bool = True, **kwargs) -> L.Trainer:
+    """A ``Trainer`` logging to CSV (and TensorBoard when installed) under ``out_dir``, checkpointing
+    the best and last models by ``val_loss`` to ``out_dir / "checkpoints"`` and stopping early
+    after ``patience`` epochs without improvement (``None``: never).  ``accelerator``, ``devices``
+    and ``strategy`` (e.g. ``"gpu"``, ``4``, ``"ddp"``) go to Lightning unchanged."""
+    from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    if not isinstance(max_epochs, int) or max_epochs < 1:
+        raise ValueError(f"max_epochs must be a positive int; given {max_epochs!r}")
+    out_dir = Path(out_dir)
+    loggers = [CSVLogger(str(out_dir), name="logs", version="")]
+    try:
+        import tensorboard  # noqa: F401  (optional: only its presence matters)
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(str(out_dir), name="tensorboard", version=""))
+    except ImportError:
+        pass
+    callbacks = [ModelCheckpoint(dirpath=str(out_dir / "checkpoints"), monitor="val_loss", save_last=True,
+                                 filename="best-{epoch}")]
+    if patience is not None:
+        callbacks.append(EarlyStopping(monitor="val_loss", patience=int(patience)))
+    return L.Trainer(max_epochs=max_epochs, accelerator=accelerator, devices=devices, strategy=strategy,
+                     logger=loggers, callbacks=callbacks, enable_progress_bar=progress_bar,
+                     enable_model_summary=False, log_every_n_steps=1, **kwargs)
+
+
+def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDataModule) -> L.Trainer:
+    """``trainer.fit`` with three warnings silenced, scoped to this call: Lightning's advice for big
+    data loaders (these datasets are tiny CPU tensors, where worker processes would only add
+    start-up time and a single batch per epoch is expected), and the ``LeafSpec`` deprecation that
+    Lightning 2.6's own pytree code triggers under newer torch (not ours to fix)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*", category=FutureWarning)
+        warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+        warnings.filterwarnings("ignore", message=".*number of training batches.*smaller than the logging interval.*")
+        trainer.fit(module, datamodule=datamodule)
+    return trainer
+
+
+def save_tuned(path, values: Dict[str, object], **meta) -> Path:
+    """Write tuned values (and metadata) as JSON, atomically; returns the path."""
+    from .outputs import atomic_write_json
+
+    return atomic_write_json(Path(path), {"values": values, **meta})
+
+
+def apply_tuned(dmp: DMP, values: Dict[str, object]) -> DMP:
+    """Set tuned values (from :meth:`DMPTuner.tuned` / :func:`load_tuned`) on a DMP, in place;
+    unknown names raise ``ValueError``; returns the DMP."""
+    bad = sorted(set(values) - set(TUNABLE))
+    if bad:
+        raise ValueError(f"unknown tuned names {bad}; valid: {list(TUNABLE)}")
+    with torch.no_grad():
+        for name, v in values.items():
+            t = torch.as_tensor(v, dtype=dmp.alpha.dtype, device=dmp.alpha.device)
+            target = dmp.basis if name in ("width", "centers") else dmp
+            old = getattr(target, name)
+            if t.shape != old.shape:
+                raise ValueError(f"tuned {name} has shape {tuple(t.shape)}; the DMP's is {tuple(old.shape)}")
+            if isinstance(old, nn.Parameter):
+                old.copy_(t)
+            else:
+                target._buffers[name] = t.clone()
+    return dmp
+
+
+def load_tuned(path) -> Dict[str, object]:
+    """The ``values`` saved by :func:`save_tuned` (``ValueError`` for a file that is not one)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no tuned-parameters file at {path}")
+    data = json.loads(path.read_text())
+    if not isinstance(data, dict) or "values" not in data:
+        raise ValueError(f"{path} is not a tuned-parameters file (no 'values')")
+    return data["values"]

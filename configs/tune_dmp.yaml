@@ -7,10 +7,11 @@ seed: 0
 tune: [alpha, tau]
 critical_damping: true
 loss: mse
-optimizer: adam
-lr: 0.05
-max_epochs: 200
-patience: 30
+optimizer: lbfgs
+lr: 0.5
+max_epochs: 30
+batch_size: 32
+patience: 10
 accelerator: cpu
 devices: 1
 strategy: auto

@@ -37,6 +37,7 @@ class Config:
     true_alpha: float = 120.0
     true_tau: float = 0.7
     noise: float = 0.002  # m, measurement noise on the demonstrations
+    shape_scale: float = 0.3  # m, std of the hidden forcing weights (Pastor form: a position offset)
     start_alpha: float = 80.0  # paper 004's hand-picked K
     start_tau: float = 0.35  # paper 004's hand-picked tau
     tune: Tuple[str, ...] = ("alpha", "tau")
@@ -71,7 +72,7 @@ def make_demos(cfg: Config):
     beta = 2.0 * cfg.true_alpha ** 0.5
     hidden = tp.DMP(cfg.n_dof, cfg.n_basis, alpha=cfg.true_alpha, beta=beta, dtype=D64)
     with torch.no_grad():
-        hidden.weights.copy_(30.0 * torch.randn(cfg.n_dof, cfg.n_basis, generator=gen, dtype=D64))
+        hidden.weights.copy_(cfg.shape_scale * torch.randn(cfg.n_dof, cfg.n_basis, generator=gen, dtype=D64))
     x0 = 0.2 * torch.randn(cfg.n_demos, cfg.n_dof, generator=gen, dtype=D64)
     goal = x0 + 1.0 + 0.5 * torch.randn(cfg.n_demos, cfg.n_dof, generator=gen, dtype=D64)
     steps = int(round(cfg.true_tau / cfg.dt)) + 1

@@ -18,7 +18,7 @@ def hidden_demos(n=12, alpha=120.0, tau=0.7, seed=0):
     gen = torch.Generator().manual_seed(seed)
     hidden = tp.DMP(2, 12, alpha=alpha, beta=2 * alpha**0.5, dtype=D64)
     with torch.no_grad():
-        hidden.weights.copy_(20 * torch.randn(2, 12, generator=gen, dtype=D64))
+        hidden.weights.copy_(0.3 * torch.randn(2, 12, generator=gen, dtype=D64))
     x0 = 0.2 * torch.randn(n, 2, generator=gen, dtype=D64)
     goal = x0 + 1.0 + 0.5 * torch.randn(n, 2, generator=gen, dtype=D64)
     with torch.no_grad():
@@ -174,3 +174,40 @@ def test_bad_inputs():
         tuning.TauLengthTuner(tuning.MonotoneTau()).loss(torch.ones(2), torch.tensor([1.0, -1.0]))
     with pytest.raises(ValueError, match="max_epochs"):
         tuning.make_trainer("/tmp/unused", max_epochs=0)
+
+
+def test_phrip_task_loss_learns_the_continuation_tau(tmp_path):
+    """pHRIP demos of duration 1.49 s; the continuation starts with a wrong tau (0.8 s): tuning tau
+    on the task loss (condition on 30 % of the forces, continue, compare with the remainder)
+    brings it to the demonstrations' duration and lowers the loss."""
+    import math as m
+
+    gen = torch.Generator().manual_seed(0)
+    B, T = 16, 150
+    t = torch.linspace(0, 1, T, dtype=D64)
+    side = torch.where(torch.arange(B) % 2 == 0, -1.0, 1.0).to(D64)
+    s = 3 * t**2 - 2 * t**3
+    traj = torch.stack([side[:, None] * 0.4 * s[None] * (1 + 0.03 * torch.randn(B, 1, generator=gen, dtype=D64)),
+                        0.5 * s[None].expand(B, T)], -1)
+    forces = torch.stack([side[:, None] * 2.0 * torch.sin(m.pi * t)[None].expand(B, T),
+                          3.0 * torch.sin(m.pi * t)[None].expand(B, T) + 0.05 * torch.randn(B, T, generator=gen, dtype=D64)], -1)
+    ph = tp.PHRIP(2, 2, n_basis=15, force_samples=40, dtype=D64, cov_reg=1e-6).fit(traj[:12], forces[:12], DT)
+    with torch.no_grad():
+        ph.tau.fill_(0.8)
+    tuner = tuning.PHRIPTauTuner(ph, DT, observe=(0.3,), lr=0.15)
+    with torch.no_grad():
+        before = float(tuner.loss(traj[12:], forces[12:]))
+    class Pairs(tuning.DemoDataModule):  # trajectories with their forces
+        def _dataset(self, idx):
+            return torch.utils.data.TensorDataset(traj[idx], forces[idx])
+
+    dm = Pairs(traj, val_fraction=0.25, batch_size=12)
+    fit(tuner, dm, tmp_path, 15)
+    tau = float(torch.exp(tuner.raw_tau.detach()))
+    assert tau == pytest.approx((T - 1) * DT, rel=0.1)
+    with torch.no_grad():
+        assert float(tuner.loss(traj[12:], forces[12:])) < 0.5 * before
+    with pytest.raises(ValueError, match="fitted torchprim.PHRIP"):
+        tuning.PHRIPTauTuner(tp.DMP(2, 5), DT)
+    with pytest.raises(ValueError, match="observe"):
+        tuning.PHRIPTauTuner(ph, DT, observe=(1.5,))

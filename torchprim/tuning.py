@@ -11,6 +11,9 @@ through the differentiable rollout (:meth:`torchprim.DMP.rollout`) and soft-DTW.
   ties ``D = 2 sqrt(K)`` (Pastor form) or ``beta = alpha / 4`` (Ijspeert form).  Losses:
   trajectory MSE or soft-DTW against demonstrations, each rolled out from its own start to its
   own goal.
+* :class:`PHRIPTauTuner` -- learns the continuation ``tau`` of a pHRIP (a constant, or a model of
+  the estimated trajectory length) from paper 004's task loss: condition on a partial force
+  observation, continue the DMP, compare with the demonstration's remainder.
 * :class:`TauLengthTuner` -- learns ``tau`` from the trajectory length ``gamma``, either paper
   004's eq. 16 form ``a e^(b gamma) + c e^(d gamma)`` (``a, c > 0``) or a small monotone network
   (:class:`MonotoneTau`), on a log-tau squared error.
@@ -41,11 +44,12 @@ from torch.nn import functional as F
 
 from .dmp import DMP
 from .dtw import soft_dtw
-from .phrip import TauModel
+from .phrip import PHRIP, TauModel
 
 __all__ = [
     # modules
     "DMPTuner",
+    "PHRIPTauTuner",
     "TauLengthTuner",
     "MonotoneTau",
     "PositiveTauModel",
@@ -264,6 +268,95 @@ class DMPTuner(L.LightningModule):
                 out.basis._buffers[name] = getattr(self.dmp.basis, name).detach().clone()
             out.tau = tau.detach().clone()
         return out
+
+
+# ---------------------------------------------------------------------------------------------- pHRIP task loss
+
+
+class PHRIPTauTuner(L.LightningModule):
+    """Learn the continuation ``tau`` of a fitted :class:`~torchprim.PHRIP` from its task loss.
+
+    For every training demonstration ``(trajectory (T, n), forces (T, d))`` and observed fraction
+    ``f``: condition the pHRIP on the first ``v = round(f T)`` force samples (phase by open-end DTW
+    against the prior mean forces, eq. 9), continue the DMP from the last observed position and
+    phase towards the prior's goal (as at reproduction), and compare the continuation with the
+    demonstration's remainder (mean squared position error).  ``tau`` enters only the continuation,
+    so the loss is differentiable in it.
+
+    ``tau_model``: ``None`` (one learnable ``tau``, from the model's mean duration) or a module
+    ``gamma -> tau`` applied to the estimated total length in samples ``gamma = v / rho_last`` (the
+    observed samples over their DTW phase), e.g. :class:`MonotoneTau` or :class:`PositiveTauModel`
+    -- paper 004's eq. 16 maps the trajectory length to ``tau``; here it is learned.
+
+    Batches are ``(trajectories (B, T, n), forces (B, T, d))``; the demonstrations of one batch share
+    ``T`` (pad-free); ``dt`` is their sampling period.
+    """
+
+    def __init__(self, model: PHRIP, dt: float, *, observe=(0.2, 0.3, 0.4), tau_model: Optional[nn.Module] = None,
+                 noise: float = 1e-2, lr: float = 0.05, optimizer: str = "adam") -> None:
+        super().__init__()
+        if not isinstance(model, PHRIP):
+            raise ValueError(f"model must be a fitted torchprim.PHRIP; given {type(model).__name__}")
+        obs = tuple(float(o) for o in observe)
+        if not obs or not all(0 < o < 1 for o in obs):
+            raise ValueError(f"observe must hold fractions in (0, 1); given {observe!r}")
+        if not (dt > 0 and math.isfinite(dt)) or not (noise > 0):
+            raise ValueError(f"need dt > 0 and noise > 0; given {dt}, {noise}")
+        _check_common(lr, optimizer)
+        self.save_hyperparameters(ignore=["model", "tau_model"])
+        self.model, self.dt, self.observe, self.noise = model, float(dt), obs, float(noise)
+        self.lr, self.optimizer_name = float(lr), optimizer
+        self.tau_model = tau_model
+        if tau_model is None:
+            self.raw_tau = _positive_raw(model.tau.detach().clone(), 0.0)
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    def tau(self, gamma: Tensor) -> Tensor:
+        """``tau`` for estimated total lengths ``gamma`` (samples)."""
+        if self.tau_model is None:
+            return torch.exp(self.raw_tau).expand(torch.as_tensor(gamma).shape)
+        return self.tau_model(gamma)
+
+    def continuation(self, trajectory: Tensor, forces: Tensor, fraction: float):
+        """``(generated (T - v + 1, n), target (T - v + 1, n), gamma_hat)`` for one demonstration."""
+        T = trajectory.shape[0]
+        v = max(2, int(round(fraction * T)))
+        with torch.no_grad():
+            post, rho = self.model.condition(forces[:v], reference=self.model.forces(), noise=self.noise)
+        rho_last = rho[-1].clamp(1.0 / T, 1.0)
+        gamma = torch.as_tensor(v, dtype=trajectory.dtype) / rho_last
+        v0 = (trajectory[v - 1] - trajectory[v - 2]) / self.dt
+        x, _, _ = post.generate(trajectory[v - 1], rho_last, self.model.goal, T - v + 1, self.dt,
+                                x0=trajectory[0], v0=v0, tau=self.tau(gamma))
+        return x, trajectory[v - 1:], gamma
+
+    def loss(self, trajectories: Tensor, forces: Tensor) -> Tensor:
+        trajectories = torch.as_tensor(trajectories, dtype=self.model.mean.dtype)
+        forces = torch.as_tensor(forces, dtype=self.model.mean.dtype)
+        if trajectories.dim() != 3 or forces.dim() != 3 or trajectories.shape[:2] != forces.shape[:2]:
+            raise ValueError(f"need trajectories (B, T, n) and forces (B, T, d) of one length; given "
+                             f"{tuple(trajectories.shape)}, {tuple(forces.shape)}")
+        terms = []
+        for traj, frc in zip(trajectories, forces):  # each demonstration has its own DTW alignment
+            for f in self.observe:
+                x, target, _ = self.continuation(traj, frc, f)
+                terms.append(((x - target) ** 2).sum(-1).mean())
+        return torch.stack(terms).mean()
+
+    def training_step(self, batch, batch_idx):
+        loss = self.loss(*batch)
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        loss = self.loss(*batch)
+        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        return loss
+
+    def configure_optimizers(self):
+        params = [self.raw_tau] if self.tau_model is None else list(self.tau_model.parameters())
+        return _make_optimizer(params, self.optimizer_name, self.lr, 0.0)
 
 
 # ---------------------------------------------------------------------------------------------- tau(length)

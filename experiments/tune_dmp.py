@@ -61,9 +61,19 @@ class Config:
                 raise ValueError(f"{name} must be > 0; given {getattr(self, name)}")
         if self.noise < 0:
             raise ValueError(f"noise must be >= 0; given {self.noise}")
+        _single_process(self.strategy, self.devices)
 
 
 QUICK = {"n_demos": 8, "max_epochs": 2, "patience": 2}
+
+
+def _single_process(strategy: str, devices) -> None:
+    """The runners write their outputs from one process; under ddp Lightning would relaunch the
+    whole command per rank (duplicate run folders).  Multi-process tuning is available from
+    Python (``torchprim.tuning.make_trainer(..., strategy="ddp")``), not through these runners."""
+    if "ddp" in str(strategy) or (isinstance(devices, int) and devices > 1):
+        raise ValueError(f"this runner tunes in one process (strategy 'auto', devices 1); given strategy={strategy!r}, "
+                         f"devices={devices!r} -- use torchprim.tuning from Python for ddp")
 
 
 def make_demos(cfg: Config):

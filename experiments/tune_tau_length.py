@@ -40,6 +40,10 @@ class Config:
     val_fraction: float = 0.25
     batch_size: int = 32
     n_hidden: int = 8
+    optimizer: str = "adam"
+    accelerator: str = "cpu"
+    devices: int = 1
+    strategy: str = "auto"
 
     def __post_init__(self):
         if self.n_demos < 8:
@@ -47,6 +51,9 @@ class Config:
         for name in ("fitts_a", "fitts_b", "target_width", "rate", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0; given {getattr(self, name)}")
+        from tune_dmp import _single_process
+
+        _single_process(self.strategy, self.devices)
 
 
 QUICK = {"n_demos": 16, "max_epochs": 2, "patience": 2}
@@ -89,8 +96,9 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     for name, model in (("eq16_learned", tuning.PositiveTauModel(paper)),
                         ("monotone_net", tuning.MonotoneTau(cfg.n_hidden, increasing=True, scale=float(gamma.mean()),
                                                             seed=cfg.seed))):
-        tuner = tuning.TauLengthTuner(model, lr=cfg.lr)
+        tuner = tuning.TauLengthTuner(model, lr=cfg.lr, optimizer=cfg.optimizer)
         trainer = tuning.make_trainer(out_dir / name, max_epochs=cfg.max_epochs, patience=cfg.patience,
+                                      accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy,
                                       progress_bar=not quick)
         tuning.fit(trainer, tuner, dm)
         metrics[name] = {**errors(model), "epochs": int(trainer.current_epoch)}
@@ -101,7 +109,8 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     learned = models["eq16_learned"].as_tau_model()
     coeffs = {k: float(getattr(learned, k).detach()) for k in "abcd"}
     metrics["eq16_coefficients"] = coeffs
-    files.append(tuning.save_tuned(out_dir / "tuned.json", coeffs, experiment="tune_tau_length", model="eq16"))
+    files.append(tuning.save_tuned(out_dir / "tuned.json", coeffs, experiment="tune_tau_length", model="eq16",
+                                   gamma_unit="path length in mm (paper 004 and PHRIPTauTuner use samples)"))
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(gamma[dm.train_idx], tau[dm.train_idx], "k.", ms=4, label="training reaches")

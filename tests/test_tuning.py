@@ -199,9 +199,9 @@ def test_phrip_task_loss_learns_the_continuation_tau(tmp_path):
         before = float(tuner.loss(traj[12:], forces[12:]))
     class Pairs(tuning.DemoDataModule):  # trajectories with their forces
         def _dataset(self, idx):
-            return torch.utils.data.TensorDataset(traj[idx], forces[idx])
+            return torch.utils.data.TensorDataset(traj[:12][idx], forces[:12][idx])
 
-    dm = Pairs(traj, val_fraction=0.25, batch_size=12)
+    dm = Pairs(traj[:12], val_fraction=0.25, batch_size=12)  # tau tuned on the pHRIP's own demos; 12-15 held out
     fit(tuner, dm, tmp_path, 15)
     tau = float(torch.exp(tuner.raw_tau.detach()))
     assert tau == pytest.approx((T - 1) * DT, rel=0.1)
@@ -211,3 +211,21 @@ def test_phrip_task_loss_learns_the_continuation_tau(tmp_path):
         tuning.PHRIPTauTuner(tp.DMP(2, 5), DT)
     with pytest.raises(ValueError, match="observe"):
         tuning.PHRIPTauTuner(ph, DT, observe=(1.5,))
+
+
+def test_fit_restores_the_best_checkpoint_and_leaves_a_copyable_tuner(tmp_path):
+    import copy
+
+    demos, goals, hidden = hidden_demos(n=8)
+    start = tp.DMP(2, 12, alpha=60.0, beta=2 * 60**0.5, dtype=D64)
+    with torch.no_grad():
+        start.weights.copy_(hidden.weights)
+    tuner = tuning.DMPTuner(start, tune=("alpha", "tau"), critical_damping=True, tau=1.2, dt=DT, lr=0.5)  # Adam, too large
+    trainer = fit(tuner, tuning.DemoDataModule(demos, goals, batch_size=8), tmp_path, 12)
+    best = trainer.checkpoint_callback.best_model_score
+    with torch.no_grad():
+        val = tuner.loss(demos[trainer.datamodule.val_idx], goals[trainer.datamodule.val_idx])
+    torch.testing.assert_close(val, best.to(val), rtol=1e-6, atol=0)  # the module holds the best epoch's values
+    copy.deepcopy(tuner)  # no autograd-tracked tensors left in the DMP's buffers
+    x, _, _ = tuner.dmp.rollout(demos[0, 0], goals[0], steps=5, dt=DT)
+    assert not x.requires_grad

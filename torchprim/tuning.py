@@ -93,6 +93,14 @@ def _make_optimizer(params, name: str, lr: float, weight_decay: float):
     return torch.optim.LBFGS(params, lr=lr, max_iter=20, line_search_fn="strong_wolfe")
 
 
+def _check_world(module: L.LightningModule) -> None:
+    """L-BFGS's line search calls the loss a data-dependent number of times: under ddp the ranks
+    would make different numbers of collective calls and deadlock.  Refuse it there."""
+    trainer = getattr(module, "_trainer", None)
+    if trainer is not None and trainer.world_size > 1 and module.optimizer_name == "lbfgs":
+        raise ValueError("optimizer 'lbfgs' cannot run with several processes (ddp); use 'adam' or 'sgd'")
+
+
 def _check_common(lr, optimizer):
     if not (isinstance(lr, (int, float)) and lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be a finite number > 0; given {lr!r}")
@@ -235,20 +243,33 @@ class DMPTuner(L.LightningModule):
     def training_step(self, batch, batch_idx):
         demos, goals = self._batch(batch)
         loss = self.loss(demos, goals)
-        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(demos))
-        for name, v in self.values().items():
-            if v.numel() == 1:
-                self.log(f"param/{name}", v.detach().reshape(()), on_step=False, on_epoch=True)
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(demos), sync_dist=True)
         return loss
 
     def validation_step(self, batch, batch_idx):
         demos, goals = self._batch(batch)
         loss = self.loss(demos, goals)
-        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(demos))
+        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(demos), sync_dist=True)
         return loss
 
     def configure_optimizers(self):
+        _check_world(self)
         return _make_optimizer(self.raw.parameters(), self.optimizer_name, self.lr, self.weight_decay)
+
+    def _settle(self) -> None:
+        """Write plain (no-grad, non-inference) copies of the values into the DMP's buffers, so the
+        tuner can be deep-copied and ``tuner.dmp`` used elsewhere after a step."""
+        with torch.inference_mode(False), torch.no_grad():
+            self._install()
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        self._settle()
+
+    def on_train_epoch_end(self) -> None:
+        with torch.no_grad():  # once per epoch, after the optimiser steps (L-BFGS evaluates many points)
+            for name, v in self.values().items():
+                if v.numel() == 1:
+                    self.log(f"param/{name}", v.detach().reshape(()), sync_dist=True)
 
     # ------------------------------------------------------------------ results
 
@@ -325,7 +346,7 @@ class PHRIPTauTuner(L.LightningModule):
         with torch.no_grad():
             post, rho = self.model.condition(forces[:v], reference=self.model.forces(), noise=self.noise)
         rho_last = rho[-1].clamp(1.0 / T, 1.0)
-        gamma = torch.as_tensor(v, dtype=trajectory.dtype) / rho_last
+        gamma = torch.as_tensor(v - 1, dtype=trajectory.dtype) / rho_last + 1.0  # samples: (v - 1) / rho + 1
         v0 = (trajectory[v - 1] - trajectory[v - 2]) / self.dt
         x, _, _ = post.generate(trajectory[v - 1], rho_last, self.model.goal, T - v + 1, self.dt,
                                 x0=trajectory[0], v0=v0, tau=self.tau(gamma))
@@ -346,15 +367,16 @@ class PHRIPTauTuner(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         loss = self.loss(*batch)
-        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
         return loss
 
     def validation_step(self, batch, batch_idx):
         loss = self.loss(*batch)
-        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
         return loss
 
     def configure_optimizers(self):
+        _check_world(self)
         params = [self.raw_tau] if self.tau_model is None else list(self.tau_model.parameters())
         return _make_optimizer(params, self.optimizer_name, self.lr, 0.0)
 
@@ -382,7 +404,7 @@ class PositiveTauModel(nn.Module):
 
     def as_tau_model(self) -> TauModel:
         with torch.no_grad():
-            return TauModel(float(F.softplus(self.raw_a)), float(self.b), float(F.softplus(self.raw_c)), float(self.d))
+            return TauModel(float(F.softplus(self.raw_a)), float(self.b), float(F.softplus(self.raw_c)), float(self.d)).double()
 
 
 class MonotoneTau(nn.Module):
@@ -438,15 +460,16 @@ class TauLengthTuner(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         loss = self.loss(*batch)
-        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
         return loss
 
     def validation_step(self, batch, batch_idx):
         loss = self.loss(*batch)
-        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]))
+        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
         return loss
 
     def configure_optimizers(self):
+        _check_world(self)
         return _make_optimizer(self.model.parameters(), self.optimizer_name, self.lr, self.weight_decay)
 
 
@@ -480,7 +503,7 @@ class DemoDataModule(L.LightningDataModule):
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int; given {batch_size!r}")
         self.train_idx, self.val_idx = _split(demos.shape[0], val_fraction, seed)
-        self.demos, self.goals, self.batch_size = demos, goals, batch_size
+        self.demos, self.goals, self.batch_size, self.seed = demos, goals, batch_size, int(seed)
 
     def _dataset(self, idx):
         parts = (self.demos[idx],) if self.goals is None else (self.demos[idx], self.goals[idx])
@@ -488,7 +511,7 @@ class DemoDataModule(L.LightningDataModule):
 
     def train_dataloader(self):
         return torch.utils.data.DataLoader(self._dataset(self.train_idx), batch_size=self.batch_size, shuffle=True,
-                                           num_workers=0, generator=torch.Generator().manual_seed(0))
+                                           num_workers=0, generator=torch.Generator().manual_seed(self.seed))
 
     def val_dataloader(self):
         return torch.utils.data.DataLoader(self._dataset(self.val_idx), batch_size=self.batch_size, num_workers=0)
@@ -503,12 +526,12 @@ class LengthTauDataModule(L.LightningDataModule):
         if gamma.dim() != 1 or gamma.shape != tau.shape:
             raise ValueError(f"gamma and tau must be (n,) of the same length; given {tuple(gamma.shape)}, {tuple(tau.shape)}")
         self.train_idx, self.val_idx = _split(len(gamma), val_fraction, seed)
-        self.gamma, self.tau, self.batch_size = gamma, tau, int(batch_size)
+        self.gamma, self.tau, self.batch_size, self.seed = gamma, tau, int(batch_size), int(seed)
 
     def train_dataloader(self):
         ds = torch.utils.data.TensorDataset(self.gamma[self.train_idx], self.tau[self.train_idx])
         return torch.utils.data.DataLoader(ds, batch_size=self.batch_size, shuffle=True, num_workers=0,
-                                           generator=torch.Generator().manual_seed(0))
+                                           generator=torch.Generator().manual_seed(self.seed))
 
     def val_dataloader(self):
         ds = torch.utils.data.TensorDataset(self.gamma[self.val_idx], self.tau[self.val_idx])
@@ -547,8 +570,10 @@ def make_trainer(out_dir, *, max_epochs: int = 100, patience: Optional[int] = 20
                      enable_model_summary=False, log_every_n_steps=1, **kwargs)
 
 
-def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDataModule) -> L.Trainer:
-    """``trainer.fit`` with three warnings silenced, scoped to this call: Lightning's advice for big
+def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDataModule,
+        restore_best: bool = True) -> L.Trainer:
+    """``trainer.fit``, then (``restore_best``) the parameters of the best checkpoint by ``val_loss``
+    loaded back into ``module``.  Three warnings are silenced, scoped to this call: Lightning's advice for big
     data loaders (these datasets are tiny CPU tensors, where worker processes would only add
     start-up time and a single batch per epoch is expected), and the ``LeafSpec`` deprecation that
     Lightning 2.6's own pytree code triggers under newer torch (not ours to fix)."""
@@ -557,6 +582,12 @@ def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDa
         warnings.filterwarnings("ignore", message=".*does not have many workers.*")
         warnings.filterwarnings("ignore", message=".*number of training batches.*smaller than the logging interval.*")
         trainer.fit(module, datamodule=datamodule)
+    ckpt = getattr(trainer.checkpoint_callback, "best_model_path", "") if restore_best else ""
+    if ckpt:  # early stopping ends after the best epoch: hand back the best parameters, not the last
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
+        module.load_state_dict(state)
+    if hasattr(module, "_settle"):
+        module._settle()
     return trainer
 
 

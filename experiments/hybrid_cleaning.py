@@ -207,12 +207,10 @@ def _window_mean(x: np.ndarray, n: int) -> np.ndarray:
 
 
 def _first_order(x: np.ndarray, a: float) -> np.ndarray:
-    """``y_k = y_{k-1} + a (x_k - y_{k-1})``, ``y_{-1} = 0``, along axis 0."""
-    y, out = 0.0, np.empty_like(x)
-    for k in range(len(x)):
-        y = y + a * (x[k] - y)
-        out[k] = y
-    return out
+    """``y_k = y_{k-1} + a (x_k - y_{k-1})``, ``y_{-1} = 0``, along axis 0 (a one-pole IIR filter)."""
+    from scipy.signal import lfilter
+
+    return lfilter([a], [1.0, a - 1.0], x, axis=0)
 
 
 def _lag(ref: np.ndarray, sig: np.ndarray, dt: float, max_lag: int = 100) -> float:

@@ -37,10 +37,10 @@ from tqdm import tqdm
 
 import torchprim as tp
 from torchprim.outputs import RunResult, atomic_save_figure
-from torchprim.sim import HumanPartner, ft_wrench, write_model
+from torchprim.sim import HumanPartner, write_model
 
 from _common import pyplot
-from tpgmm_transport import ROBOT_XML, _robot_mass, _yaw
+from tpgmm_transport import ROBOT_XML, _Sim, _yaw
 
 D64 = torch.float64
 G = 9.81
@@ -90,37 +90,6 @@ class Config:
 QUICK = {"demos_per_leg": 1, "components": (5,), "t_move": 0.6, "t_screw": 0.4, "samples_per_demo": 30}
 
 
-class _Sim:
-    def __init__(self, cfg: Config) -> None:
-        import mujoco
-
-        self.mj = mujoco
-        self.model = mujoco.MjModel.from_xml_string(ROBOT_XML.format(dt=cfg.dt))
-        self.d = mujoco.MjData(self.model)
-        self.ee, self.obj = self.model.body("ee").id, self.model.body("object").id
-        self.d.qpos[:] = START
-        mujoco.mj_forward(self.model, self.d)
-        self.mass = _robot_mass(mujoco, self.model, self.d)
-
-    def x(self):
-        return self.d.qpos[:3].copy()
-
-    def v(self):
-        return self.d.qvel[:3].copy()
-
-    def step(self, u, table_force=np.zeros(3), table_torque=np.zeros(3), hand=np.zeros(3)):
-        """Actuator force ``u`` (own weight compensated); the human's wrench on the table (measured
-        by the F/T sensor, about the sensor); the teacher's hand on the robot (not measured)."""
-        self.d.ctrl[:] = u + np.array([0.0, 0.0, self.mass[2] * G])
-        self.d.xfrc_applied[self.obj, :3] = table_force
-        self.d.xfrc_applied[self.obj, 3:] = table_torque
-        self.d.xfrc_applied[self.ee, :3] = hand
-        self.mj.mj_step(self.model, self.d)
-
-    def ft(self):
-        return ft_wrench(self.model, self.d)  # [f (3), tau (3)] on the table, about the sensor
-
-
 def _scenario(cfg: Config, rng, leg: int, wrong: str = "") -> dict:
     """Where the human moves the table, which thread is screwed, the leg's pose over time."""
     # the user slides the table in the horizontal plane (paper 003: "parallel to the x1 x2 plane")
@@ -156,7 +125,7 @@ def _human(cfg: Config, sc: dict, t: float, x, v, human, reach, x_hold):
 
 def simulate(cfg: Config, sc: dict, *, teacher: bool, plan=None, stiffness: str = "learned", rng=None) -> dict:
     """One demonstration (``teacher=True``) or reproduction (``plan``: the learned model)."""
-    sim = _Sim(cfg)
+    sim = _Sim(cfg, START)
     # the user slides the table in the first 3/4 of the phase and lets it settle before screwing
     human = HumanPartner(stiffness=cfg.human_stiffness, damping=cfg.human_damping, duration=0.75 * cfg.t_move,
                          duration_std=0.0, target_std=0.0, detour_std=0.01, max_force=40.0,
@@ -188,7 +157,7 @@ def simulate(cfg: Config, sc: dict, *, teacher: bool, plan=None, stiffness: str 
             hand = np.zeros(3)
             rec["K"].append(Kc)
             rec["h"].append(h)
-        sim.step(u, F, tau, hand)
+        sim.step(u, load=F, load_torque=tau, push=hand)  # the human on the table, the teacher on the robot
         after = sim.ft()  # the wrench that acted during this step (with the acceleration it produced)
         rec["x"].append(x)
         rec["xd"].append(v)

@@ -182,17 +182,18 @@ def _robot_mass(mujoco, model, data) -> np.ndarray:
 
 
 class _Sim:
-    """The end-effector simulation: loads on the object (through the F/T sensor), pushes on the robot."""
+    """The end-effector simulation (both paper 003 experiments): loads on the gripped object
+    (measured by the F/T sensor), pushes on the robot body (not measured).  Only ``cfg.dt`` is read."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg, start=HOME) -> None:
         import mujoco
 
-        self.mj, self.cfg = mujoco, cfg
+        self.mj = mujoco
         self.model = mujoco.MjModel.from_xml_string(ROBOT_XML.format(dt=cfg.dt))
         self.d = mujoco.MjData(self.model)
         self.ee = self.model.body("ee").id
         self.obj = self.model.body("object").id
-        self.d.qpos[:] = HOME
+        self.d.qpos[:] = start
         mujoco.mj_forward(self.model, self.d)
         self.mass = _robot_mass(mujoco, self.model, self.d)
 
@@ -202,16 +203,22 @@ class _Sim:
     def v(self):
         return self.d.qvel[:3].copy()
 
-    def step(self, u, load=np.zeros(3), push=np.zeros(3)):
-        """Actuator force ``u`` (gravity of the robot's own mass compensated here), ``load`` on the
-        object (measured by the F/T sensor), ``push`` on the robot body (not measured)."""
+    def step(self, u, load=np.zeros(3), push=np.zeros(3), load_torque=np.zeros(3)):
+        """Actuator force ``u`` (gravity of the robot's own mass compensated here), the wrench
+        ``load`` / ``load_torque`` on the object (measured by the F/T sensor), ``push`` on the robot
+        body (not measured)."""
         self.d.ctrl[:] = u + np.array([0.0, 0.0, self.mass[2] * G])
         self.d.xfrc_applied[self.obj, :3] = load
+        self.d.xfrc_applied[self.obj, 3:] = load_torque
         self.d.xfrc_applied[self.ee, :3] = push
         self.mj.mj_step(self.model, self.d)
 
+    def ft(self):
+        """``[f (3), tau (3)]`` the environment applies to the object, about the sensor, world frame."""
+        return ft_wrench(self.model, self.d)
+
     def f_ext(self):
-        return ft_wrench(self.model, self.d)[:3]  # external force on the robot through the sensor
+        return self.ft()[:3]  # external force on the robot through the sensor
 
 
 def _partner(cfg: Config, rng, frames) -> Tuple[HumanPartner, object, np.ndarray]:

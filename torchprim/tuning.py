@@ -31,6 +31,7 @@ The module imports ``lightning`` (about 3 s), so ``import torchprim`` does not i
 from __future__ import annotations
 
 import copy
+import importlib.util
 import json
 import math
 import warnings
@@ -294,7 +295,23 @@ class DMPTuner(L.LightningModule):
 # ---------------------------------------------------------------------------------------------- pHRIP task loss
 
 
-class PHRIPTauTuner(L.LightningModule):
+class _TupleLossSteps(L.LightningModule):
+    """Training / validation steps for modules whose batches are tuples fed to ``self.loss(*batch)``."""
+
+    def training_step(self, batch, batch_idx):
+        loss = self.loss(*batch)
+        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        loss = self.loss(*batch)
+        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
+        return loss
+
+
+
+
+class PHRIPTauTuner(_TupleLossSteps):
     """Learn the continuation ``tau`` of a fitted :class:`~torchprim.PHRIP` from its task loss.
 
     For every training demonstration ``(trajectory (T, n), forces (T, d))`` and observed fraction
@@ -365,16 +382,6 @@ class PHRIPTauTuner(L.LightningModule):
                 terms.append(((x - target) ** 2).sum(-1).mean())
         return torch.stack(terms).mean()
 
-    def training_step(self, batch, batch_idx):
-        loss = self.loss(*batch)
-        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
-        return loss
-
-    def validation_step(self, batch, batch_idx):
-        loss = self.loss(*batch)
-        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
-        return loss
-
     def configure_optimizers(self):
         _check_world(self)
         params = [self.raw_tau] if self.tau_model is None else list(self.tau_model.parameters())
@@ -434,7 +441,7 @@ class MonotoneTau(nn.Module):
         return F.softplus(self.c + self.sign * (h * F.softplus(self.raw_v)).sum(-1))
 
 
-class TauLengthTuner(L.LightningModule):
+class TauLengthTuner(_TupleLossSteps):
     """Learn ``tau(gamma)``: ``model`` is :class:`PositiveTauModel` (eq. 16 form) or :class:`MonotoneTau`.
 
     Batches are ``(gamma (B,), tau (B,))``; the loss is the mean squared error of ``log tau``
@@ -457,16 +464,6 @@ class TauLengthTuner(L.LightningModule):
         if bool((tau <= 0).any()) or not bool(torch.isfinite(tau).all()):
             raise ValueError("tau targets must be finite and > 0")
         return ((torch.log(self(gamma)) - torch.log(tau)) ** 2).mean()
-
-    def training_step(self, batch, batch_idx):
-        loss = self.loss(*batch)
-        self.log("train_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
-        return loss
-
-    def validation_step(self, batch, batch_idx):
-        loss = self.loss(*batch)
-        self.log("val_loss", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch[0]), sync_dist=True)
-        return loss
 
     def configure_optimizers(self):
         _check_world(self)
@@ -554,13 +551,10 @@ def make_trainer(out_dir, *, max_epochs: int = 100, patience: Optional[int] = 20
         raise ValueError(f"max_epochs must be a positive int; given {max_epochs!r}")
     out_dir = Path(out_dir)
     loggers = [CSVLogger(str(out_dir), name="logs", version="")]
-    try:
-        import tensorboard  # noqa: F401  (optional: only its presence matters)
+    if importlib.util.find_spec("tensorboard") is not None:  # optional: TensorBoard logs when installed
         from lightning.pytorch.loggers import TensorBoardLogger
 
         loggers.append(TensorBoardLogger(str(out_dir), name="tensorboard", version=""))
-    except ImportError:
-        pass
     callbacks = [ModelCheckpoint(dirpath=str(out_dir / "checkpoints"), monitor="val_loss", save_last=True,
                                  filename="best-{epoch}")]
     if patience is not None:

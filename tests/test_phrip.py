@@ -198,3 +198,21 @@ def test_generate_is_batched_over_observation_sets(gen):
         pb.generate(cur, torch.tensor([2.0, 0.1]), goal=traj[:2, -1], steps=5, dt=DT)
     with pytest.raises(ValueError, match="dt"):
         pb.generate(cur, rb[:, -1], goal=traj[:2, -1], steps=5, dt=-1.0)
+
+
+def test_ip_generate_continues_its_own_rollout_from_a_phase(gen):
+    """Continuing IP's mean DMP from its own state at step k (position, velocity, phase k / (T - 1))
+    gives the tail of the full rollout: the same integration, started later."""
+    traj, _, _ = two_target(gen)
+    ip = InteractionPrimitive(2, 12, dtype=D64).fit(traj, DT)
+    T = traj.shape[1]
+    tau = torch.tensor((T - 1) * DT, dtype=D64)
+    x, xd, _ = ip.generate(T, DT, x0=traj[0, 0], tau=tau)
+    k = 60
+    tail, *_ = ip.generate(T - k, DT, x0=traj[0, 0], tau=tau, rho_last=torch.tensor(k / (T - 1), dtype=D64),
+                           current=x[k], v0=xd[k])
+    torch.testing.assert_close(tail, x[k:], atol=1e-9, rtol=0)
+    with pytest.raises(ValueError, match="rho_last"):
+        ip.generate(10, DT, current=x[k])
+    with pytest.raises(ValueError, match="rho_last"):
+        ip.generate(10, DT, rho_last=1.5)

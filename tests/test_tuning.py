@@ -229,3 +229,73 @@ def test_fit_restores_the_best_checkpoint_and_leaves_a_copyable_tuner(tmp_path):
     copy.deepcopy(tuner)  # no autograd-tracked tensors left in the DMP's buffers
     x, _, _ = tuner.dmp.rollout(demos[0, 0], goals[0], steps=5, dt=DT)
     assert not x.requires_grad
+
+
+def _varied_length_pairs(n=14, seed=1):
+    """Smooth-step reaches of 90-200 samples (dt = 0.01) with a bell-shaped force; the duration
+    (the ideal continuation tau) grows with the length."""
+    import math as m
+
+    gen = torch.Generator().manual_seed(seed)
+    trajs, forces = [], []
+    for i in range(n):
+        T = 90 + int(110 * i / (n - 1))
+        t = torch.linspace(0, 1, T, dtype=D64)
+        s = 3 * t**2 - 2 * t**3
+        amp = 1 + 0.03 * torch.randn(1, generator=gen, dtype=D64)
+        trajs.append(torch.stack([0.4 * amp * s, 0.3 * s], -1))
+        forces.append(torch.stack([2.0 * torch.sin(m.pi * t), 1.5 * torch.sin(m.pi * t)], -1)
+                      + 0.02 * torch.randn(T, 2, generator=gen, dtype=D64))
+    return trajs, forces
+
+
+def test_pairs_of_different_lengths_tune_a_length_dependent_tau(tmp_path):
+    """A monotone tau(gamma) learned through the pHRIP task loss on demonstrations of different
+    lengths (batches of one) follows the durations, and beats the best single tau on held-out pairs."""
+    trajs, forces = _varied_length_pairs()
+    train = [i for i in range(len(trajs)) if i % 4 != 1]
+    held = [i for i in range(len(trajs)) if i % 4 == 1]
+    ph = tp.PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64, cov_reg=1e-6).fit(
+        [trajs[i] for i in train], [forces[i] for i in train], DT)
+    dm = tuning.PairsDataModule([trajs[i] for i in train], [forces[i] for i in train], val_fraction=0.25, seed=0)
+    assert sorted(dm.train_idx.tolist() + dm.val_idx.tolist()) == list(range(len(train)))
+    a, b = next(iter(dm.train_dataloader()))
+    assert a.shape[0] == 1 and a.shape[1] == b.shape[1]
+    model = tuning.MonotoneTau(n_hidden=4, increasing=True, scale=150.0)
+    tuner = tuning.PHRIPTauTuner(ph, DT, observe=(0.3,), tau_model=model, lr=0.1)
+    const = tuning.PHRIPTauTuner(ph, DT, observe=(0.3,), lr=0.1)
+    fit(tuner, dm, tmp_path / "monotone", 10)
+    fit(const, dm, tmp_path / "const", 10)
+    with torch.no_grad():
+        for i in held:  # tau(gamma) within 15 % of the held-out duration
+            got = float(model(torch.tensor(float(len(trajs[i])), dtype=D64)))
+            assert got == pytest.approx((len(trajs[i]) - 1) * DT, rel=0.15)
+        loss = lambda t: sum(float(t.loss(trajs[i][None], forces[i][None])) for i in held)
+        assert loss(tuner) < 0.5 * loss(const)
+    with pytest.raises(ValueError, match="same T"):
+        tuning.PairsDataModule([trajs[0]], [forces[1]])
+    with pytest.raises(ValueError, match="one force record"):
+        tuning.PairsDataModule(trajs[:2], forces[:1])
+
+
+def test_reference_protocol_takes_goal_phase_and_length_from_the_demonstration():
+    """With demos to two goals, the 'prior' protocol continues towards the prior's mean goal (nobody's
+    goal) with an estimated length; 'reference' towards the demo's own end, with its own length."""
+    trajs, forces = _varied_length_pairs(n=8)
+    trajs = [t * torch.tensor([(-1.0) ** i, 1.0], dtype=D64) for i, t in enumerate(trajs)]  # mirror every other demo
+    forces = [f * torch.tensor([(-1.0) ** i, 1.0], dtype=D64) for i, f in enumerate(forces)]
+    ph = tp.PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64, cov_reg=1e-6).fit(trajs, forces, DT)
+    traj, frc = trajs[2], forces[2]
+    ref = tuning.PHRIPTauTuner(ph, DT, protocol="reference", tau_model=tuning.MonotoneTau(scale=150.0))
+    prior = tuning.PHRIPTauTuner(ph, DT, protocol="prior", tau_model=tuning.MonotoneTau(scale=150.0))
+    with torch.no_grad():
+        x_ref, _, g_ref = ref.continuation(traj, frc, 0.4)
+        x_pri, _, g_pri = prior.continuation(traj, frc, 0.4)
+    assert float(g_ref) == traj.shape[0]
+    assert float(g_pri) == pytest.approx(traj.shape[0], rel=0.25)  # estimated from the DTW phase
+    # the settled end of each continuation (a long tau may not have converged: compare the attractors)
+    own, mean_goal = traj[-1], ph.goal
+    assert abs(float(mean_goal[0])) < 0.1 < abs(float(own[0]))
+    assert float((x_ref[-1] - own).norm()) < float((x_pri[-1] - own).norm())
+    with pytest.raises(ValueError, match="protocol"):
+        tuning.PHRIPTauTuner(ph, DT, protocol="oracle")

@@ -226,11 +226,27 @@ class InteractionPrimitive(_DMPGaussian):
         """Mean goals ``(..., n)``."""
         return self.mean[..., self.n_weights:]
 
-    def generate(self, steps: int, dt: float, *, x0=None, tau=None):
-        """Roll the mean DMP out: ``(x, xd, xdd)`` ``(..., steps, n)`` towards the (posterior) mean goal."""
-        x0 = self.x0 if x0 is None else x0
-        tau = self.tau if tau is None else tau
-        return self.dmp.rollout(x0, self.goal_mean(), tau, steps, dt, weights=self.weights())
+    def generate(self, steps: int, dt: float, *, x0=None, tau=None, rho_last=None, current=None, v0=None):
+        """Roll the mean DMP out: ``(x, xd, xdd)`` ``(..., steps, n)`` towards the (posterior) mean goal.
+
+        From the movement's start ``x0`` (default the demos' mean start) at phase 0; or, to continue
+        after a partial observation as :meth:`PHRIP.generate` does, from the robot's ``current``
+        position ``(..., n)`` and velocity ``v0`` (default 0) at the phase ``rho_last (...)`` (a time
+        fraction) of the last observed sample.
+        """
+        tau = self.tau if tau is None else torch.as_tensor(tau, dtype=self.mean.dtype)
+        _check_dt_tau(dt, tau)
+        x0 = self.x0 if x0 is None else torch.as_tensor(x0, dtype=self.mean.dtype)
+        if rho_last is None:
+            if current is not None or v0 is not None:
+                raise ValueError("current / v0 continue a movement: give rho_last, the phase of the last observation")
+            return self.dmp.rollout(x0, self.goal_mean(), tau, steps, dt, weights=self.weights())
+        rl = torch.as_tensor(rho_last, dtype=self.mean.dtype, device=self.mean.device)
+        if not bool(torch.isfinite(rl).all()) or bool((rl < 0).any()) or bool((rl > 1).any()):
+            raise ValueError("rho_last must lie in [0, 1]")
+        start = None if current is None else torch.as_tensor(current, dtype=self.mean.dtype)
+        vv = None if v0 is None else torch.as_tensor(v0, dtype=self.mean.dtype) * tau  # scaled velocity tau x'
+        return self.dmp.rollout(x0, self.goal_mean(), tau, steps, dt, weights=self.weights(), t0=rl * tau, start=start, v0=vv)
 
 
 class PHRIP(_DMPGaussian):

@@ -57,6 +57,7 @@ __all__ = [
     # data
     "DemoDataModule",
     "LengthTauDataModule",
+    "PairsDataModule",
     # training and persistence
     "make_trainer",
     "fit",
@@ -70,6 +71,7 @@ __all__ = [
 TUNABLE = ("alpha", "beta", "tau", "alpha_s", "width", "centers", "weights")
 LOSSES = ("mse", "soft_dtw")
 OPTIMIZERS = ("adam", "sgd", "lbfgs")
+PROTOCOLS = ("prior", "reference")  # PHRIPTauTuner: what plays the reference movement
 
 
 def _inv_softplus(y: Tensor) -> Tensor:
@@ -322,19 +324,32 @@ class PHRIPTauTuner(_TupleLossSteps):
     so the loss is differentiable in it.
 
     ``tau_model``: ``None`` (one learnable ``tau``, from the model's mean duration) or a module
-    ``gamma -> tau`` applied to the estimated total length in samples ``gamma = v / rho_last`` (the
-    observed samples over their DTW phase), e.g. :class:`MonotoneTau` or :class:`PositiveTauModel`
-    -- paper 004's eq. 16 maps the trajectory length to ``tau``; here it is learned.
+    ``gamma -> tau`` of a length ``gamma`` in samples, e.g. :class:`MonotoneTau` or
+    :class:`PositiveTauModel` -- paper 004's eq. 16 maps the trajectory length to ``tau``; here it
+    is learned.
+
+    ``protocol`` says what stands in for the reference movement of paper 004's trials:
+
+    * ``"prior"`` (default): nothing -- the phase comes from DTW against the prior mean forces, the
+      goal is the prior's mean goal and ``gamma`` the total length estimated from the observation,
+      ``(v - 1) / rho_last + 1``.  Fits one-target tasks, where the prior mean is a fair reference.
+    * ``"reference"``: the demonstration itself plays the reference (as a same-intent reference
+      movement does at reproduction): DTW against its own forces, its own end point as the goal and
+      its own length as ``gamma`` (eq. 16's input: the reference length).  Needed when the demos
+      go to several goals (the prior mean goal is then nobody's goal).
 
     Batches are ``(trajectories (B, T, n), forces (B, T, d))``; the demonstrations of one batch share
     ``T`` (pad-free); ``dt`` is their sampling period.
     """
 
     def __init__(self, model: PHRIP, dt: float, *, observe=(0.2, 0.3, 0.4), tau_model: Optional[nn.Module] = None,
-                 noise: float = 1e-2, lr: float = 0.05, optimizer: str = "adam") -> None:
+                 noise: float = 1e-2, lr: float = 0.05, optimizer: str = "adam", protocol: str = "prior") -> None:
         super().__init__()
         if not isinstance(model, PHRIP):
             raise ValueError(f"model must be a fitted torchprim.PHRIP; given {type(model).__name__}")
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}; given {protocol!r}")
+        self.protocol = protocol
         obs = tuple(float(o) for o in observe)
         if not obs or not all(0 < o < 1 for o in obs):
             raise ValueError(f"observe must hold fractions in (0, 1); given {observe!r}")
@@ -360,12 +375,17 @@ class PHRIPTauTuner(_TupleLossSteps):
         """``(generated (T - v + 1, n), target (T - v + 1, n), gamma_hat)`` for one demonstration."""
         T = trajectory.shape[0]
         v = max(2, int(round(fraction * T)))
+        own = self.protocol == "reference"
         with torch.no_grad():
-            post, rho = self.model.condition(forces[:v], reference=self.model.forces(), noise=self.noise)
+            post, rho = self.model.condition(forces[:v], reference=forces if own else self.model.forces(), noise=self.noise)
         rho_last = rho[-1].clamp(1.0 / T, 1.0)
-        gamma = torch.as_tensor(v - 1, dtype=trajectory.dtype) / rho_last + 1.0  # samples: (v - 1) / rho + 1
+        if own:  # the reference's length, as eq. 16 uses it
+            gamma = torch.as_tensor(float(T), dtype=trajectory.dtype)
+        else:
+            gamma = torch.as_tensor(v - 1, dtype=trajectory.dtype) / rho_last + 1.0  # samples: (v - 1) / rho + 1
+        goal = trajectory[-1] if own else self.model.goal
         v0 = (trajectory[v - 1] - trajectory[v - 2]) / self.dt
-        x, _, _ = post.generate(trajectory[v - 1], rho_last, self.model.goal, T - v + 1, self.dt,
+        x, _, _ = post.generate(trajectory[v - 1], rho_last, goal, T - v + 1, self.dt,
                                 x0=trajectory[0], v0=v0, tau=self.tau(gamma))
         return x, trajectory[v - 1:], gamma
 
@@ -533,6 +553,55 @@ class LengthTauDataModule(L.LightningDataModule):
     def val_dataloader(self):
         ds = torch.utils.data.TensorDataset(self.gamma[self.val_idx], self.tau[self.val_idx])
         return torch.utils.data.DataLoader(ds, batch_size=self.batch_size, num_workers=0)
+
+
+class _Pairs(torch.utils.data.Dataset):
+    def __init__(self, a: list, b: list) -> None:
+        self.a, self.b = a, b
+
+    def __len__(self) -> int:
+        return len(self.a)
+
+    def __getitem__(self, i):
+        return self.a[i], self.b[i]
+
+
+def _one(batch):
+    (a, b), = batch  # batches of one: the pairs have their own lengths
+    return a.unsqueeze(0), b.unsqueeze(0)
+
+
+class PairsDataModule(L.LightningDataModule):
+    """Paired demonstrations of *different* lengths -- trajectories ``(T_i, n)`` with forces
+    ``(T_i, d)`` (resample the forces onto the trajectory's samples first), e.g. for
+    :class:`PHRIPTauTuner` when ``tau`` depends on the length -- split by demonstration (seeded).
+    Batches hold one pair: ``((1, T_i, n), (1, T_i, d))``."""
+
+    def __init__(self, trajectories: Sequence[Tensor], forces: Sequence[Tensor], *, val_fraction: float = 0.25,
+                 seed: int = 0) -> None:
+        super().__init__()
+        if len(trajectories) != len(forces):
+            raise ValueError(f"need one force record per trajectory; given {len(trajectories)} and {len(forces)}")
+        a = [torch.as_tensor(t, dtype=torch.float64) for t in trajectories]
+        b = [torch.as_tensor(f, dtype=torch.float64) for f in forces]
+        for i, (x, f) in enumerate(zip(a, b)):
+            if x.dim() != 2 or f.dim() != 2 or x.shape[0] != f.shape[0] or x.shape[0] < 3:
+                raise ValueError(f"pair {i}: need trajectory (T, n) and forces (T, d) with the same T >= 3; given "
+                                 f"{tuple(x.shape)}, {tuple(f.shape)}")
+            if not (bool(torch.isfinite(x).all()) and bool(torch.isfinite(f).all())):
+                raise ValueError(f"pair {i} contains NaN or inf")
+        self.train_idx, self.val_idx = _split(len(a), val_fraction, seed)
+        self.a, self.b, self.seed = a, b, int(seed)
+
+    def _dataset(self, idx) -> _Pairs:
+        return _Pairs([self.a[i] for i in idx.tolist()], [self.b[i] for i in idx.tolist()])
+
+    def train_dataloader(self):
+        return torch.utils.data.DataLoader(self._dataset(self.train_idx), batch_size=1, shuffle=True, collate_fn=_one,
+                                           num_workers=0, generator=torch.Generator().manual_seed(self.seed))
+
+    def val_dataloader(self):
+        return torch.utils.data.DataLoader(self._dataset(self.val_idx), batch_size=1, collate_fn=_one, num_workers=0)
 
 
 # ---------------------------------------------------------------------------------------------- trainer

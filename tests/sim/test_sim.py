@@ -11,6 +11,7 @@ from torchprim.sim import (
     ArmEnv,
     Dataset,
     HumanPartner,
+    Lock,
     Recorder,
     arm7_xml,
     ft_wrench,
@@ -130,6 +131,44 @@ def test_kinesthetic_teaching_follows_the_human_and_dataset_round_trip(tmp_path)
     np.testing.assert_allclose(q[:, -1].numpy(), np.stack([d["q"][-1] for d in ds.demos]))
     with pytest.raises(ValueError, match="unknown field"):
         ds.field("torque")
+
+
+def _angle(q_a, q_b):
+    return 2 * np.arccos(min(1.0, abs(float(np.dot(q_a, q_b)))))  # angle between two unit quaternions
+
+
+def test_orientation_and_plane_lock_hold_while_the_human_moves_the_handle():
+    """Orientation-locked gravity compensation (paper 004): the free run turns the handle, the
+    locked one keeps it within a degree; the plane lock keeps the height while x-y follow the human."""
+    env = ArmEnv(arm7_xml("handle"))
+    h = HumanPartner(detour_std=0.0, rng=np.random.default_rng(1))
+    env.reset(Q0)
+    x0, quat0 = env.ee_position()[0], env.ee_quaternion()[0]
+    reach = h.sample_reach(x0, x0 + np.array([0.15, 0.12, -0.10]))
+    free = kinesthetic_teaching(env, h, reach)
+    env.reset(Q0)
+    # light joint damping: locking the wrist makes the joints move more for the same hand motion
+    locked = kinesthetic_teaching(env, h, reach, damping=0.5, lock=Lock.at(env))
+    turn_free = max(_angle(quat0, q) for q in free["ee_quat"])
+    turn_locked = max(_angle(quat0, q) for q in locked["ee_quat"])
+    assert turn_locked < np.radians(1.0) < 5 * turn_locked < turn_free
+    assert np.linalg.norm(locked["ee_pos"][-1] - reach.target) < 0.01  # translation still free
+    env.reset(Q0)
+    planar = kinesthetic_teaching(env, h, reach, damping=0.5, lock=Lock.at(env, normal=(0, 0, 1)))
+    assert np.abs(planar["ee_pos"][:, 2] - x0[2]).max() < 0.01 < abs(reach.target[2] - x0[2])
+    np.testing.assert_allclose(planar["ee_pos"][-1, :2], reach.target[:2], atol=0.01)
+    # release: the recording stops at the release time, the simulation stays in that state
+    env.reset(Q0)
+    part = kinesthetic_teaching(env, h, reach, damping=0.5, lock=Lock.at(env), release=0.5)
+    assert len(part["t"]) == round(0.5 / env.dt)
+    np.testing.assert_allclose(part["ee_pos"], locked["ee_pos"][: len(part["t"])])
+    assert np.linalg.norm(env.ee_position()[0] - part["ee_pos"][-1]) < 2e-3  # one step on
+    for bad in (dict(R0=np.eye(2), x0=x0), dict(R0=np.eye(3), x0=x0, rot_stiffness=-1.0),
+                dict(R0=np.eye(3), x0=x0, normal=(0, 0, 0))):
+        with pytest.raises(ValueError):
+            Lock(**bad)
+    with pytest.raises(ValueError, match="release"):
+        kinesthetic_teaching(env, h, reach, release=0.0)
 
 
 def test_master_slave_teleoperation_follows_and_observer_sees_contact():

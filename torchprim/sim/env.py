@@ -17,7 +17,7 @@ from .human import HumanPartner, Reach
 from .models import ft_wrench
 from .recording import Recorder
 
-__all__ = ["ArmEnv", "kinesthetic_teaching", "master_slave", "scripted_teacher"]
+__all__ = ["ArmEnv", "Lock", "kinesthetic_teaching", "master_slave", "scripted_teacher"]
 
 
 class ArmEnv:
@@ -160,25 +160,90 @@ class ArmEnv:
             self.mj.mj_step(self.model, d)
 
 
+class Lock:
+    """Orientation-locked (and optionally plane-locked) gravity compensation, as robots offer for
+    kinesthetic teaching (paper 004's Sawyer): a rotational spring-damper holds the end effector's
+    orientation ``R0``, and with a ``normal`` a translational one holds its height along that
+    normal at ``x0``, while the motion in the other directions stays free.
+
+    The wrench ``[0 or k_n (n.(x0 - x)) n - d_n (n.v) n ; k_r e_R - d_r w]`` (``e_R`` the rotation
+    vector of ``R0 R^T``) enters the torque through the end-effector Jacobian.
+
+    Args:
+        R0 (3, 3), x0 (3,): the locked orientation / point (usually the start pose).
+        rot_stiffness (N m/rad), rot_damping (N m s/rad): the orientation lock.
+        normal (3,): the locked direction (``None``: no plane lock); plane_stiffness (N/m),
+            plane_damping (N s/m): its gains.
+    """
+
+    def __init__(self, R0, x0, *, rot_stiffness: float = 300.0, rot_damping: float = 10.0, normal=None,
+                 plane_stiffness: float = 3000.0, plane_damping: float = 80.0) -> None:
+        R0, x0 = np.asarray(R0, float), np.asarray(x0, float)
+        if R0.shape != (3, 3) or x0.shape != (3,) or not (np.isfinite(R0).all() and np.isfinite(x0).all()):
+            raise ValueError(f"R0 must be finite (3, 3) and x0 (3,); given {R0.shape}, {x0.shape}")
+        gains = dict(rot_stiffness=rot_stiffness, rot_damping=rot_damping, plane_stiffness=plane_stiffness,
+                     plane_damping=plane_damping)
+        for name, v in gains.items():
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0; given {v}")
+        if normal is not None:
+            normal = np.asarray(normal, float)
+            if normal.shape != (3,) or not np.isfinite(normal).all() or np.linalg.norm(normal) < 1e-9:
+                raise ValueError(f"normal must be a finite non-zero (3,) vector; given {normal!r}")
+            normal = normal / np.linalg.norm(normal)
+        self.R0, self.x0, self.normal = R0, x0, normal
+        self.kr, self.dr, self.kn, self.dn = rot_stiffness, rot_damping, plane_stiffness, plane_damping
+
+    @classmethod
+    def at(cls, env: "ArmEnv", **kwargs) -> "Lock":
+        """A lock at the current end-effector pose of environment 0."""
+        d = env.data[0]
+        return cls(d.site_xmat[env.ee].reshape(3, 3).copy(), d.site_xpos[env.ee].copy(), **kwargs)
+
+    def torque(self, env: "ArmEnv") -> np.ndarray:
+        """Joint torques ``(nu,)`` of the lock for environment 0."""
+        d = env.data[0]
+        J = env.jacobian()[0][:, : env.nu]  # (6, nu): linear rows, then angular rows
+        v = J @ d.qvel[: env.nu]  # (6,)
+        E = self.R0 @ d.site_xmat[env.ee].reshape(3, 3).T
+        # the skew part of the error rotation: sin(angle) * axis, exact direction, saturating magnitude
+        e_rot = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+        w = np.zeros(6)
+        w[3:] = self.kr * e_rot - self.dr * v[3:]
+        if self.normal is not None:
+            n = self.normal
+            w[:3] = (self.kn * n.dot(self.x0 - d.site_xpos[env.ee]) - self.dn * n.dot(v[:3])) * n
+        return J.T @ w
+
+
 def kinesthetic_teaching(env: ArmEnv, human: HumanPartner, reach: Reach, *, hold: float = 0.3,
-                         damping: float = 2.0, recorder: Optional[Recorder] = None, perturbation=None) -> dict:
+                         damping: float = 2.0, recorder: Optional[Recorder] = None, perturbation=None,
+                         lock: Optional[Lock] = None, release: Optional[float] = None) -> dict:
     """One demonstration: the arm in gravity compensation (plus light joint damping) is moved by the
     human's hand force at the handle along ``reach``; records ``t, q, qd, qdd, tau, ft, ee_pos,
     ee_quat, hand_force, intent, contact`` every step until ``reach.duration + hold``
     (``qdd`` is the acceleration that results from that step's ``tau``).  ``perturbation``: optional
-    ``t -> (3,)`` extra force of the human (e.g. pulses).  Needs a single environment with a hand body."""
+    ``t -> (3,)`` extra force of the human (e.g. pulses).  ``lock``: a :class:`Lock` (orientation-
+    and optionally plane-locked gravity compensation).  ``release``: the human lets go at this time
+    (s): recording stops there, with the simulation in its state at release (a robot controller
+    takes over).  Needs a single environment with a hand body."""
     if env.n_envs != 1:
         raise ValueError(f"kinesthetic_teaching drives one environment; this one has {env.n_envs}")
     if env.hand < 0:
         raise ValueError("the environment has no hand body (e.g. an arm without a handle)")
+    if release is not None and not (np.isfinite(release) and release > 0):
+        raise ValueError(f"release must be a time > 0 (s); given {release!r}")
     rec = recorder or Recorder()
-    steps = int(round((reach.duration + hold) / env.dt))
+    end = reach.duration + hold if release is None else min(release, reach.duration + hold)
+    steps = max(1, int(round(end / env.dt)))
     for k in range(steps):
         t = k * env.dt
         x = env.ee_position()[0]
         xd = env.ee_velocity()[0]
         f = human.force(reach, t, x, xd, None if perturbation is None else perturbation(t))
         tau = env.gravity()[0] - damping * env.qd[0]
+        if lock is not None:
+            tau = tau + lock.torque(env)
         row = dict(t=t, q=env.q[0], qd=env.qd[0], tau=tau, ee_pos=x, ee_quat=env.ee_quaternion()[0], hand_force=f,
                    intent=reach.intent(t)[0], contact=env.contact_force()[0])
         if env.has_ft:

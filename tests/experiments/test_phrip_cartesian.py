@@ -1,0 +1,34 @@
+"""Paper 004's Cartesian target-reaching runner: eq. 16 in seconds, zones and blocks, config errors."""
+
+import numpy as np
+import pytest
+import torch
+
+import phrip_cartesian as pc
+from torchprim.phrip import TauModel
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="configurations"):
+        pc.Config(block_at=(0.5,))
+    with pytest.raises(ValueError, match="demos_per_config"):
+        pc.Config(demos_per_config=1)
+    with pytest.raises(ValueError, match="tune_observe"):
+        pc.Config(tune_observe=(1.0,))
+
+
+def test_eq16_in_seconds_keeps_its_shape_and_maps_lengths_to_durations():
+    """Eq. 16 falls like ~101 / gamma over 100-300 samples: with the calibrated kappa it maps a
+    length to (nearly) its duration; its departure from 1 / gamma is what remains."""
+    eq16 = TauModel()
+    gam = np.arange(100, 301, 10.0)
+    kappa = pc.kappa_for(gam, eq16)
+    assert 95 < kappa < 110
+    with torch.no_grad():
+        tau = kappa / (100.0 * eq16(torch.as_tensor(gam)).numpy())
+    np.testing.assert_allclose(tau, (gam - 1) / 100.0, rtol=0.05)
+
+
+def test_zones_and_blocks():
+    pts = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.051, 0.0, 0.0]])
+    np.testing.assert_array_equal(pc.in_box(pts, np.zeros(3), np.full(3, 0.05)), [True, True, False])

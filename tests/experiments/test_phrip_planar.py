@@ -1,0 +1,36 @@
+"""Paper 004's planar obstacle runner: the collision test and the noise sensitivity of IP vs pHRIP."""
+
+import numpy as np
+import pytest
+
+import phrip_planar as pp
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="clear the obstacle"):
+        pp.Config(detour=0.05)
+    with pytest.raises(ValueError, match="fractions"):
+        pp.Config(fractions=(0.0,))
+    with pytest.raises(ValueError, match="n_train"):
+        pp.Config(n_train=2)
+
+
+def test_collision_depth_is_the_handle_inside_the_obstacle():
+    c = np.array([0.5, 0.2])
+    path = np.array([[0.5, 0.0], [0.5, 0.2 - 0.05], [0.5, 0.4]])  # passes 5 cm from the centre
+    assert pp.collision(path, c, 0.04) == pytest.approx(0.04 + pp.HANDLE_RADIUS - 0.05)
+    assert pp.collision(path + np.array([0.1, 0.0]), c, 0.04) == 0.0
+
+
+def test_small_run_two_modes_no_demo_collides_and_ip_is_the_noise_sensitive_one(tmp_path):
+    """Noise-free, both continue the right mode; with 1 mm of noise on the observed positions IP's
+    continuation (through the second derivative of the positions) degrades, pHRIP's (forces) does not."""
+    cfg = pp.Config(n_train=10, n_test=4, duration=1.5, sim_dt=0.002, robot_samples=150, force_samples_resampled=190,
+                    n_basis=10, force_samples=20, fractions=(0.3,), position_noise=(0.0, 1e-3))
+    m = pp.run(cfg, tmp_path).metrics
+    assert m["demonstration_collisions"] == 0
+    ip, ph = m["position_noise_sweep"]["IP"], m["position_noise_sweep"]["pHRIP"]
+    assert ip[1]["rmse_median"] > 3 * ip[0]["rmse_median"]
+    assert ph[1]["rmse_median"] < 2 * ph[0]["rmse_median"]
+    assert m["collision_rate"]["pHRIP"]["0.3"] == 0.0
+    assert (tmp_path / "fig8_planar.png").is_file()

@@ -61,19 +61,20 @@ class Config:
                 raise ValueError(f"{name} must be > 0; given {getattr(self, name)}")
         if self.noise < 0:
             raise ValueError(f"noise must be >= 0; given {self.noise}")
-        _single_process(self.strategy, self.devices)
+        _check_distributed(self.strategy, self.devices, self.optimizer)
 
 
 QUICK = {"n_demos": 8, "max_epochs": 2, "patience": 2}
 
 
-def _single_process(strategy: str, devices) -> None:
-    """The runners write their outputs from one process; under ddp Lightning would relaunch the
-    whole command per rank (duplicate run folders).  Multi-process tuning is available from
-    Python (``torchprim.tuning.make_trainer(..., strategy="ddp")``), not through these runners."""
-    if "ddp" in str(strategy) or (isinstance(devices, int) and devices > 1):
-        raise ValueError(f"this runner tunes in one process (strategy 'auto', devices 1); given strategy={strategy!r}, "
-                         f"devices={devices!r} -- use torchprim.tuning from Python for ddp")
+def _check_distributed(strategy: str, devices, optimizer: str) -> None:
+    """Several processes (``strategy=ddp``, ``devices > 1``): Lightning relaunches the command per
+    rank, every rank tunes on its share of the batches and rank 0 alone writes the outputs.  L-BFGS
+    is refused there before any process starts (its line search would desynchronise the ranks)."""
+    distributed = "ddp" in str(strategy) or (isinstance(devices, int) and devices > 1)
+    if distributed and optimizer == "lbfgs":
+        raise ValueError(f"optimizer 'lbfgs' runs in one process only; given strategy={strategy!r}, devices={devices!r} "
+                         f"-- use optimizer adam or sgd with ddp")
 
 
 def make_demos(cfg: Config):
@@ -115,12 +116,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     trainer = tuning.make_trainer(out_dir, max_epochs=cfg.max_epochs, patience=cfg.patience, accelerator=cfg.accelerator,
                                   devices=cfg.devices, strategy=cfg.strategy, progress_bar=not quick)
     tuning.fit(trainer, tuner, dm)
+    if not trainer.is_global_zero:  # a ddp worker: rank 0 writes the outputs
+        return RunResult({"rank": trainer.global_rank})
     after = {**tuner.tuned(), **evaluate()}
     path = tuning.save_tuned(out_dir / "tuned.json", tuner.tuned(), experiment="tune_dmp", epochs=int(trainer.current_epoch))
     truth = {"alpha": cfg.true_alpha, "tau": cfg.true_tau, "beta": 2.0 * cfg.true_alpha ** 0.5}
     rows = [{"": name, **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in vals.items()}}
             for name, vals in (("hand-picked start", before), ("tuned", after), ("hidden truth", truth))]
     metrics = {"before": before, "after": after, "truth": truth, "epochs": int(trainer.current_epoch),
+               "world_size": int(trainer.world_size),
                "relative_error": {k: abs(after[k] - v) / v for k, v in truth.items() if k in after}}
     files = [path, *_plots(out_dir, cfg, demos, goals, dm, start, tuner)]
     return RunResult(metrics, rows, columns=list(rows[0]) if rows else None, files=files)

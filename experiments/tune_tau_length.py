@@ -51,9 +51,9 @@ class Config:
         for name in ("fitts_a", "fitts_b", "target_width", "rate", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0; given {getattr(self, name)}")
-        from tune_dmp import _single_process
+        from tune_dmp import _check_distributed
 
-        _single_process(self.strategy, self.devices)
+        _check_distributed(self.strategy, self.devices, self.optimizer)
 
 
 QUICK = {"n_demos": 16, "max_epochs": 2, "patience": 2}
@@ -106,6 +106,9 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
                      "val_rmse_s": round(metrics[name]["val_rmse_s"], 4),
                      "val_mean_rel_err": round(metrics[name]["val_mean_rel_err"], 4)})
         models[name] = model
+    if not trainer.is_global_zero:  # a ddp worker: rank 0 writes the outputs
+        return RunResult({"rank": trainer.global_rank})
+    metrics["world_size"] = int(trainer.world_size)
     learned = models["eq16_learned"].as_tau_model()
     coeffs = {k: float(getattr(learned, k).detach()) for k in "abcd"}
     metrics["eq16_coefficients"] = coeffs

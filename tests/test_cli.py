@@ -1,6 +1,7 @@
 """The torchprim command and every shipped config (run with --quick)."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -79,3 +80,27 @@ def test_tune_command_writes_checkpoints_metrics_and_tuned_values(tmp_path, caps
     assert json.loads((out / "tuned.json").read_text())["values"]["tau"] > 0
     assert main(["tune", str(ROOT / "configs" / "promp_demo.yaml"), "--out", str(tmp_path / "x")]) == 2
     assert "not a tuning runner" in capsys.readouterr().err
+    assert "TORCHPRIM_RUN_DIR" not in os.environ  # the ddp hand-over variable does not outlive a run
+
+
+def test_tune_command_under_ddp_on_two_cpu_processes(tmp_path, capsys):
+    """strategy=ddp, devices=2 through the CLI: Lightning relaunches the command for rank 1, which
+    joins rank 0's run folder; rank 0 alone writes the outputs (one folder, world size 2).
+    L-BFGS is refused before any process starts."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("TORCHPRIM_RUN_DIR", None)
+    cmd = [sys.executable, "-m", "torchprim.cli", "tune", str(ROOT / "configs" / "tune_tau_length.yaml"), "--quick",
+           "--set", "strategy=ddp", "--set", "devices=2", "--out", str(out)]
+    done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "MEMBER: 2/2" in done.stderr + done.stdout
+    assert json.loads((out / "metrics.json").read_text())["metrics"]["world_size"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ddp"]  # no second run folder
+    assert (out / "tuned.json").is_file()
+    assert main(["tune", str(ROOT / "configs" / "tune_dmp.yaml"), "--quick", "--set", "strategy=ddp",
+                 "--set", "devices=2", "--set", "optimizer=lbfgs", "--out", str(tmp_path / "y")]) == 2
+    assert "lbfgs" in capsys.readouterr().err

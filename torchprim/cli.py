@@ -23,6 +23,16 @@ from typing import List, Optional
 
 __all__ = ["main"]
 
+RUN_DIR_ENV = "TORCHPRIM_RUN_DIR"
+
+
+def _ddp_worker() -> bool:
+    """True in a process that Lightning's ddp launcher started (``LOCAL_RANK`` or ``NODE_RANK``
+    > 0) for a run whose folder rank 0 made (``TORCHPRIM_RUN_DIR`` inherited)."""
+    if RUN_DIR_ENV not in os.environ:
+        return False
+    return any(int(os.environ.get(k, "0") or 0) > 0 for k in ("LOCAL_RANK", "NODE_RANK"))
+
 
 def _git_commit(path: Path) -> Optional[str]:
     try:
@@ -33,11 +43,8 @@ def _git_commit(path: Path) -> Optional[str]:
 
 
 def _cmd_run(args) -> int:
-    import yaml
-
-    from . import __version__
     from .config import load_experiment, parse_override
-    from .outputs import RunResult, atomic_write_json, atomic_write_text, make_run_dir, write_table
+    from .outputs import make_run_dir
 
     overrides = dict(parse_override(s) for s in (args.set or []) + (args.overrides or []))
     if args.seed is not None:
@@ -48,7 +55,25 @@ def _cmd_run(args) -> int:
     if args.command == "tune" and not is_tuning:
         raise ValueError(f"{args.config} runs experiment {spec.experiment!r}, which is not a tuning runner "
                          f"(no TUNING = True); use `torchprim run`")
+    if _ddp_worker():
+        # a process Lightning's ddp launcher started by re-running this command: it joins the run
+        # folder of rank 0 (which alone writes the outputs) instead of making its own
+        spec.module.run(spec.config, out_dir=Path(os.environ[RUN_DIR_ENV]), quick=args.quick)
+        return 0
     out = make_run_dir(spec.name, root=args.runs_root, out=args.out, overwrite=args.overwrite)
+    os.environ[RUN_DIR_ENV] = str(out.resolve())  # inherited by ddp worker processes (see _ddp_worker)
+    try:
+        return _run_and_write(args, spec, out)
+    finally:
+        os.environ.pop(RUN_DIR_ENV, None)
+
+
+def _run_and_write(args, spec, out: Path) -> int:
+    import yaml
+
+    from . import __version__
+    from .outputs import RunResult, atomic_write_json, atomic_write_text, write_table
+
     cfg_dict = dataclasses.asdict(spec.config)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(
         {"experiment": spec.experiment, "paper": spec.paper, "reproduces": spec.reproduces, **cfg_dict},

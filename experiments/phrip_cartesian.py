@@ -46,10 +46,10 @@ from torchprim.phrip import TauModel
 from torchprim.sim import HumanPartner
 
 from _common import pyplot
-from phrip_reaching import D64, Models, Rig, continue_movement, distances, sample_reach, trimmed_end
+from phrip_reaching import (D64, HANDLE_RADIUS, Models, Rig, continue_movement, distances, handle_points, sample_reach,
+                            trimmed_end)
 from phrip_reaching import Config as ReachingConfig
 
-HANDLE = np.array([0.02, 0.02, 0.06])  # the handle's half extents about the end-effector site (m)
 PAPER_TABLE2 = {"successful": (2.3482, 0.2704, 0.1697), "unsuccessful": (3.3793, 0.8941, 0.2202)}  # DTW mu, var; RMSE
 CONDITIONS = ("eq16", "tuned", "observed", "fixed")
 
@@ -61,11 +61,11 @@ class Config:
     trials_per_config: int = 3
     # four configurations: end-zone centre offset from the start, block centre (as a fraction of the
     # way from start to end), block half sizes, and the user's way round it (a via-point offset, m)
-    ends: Tuple[Tuple[float, float, float], ...] = ((0.12, 0.20, -0.15), (0.12, -0.20, -0.15), (0.14, 0.0, -0.18),
+    ends: Tuple[Tuple[float, float, float], ...] = ((0.12, 0.20, -0.15), (0.12, -0.20, -0.15), (0.0, -0.30, -0.06),
                                                     (-0.05, 0.28, -0.08))
     block_at: Tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)
     block_half: Tuple[Tuple[float, float, float], ...] = ((0.03, 0.03, 0.03),) * 4
-    ways_round: Tuple[Tuple[float, float, float], ...] = ((0.0, 0.0, 0.18), (-0.12, -0.07, 0.0), (0.0, 0.18, 0.0),
+    ways_round: Tuple[Tuple[float, float, float], ...] = ((0.0, 0.0, 0.18), (-0.12, -0.07, 0.0), (0.16, 0.0, 0.0),
                                                           (0.0, 0.0, 0.15))
     zone_half: float = 0.05  # end zones: cubes of this half size about the end centre (m)
     target_spread: float = 0.015
@@ -116,6 +116,28 @@ def in_box(points: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarr
     return np.all(np.abs(points - centre) <= half, axis=-1)
 
 
+class Eq16Seconds(torch.nn.Module):
+    """Paper 004's eq. 16 as a duration in seconds: ``tau(gamma) = kappa / (rate * tau_eq16(gamma))``."""
+
+    def __init__(self, kappa: float, rate: float) -> None:
+        super().__init__()
+        self.eq16, self.kappa, self.rate = TauModel().double(), float(kappa), float(rate)
+
+    def forward(self, gamma):
+        return self.kappa / (self.rate * self.eq16(gamma))
+
+
+class Duration(torch.nn.Module):
+    """The true duration of a movement of ``gamma`` samples: ``(gamma - 1) dt``."""
+
+    def __init__(self, dt: float) -> None:
+        super().__init__()
+        self.dt = float(dt)
+
+    def forward(self, gamma):
+        return (torch.as_tensor(gamma, dtype=torch.float64) - 1.0) * self.dt
+
+
 def kappa_for(gamma: np.ndarray, eq16: TauModel) -> float:
     """The unit constant of eq. 16 in seconds: median of ``(gamma_i - 1) tau_eq16(gamma_i)``."""
     with torch.no_grad():
@@ -145,7 +167,8 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         return rig.record(human, sample_reach(scfg, rng, start, ends[c], dur, cfg.ways_round[c]))
 
     def collides(path: np.ndarray, c: int) -> bool:
-        return bool(in_box(path, blocks[c], halves[c] + HANDLE).any())
+        """The handle (points along its tilted axis, radius included) inside configuration c's block."""
+        return bool(in_box(handle_points(path, rig.handle_axis).reshape(-1, 3), blocks[c], halves[c] + HANDLE_RADIUS).any())
 
     def reached(path: np.ndarray, c: int) -> bool:
         return bool(in_box(path[-1:], ends[c], np.full(3, cfg.zone_half))[0])
@@ -174,9 +197,11 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     gam = np.array([len(m.x) for m in demos], float)
     kappa = kappa_for(gam, eq16)
 
+    eq16_s = Eq16Seconds(kappa, rcfg.robot_rate)
+
     def tau_eq16(gamma: float) -> float:
         with torch.no_grad():
-            return kappa / (rcfg.robot_rate * float(eq16(torch.tensor(float(gamma)))))
+            return float(eq16_s(torch.tensor(float(gamma), dtype=D64)))
 
     # tau(gamma) by gradient descent on the pHRIP task loss of the training demonstrations
     t1 = time.perf_counter()
@@ -192,8 +217,18 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     trainer = tuning.make_trainer(out_dir / "tuning", max_epochs=cfg.tune_epochs, patience=cfg.tune_patience,
                                   progress_bar=not quick)
     tuning.fit(trainer, tuner, dm)
-    with torch.no_grad():
-        val_after = float(np.mean([float(tuner.loss(dm.a[i][None], dm.b[i][None])) for i in dm.val_idx.tolist()]))
+    # the held-out task loss of every tau choice, under the same protocol ("fixed": the mean duration)
+    val_loss = {}
+    for name, model in (("untrained", None), ("eq16", eq16_s), ("tuned", tau_net), ("true_duration", Duration(dt)),
+                        ("fixed", None)):
+        if name == "untrained":
+            val_loss[name] = val_before
+            continue
+        t = tuner if name == "tuned" else tuning.PHRIPTauTuner(ph, dt, observe=cfg.tune_observe, tau_model=model,
+                                                              noise=cfg.force_noise_var, protocol="reference")
+        with torch.no_grad():
+            val_loss[name] = float(np.mean([float(t.loss(dm.a[i][None], dm.b[i][None])) for i in dm.val_idx.tolist()]))
+    val_after = val_loss["tuned"]
     t_tune = time.perf_counter() - t1
     gamma_grid = np.linspace(0.8 * gam.min(), 1.2 * gam.max(), 60)
     with torch.no_grad():
@@ -269,6 +304,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         "demonstrations_valid": int(sum(demo_ok)), "n_demos": len(demos), "n_trials": len(trials),
         "eq16_kappa": kappa,
         "tuning_val_loss_before": val_before, "tuning_val_loss_after": val_after,
+        "task_loss_held_out": val_loss,  # held out from the tau tuning (the pHRIP is fitted on all 40)
         "tuning_epochs_run": int(trainer.current_epoch), "tuning_s": t_tune, "simulation_s": t_sim,
         "per_trial": {cond: [{k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()
                               if k not in ("path", "forcing")} for r in results[cond]] for cond in CONDITIONS},

@@ -12,9 +12,13 @@
   here: every movement is resampled to the same length) towards the goal (IP: its posterior goal;
   pHRIP: the demonstrations' mean goal -- both paths end at the same place).
 * **Reported**: RMSE box-plot data per observation length (observed part + continuation against
-  the test movement, 400 samples), the collision rate with the obstacle (the handle's radius
-  included) and the penetration depth, per method and length; the training paths and the
-  continuations at 30 % (Fig. 8b, c).
+  the test movement, 400 samples), the collision rate with the obstacle (the tilted handle: points
+  along its axis, its radius included) and the penetration depth, per method and length; the
+  training paths and the continuations at 30 % (Fig. 8b, c); the sensitivity to position noise
+  (at 30 %) and to each method's observation variance sigma^2 (every length).
+
+The obstacle is virtual (no MuJoCo body: the demonstrator's way round it is a scripted via-point,
+collisions are checked on the paths).
 """
 
 from __future__ import annotations
@@ -32,10 +36,8 @@ from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import HumanPartner, Reach
 
 from _common import pyplot
-from phrip_reaching import D64, Rig
+from phrip_reaching import D64, HANDLE_RADIUS, Rig, handle_points
 from phrip_reaching import Config as ReachingConfig
-
-HANDLE_RADIUS = 0.02  # m, the handle's cylinder (arm7_xml("handle"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +47,7 @@ class Config:
     n_test: int = 20
     goal: Tuple[float, float] = (0.0, 0.36)  # x-y offset of the goal from the start (m)
     obstacle_radius: float = 0.04  # m, at the midpoint between start and goal
-    detour: float = 0.11  # m, the lateral via-point offset of each path at mid-way
+    detour: float = 0.13  # m, the lateral via-point offset of each path at mid-way
     detour_std: float = 0.012
     target_std: float = 0.01
     duration: float = 3.0  # s, nominal
@@ -69,6 +71,9 @@ class Config:
     show_fraction: float = 0.3  # Fig. 8c
     # sensitivity at show_fraction: white noise (m) on the observed positions
     position_noise: Tuple[float, ...] = (0.0, 1e-4, 3e-4, 1e-3)
+    # sensitivity to the observation variances sigma^2 (eq. 10), noise-free, every fraction
+    ip_variance_sweep: Tuple[float, ...] = (1e-4, 1e-2, 1.0)
+    force_variance_sweep: Tuple[float, ...] = (1e-3, 0.05, 1.0)
 
     def __post_init__(self):
         if self.n_train < 4 or self.n_test < 2:
@@ -86,12 +91,14 @@ class Config:
 
 QUICK = {"n_train": 6, "n_test": 2, "duration": 1.5, "sim_dt": 0.002, "robot_samples": 150,
          "force_samples_resampled": 190, "n_basis": 10, "force_samples": 20, "fractions": (0.3,),
-         "position_noise": (1e-3,)}
+         "position_noise": (1e-3,), "ip_variance_sweep": (1.0,), "force_variance_sweep": (1.0,)}
 
 
-def collision(path: np.ndarray, centre: np.ndarray, radius: float) -> float:
-    """Deepest penetration (m, 0 if none) of the handle (radius included) into the obstacle."""
-    d = np.linalg.norm(path - centre, axis=-1)
+def collision(path: np.ndarray, centre: np.ndarray, radius: float, axis=(0.0, 0.0)) -> float:
+    """Deepest penetration (m, 0 if none) of the handle into the (vertical, cylindrical) obstacle:
+    ``path (T, 2)`` of the end point in the plane, ``axis (2,)`` the handle axis's horizontal part
+    (the handle spans +-6 cm along its axis, radius 2 cm)."""
+    d = np.linalg.norm(handle_points(path, np.asarray(axis, float)) - centre, axis=-1)  # (T, n)
     return float(max(0.0, radius + HANDLE_RADIUS - d.min()))
 
 
@@ -119,7 +126,8 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     R, Nf = cfg.robot_samples, cfg.force_samples_resampled
     X = torch.stack([tp.resample(torch.as_tensor(m.x[:, :2]), R) for m in moves])  # (n, 400, 2)
     F = torch.stack([tp.resample(torch.as_tensor(m.f[:, :2]), Nf) for m in moves])  # (n, 500, 2)
-    clear = np.array([collision(m.x[:, :2], centre, cfg.obstacle_radius) for m in moves])
+    axis = rig.handle_axis[:2]  # the tilted handle sweeps +-2 cm in x about the end point
+    clear = np.array([collision(m.x[:, :2], centre, cfg.obstacle_radius, axis) for m in moves])
     dt = 0.01  # the resampled movements' period (400 samples at 100 Hz)
     kw = dict(alpha=cfg.alpha, beta=cfg.beta, alpha_s=cfg.alpha_s, cov_reg=cfg.cov_reg, dtype=D64)
     tr = slice(0, cfg.n_train)
@@ -129,8 +137,9 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
 
     noise_rng = np.random.default_rng(cfg.seed + 1)
 
-    def continuation(method: str, k: int, frac: float, sigma: float = 0.0) -> np.ndarray:
-        """Observed part (as it was) + the continuation from an observation with position noise ``sigma``."""
+    def continuation(method: str, k: int, frac: float, sigma: float = 0.0, var=None) -> np.ndarray:
+        """Observed part (as it was) + the continuation from an observation with position noise
+        ``sigma`` and observation variance ``var`` (default: the config's)."""
         x = X[k]
         v = max(3, int(round(frac * R)))
         clean = x
@@ -140,12 +149,12 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         n_gen = R - v + 1 + int(round(cfg.settle / dt))
         v0 = (x[v - 1] - x[v - 2]) / dt
         if method == "IP":
-            post = ip.condition(x[:v], dt, rho=rho, tau=tau, noise=cfg.ip_noise_var)
+            post = ip.condition(x[:v], dt, rho=rho, tau=tau, noise=cfg.ip_noise_var if var is None else var)
             y, *_ = post.generate(n_gen, dt, x0=x[0], tau=tau, rho_last=rho[-1], current=x[v - 1], v0=v0)
         else:
             vf = max(1, int(round(frac * Nf)))
             rho_f = torch.arange(vf, dtype=D64) / (Nf - 1)
-            post, _ = ph.condition(F[k, :vf], rho=rho_f, noise=cfg.force_noise_var)
+            post, _ = ph.condition(F[k, :vf], rho=rho_f, noise=cfg.force_noise_var if var is None else var)
             y, *_ = post.generate(x[v - 1], rho[-1], ph.goal, n_gen, dt, x0=x[0], v0=v0, tau=tau)
         return torch.cat([clean[: v - 1], y[: R - v + 1]]).numpy()  # observed part + continuation, R samples
 
@@ -162,7 +171,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
             for k in test:
                 path = continuation(m, k, frac)
                 errs.append(float(np.sqrt(((path - X[k].numpy()) ** 2).sum(-1).mean())))
-                dpt = collision(path, centre, cfg.obstacle_radius)
+                dpt = collision(path, centre, cfg.obstacle_radius, axis)
                 hits.append(dpt > 0)
                 deep.append(dpt)
                 if abs(frac - cfg.show_fraction) < 1e-9:
@@ -181,11 +190,22 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         for m in methods:
             paths = [continuation(m, k, cfg.show_fraction, sigma) for k in test]
             e = [float(np.sqrt(((p - X[k].numpy()) ** 2).sum(-1).mean())) for p, k in zip(paths, test)]
-            hit = [collision(p, centre, cfg.obstacle_radius) > 0 for p in paths]
+            hit = [collision(p, centre, cfg.obstacle_radius, axis) > 0 for p in paths]
             sweep[m].append({"rmse_median": float(np.median(e)), "collision_rate": float(np.mean(hit))})
+    variances = {"IP": cfg.ip_variance_sweep, "pHRIP": cfg.force_variance_sweep}
+    var_sweep = {m: {f"{var:g}": {} for var in variances[m]} for m in methods}
+    for m in methods:
+        for var in variances[m]:
+            for frac in cfg.fractions:
+                paths = [continuation(m, k, frac, 0.0, var) for k in test]
+                e = [float(np.sqrt(((p - X[k].numpy()) ** 2).sum(-1).mean())) for p, k in zip(paths, test)]
+                hit = [collision(p, centre, cfg.obstacle_radius, axis) > 0 for p in paths]
+                var_sweep[m][f"{var:g}"][f"{frac:g}"] = {"rmse_median": float(np.median(e)),
+                                                        "collision_rate": float(np.mean(hit))}
     metrics = {
         "position_noise_m": list(cfg.position_noise),
         "position_noise_sweep": sweep,
+        "variance_sweep": var_sweep,  # method -> sigma^2 -> observed fraction -> median RMSE, collision rate
         "rmse_box": box, "collision_rate": coll, "penetration_mm_mean": depth,
         "demonstration_collisions": int((clear > 0).sum()),
         "n_train": cfg.n_train, "n_test": cfg.n_test, "simulation_s": t_sim,
@@ -197,7 +217,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
 
     plt = pyplot()
     files = list(rig.files)
-    fig, axes = plt.subplots(1, 4, figsize=(20, 4.6))
+    fig, axes = plt.subplots(1, 5, figsize=(25, 4.6))
     ax = axes[0]
     pos = np.arange(len(cfg.fractions))
     for off, m, c in ((-0.18, "IP", "C3"), (0.18, "pHRIP", "C0")):
@@ -235,6 +255,18 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     ax.set_xlabel("white noise on the observed positions (mm)")
     ax.set_ylabel("RMSE (m)")
     ax.set_title(f"sensitivity at {100 * cfg.show_fraction:.0f} % observed")
+    ax.legend(fontsize=7)
+    ax = axes[4]
+    fr = 100 * np.array(cfg.fractions)
+    for m, c in (("IP", "C3"), ("pHRIP", "C0")):
+        for var, ls in zip(variances[m], ("-", "--", ":")):
+            vs = var_sweep[m][f"{var:g}"]
+            ax.plot(fr, [vs[f"{f:g}"]["rmse_median"] for f in cfg.fractions], c, ls=ls, marker="o", ms=3,
+                    label=f"{m}, sigma^2 = {var:g}")
+    ax.set_yscale("log")
+    ax.set_xlabel("observed part (%)")
+    ax.set_ylabel("RMSE median (m)")
+    ax.set_title("sensitivity to the observation variance (no noise)")
     ax.legend(fontsize=7)
     for ax in axes[1:3]:
         ax.set_aspect("equal", adjustable="datalim")

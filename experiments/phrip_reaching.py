@@ -24,8 +24,11 @@ Figs. 3, 5 and 6), in MuJoCo.
 * **Reported**: Table 1 (RMSE and DTW distance of the executed movement against the reference
   movement, mean and variance over the trials) next to the paper's numbers; the same for the
   post-hoc generated (not executed) trajectories and against what the participant actually
-  intended in the test movement; DTW vs observation length (Fig. 6, post hoc); end-point error
-  vectors with 2-sigma ellipses (Fig. 5); the paths (Fig. 3).
+  intended in the test movement; two extra rows: an ablation (IP's conditioned weights continued
+  to the reference end point, like pHRIP) and the floor (the test movement itself against the
+  reference); DTW vs observation length (Fig. 6, post hoc); end-point error vectors with 2-sigma
+  ellipses (Fig. 5); the paths (Fig. 3); and a post-hoc sensitivity to white noise on the
+  observed positions for three observation variances (eq. 10's sigma^2) of each method.
 
 Distances: both movements resampled to ``n_eval`` points; RMSE is the root mean squared Euclidean
 distance, DTW the accumulated Euclidean cost of the multi-dimensional DTW (its scale depends on
@@ -50,7 +53,9 @@ from _common import pyplot
 
 HOME = (0.0, 0.6, 0.0, -1.3, 0.0, 0.9, 0.0)
 D64 = torch.float64
+HANDLE_RADIUS, HANDLE_HALF_LENGTH = 0.02, 0.06  # m: the handle's cylinder about the ee site (arm7_xml("handle"))
 METHODS = ("IP", "pHRIP F", "pHRIP F+T", "pHRIP-q F", "pHRIP-q F+T")
+ABLATION = "IP ref goal"  # IP's posterior weights, continued to the reference end point like pHRIP
 PAPER_TABLE1 = {  # paper 004 Table 1: RMSE (m) and DTW, mean and variance over 28 trials
     "IP": (0.2657, 0.0031, 4.2664, 0.9732),
     "pHRIP F": (0.1597, 0.0030, 1.6874, 0.3056),
@@ -103,6 +108,8 @@ class Config:
     n_eval: int = 100
     # sensitivity (post hoc, at the release): white noise (m) on the observed end-point positions
     position_noise: Tuple[float, ...] = (0.0, 1e-4, 3e-4, 1e-3)
+    ip_variance_sweep: Tuple[float, ...] = (1e-4, 1e-2, 1.0)  # IP's sigma^2 (m^2) in the sensitivity runs
+    force_variance_sweep: Tuple[float, ...] = (1e-3, 0.05, 1.0)  # pHRIP's sigma^2 (N^2) in the sensitivity runs
 
     def __post_init__(self):
         n = len(self.durations)
@@ -128,11 +135,14 @@ class Config:
             raise ValueError(f"fractions must lie in (0, 1); given {self.fractions}")
         if not all(s >= 0 for s in self.position_noise):
             raise ValueError(f"position_noise must be >= 0 (m); given {self.position_noise}")
+        if not all(v > 0 for v in self.ip_variance_sweep + self.force_variance_sweep):
+            raise ValueError("ip_variance_sweep and force_variance_sweep must hold variances > 0")
 
 
 QUICK = {"n_train": 8, "n_trials": 2, "n_basis": 8, "force_samples": 20, "fractions": (0.3,), "sim_dt": 0.002,
          "durations": (1.0, 1.2), "stiffness": (300.0, 250.0), "detours": ((0.0, 0.0, 0.05), (0.04, 0.0, 0.0)),
-         "n_eval": 50, "position_noise": (1e-3,)}
+         "n_eval": 50, "position_noise": (1e-3,),
+         "ip_variance_sweep": (1e-4,), "force_variance_sweep": (0.05,)}
 
 
 class Movement(NamedTuple):
@@ -150,6 +160,14 @@ class Movement(NamedTuple):
     intent: np.ndarray
     raw: dict
     i0: int
+
+
+def handle_points(path: np.ndarray, axis: np.ndarray, n: int = 9) -> np.ndarray:
+    """Points along the handle's axis for every sample of an end-point path: ``(T, d)`` and the
+    axis ``(d,)`` (a unit vector, or its projection) -> ``(T, n, d)``.  Collision checks inflate the
+    obstacles by ``HANDLE_RADIUS`` around these points."""
+    u = np.linspace(-HANDLE_HALF_LENGTH, HANDLE_HALF_LENGTH, n)
+    return np.asarray(path)[:, None, :] + u[:, None] * np.asarray(axis)[None, :]
 
 
 def trim(speed: np.ndarray, threshold: float) -> Tuple[int, int]:
@@ -173,6 +191,7 @@ class Rig:
         self.env.reset(np.array(HOME))
         self.start = self.env.ee_position()[0]
         self.R0 = self.env.data[0].site_xmat[self.env.ee].reshape(3, 3).copy()  # the locked orientation
+        self.handle_axis = self.R0[:, 2].copy()  # the handle's axis (~20 degrees off vertical at HOME)
         self.lock_normal = lock_normal
         self.kr = round(1.0 / (cfg.robot_rate * cfg.sim_dt))  # simulation steps per robot sample
         self.kf = round(1.0 / (cfg.force_rate * cfg.sim_dt))  # ... per F/T sample
@@ -192,8 +211,11 @@ class Rig:
         ir = np.arange(i0, i1 + 1, self.kr)
         jf = np.arange(i0, i1 + 1, self.kf)
         f = raw["ft"][jf, :3] - tare + c.force_noise * self.rng.standard_normal((len(jf), 3))
-        return Movement(raw["ee_pos"][ir], raw["q"][ir], raw["qd"][ir], f, raw["ee_pos"][jf], raw["q"][jf],
-                        raw["intent"][ir], raw, i0)
+        # the end point and joints at the F/T instants, interpolated from the robot-rate samples (a
+        # robot has no 1 kHz positions to pair with its 125 Hz F/T samples)
+        at_f = lambda y: np.stack([np.interp(jf, ir, y[:, i]) for i in range(y.shape[1])], -1)
+        x, q = raw["ee_pos"][ir], raw["q"][ir]
+        return Movement(x, q, raw["qd"][ir], f, at_f(x), at_f(q), raw["intent"][ir], raw, i0)
 
     def execute(self, m: Movement, release_index: int, x_des: np.ndarray, xd_des: np.ndarray,
                 joint: bool) -> np.ndarray:
@@ -282,14 +304,15 @@ def continue_movement(cfg: Config, models: Models, method: str, ref: Movement, t
     fobs = torch.as_tensor(test.f[:vf])
     fref = torch.as_tensor(ref.f)
     joint = method.startswith("pHRIP-q")
-    if method == "IP":
+    if method in ("IP", ABLATION):
         obs = torch.as_tensor(test.x[:v])
         tau_ = models.ip.tau if tau is None else torch.tensor(tau, dtype=D64)
         post = models.ip.condition(obs, dt, reference=torch.as_tensor(ref.x), tau=tau_, noise=cfg.ip_noise_var)
         rho = float(tp.dtw(torch.as_tensor(ref.x), obs, open_end=True, return_path=False).phase[-1])
         n = int(round((1 - rho) * float(tau_) / dt)) + int(round(cfg.settle / dt)) + 1
+        goal = torch.as_tensor(ref.x[-1]) if method == ABLATION else None  # None: IP's posterior goal
         x, xd, _ = post.generate(n, dt, x0=obs[0], tau=tau_, rho_last=rho, current=obs[-1],
-                                 v0=torch.as_tensor(test.x[v - 1] - test.x[v - 2]) / dt)
+                                 v0=torch.as_tensor(test.x[v - 1] - test.x[v - 2]) / dt, goal=goal)
         return Continuation(x.numpy(), xd.numpy(), None, None, rho)
     model = models.phripq if joint else models.phrip
     tau_ = model.tau if tau is None else torch.tensor(tau, dtype=D64)
@@ -347,7 +370,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
 
     demos, demo_who = [], []
     for i in tqdm(range(cfg.n_train), desc="kinesthetic demonstrations", leave=False):
-        p, j = i % len(people), (i // len(people)) % len(targets)  # every participant reaches both targets
+        j, p = i % len(targets), (i // len(targets)) % len(people)  # an even split over the targets
         demos.append(movement(p, j))
         demo_who.append((p, j))
     trials = []
@@ -365,11 +388,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     t_fit = time.perf_counter() - t0
 
     results: Dict[str, Dict[str, list]] = {m: {k: [] for k in ("rmse", "dtw", "rmse_gen", "dtw_gen", "rmse_intent",
-                                                                 "end_err", "path")} for m in METHODS}
+                                                                 "end_err", "path")} for m in METHODS + (ABLATION,)}
     t_cond: List[float] = []
+    floor_rmse, floor_dtw = [], []
     for p, j, ref, test, v in tqdm(trials, desc="conditioning + execution", leave=False):
         tau = (len(ref.x) - 1) / cfg.robot_rate if cfg.tau == "reference" else None
-        for m in METHODS:
+        fr, fd = distances(cfg, test.x, ref.x)  # the floor: the participant's own test movement
+        floor_rmse.append(fr)
+        floor_dtw.append(fd)
+        for m in METHODS + (ABLATION,):
             t1 = time.perf_counter()
             cont = continue_movement(cfg, models, m, ref, test, v, tau)
             t_cond.append(time.perf_counter() - t1)
@@ -401,26 +428,29 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         for m in METHODS:
             fig6[m].append((float(np.mean(per[m])), float(np.std(per[m]))))
 
-    # sensitivity: noisy end-point measurements in the observation (IP differentiates them twice)
+    # sensitivity (post hoc, at the release): noisy end-point measurements in the observation (IP
+    # differentiates them twice), for each method's observation variance sigma^2 (eq. 10)
     noise_methods = ("IP", "pHRIP F", "pHRIP F+T")
-    sweep = {m: [] for m in noise_methods}
-    noise_rng = np.random.default_rng(cfg.seed + 1)
-    for sigma in tqdm(cfg.position_noise, desc="position noise (post hoc)", leave=False):
-        per = {m: [] for m in noise_methods}
-        for p, j, ref, test, v in trials:
-            noisy = test._replace(x=test.x + sigma * noise_rng.standard_normal(test.x.shape),
-                                  xf=test.xf + sigma * noise_rng.standard_normal(test.xf.shape))
-            for m in noise_methods:
-                cont = continue_movement(cfg, models, m, ref, noisy, v, None)
-                gen = trimmed_end(cfg, np.concatenate([test.x[: v - 1], cont.x]))
-                per[m].append(distances(cfg, gen, ref.x))
+    variances = {"IP": cfg.ip_variance_sweep, "pHRIP F": cfg.force_variance_sweep, "pHRIP F+T": cfg.force_variance_sweep}
+    sweep = {m: {f"{var:g}": [] for var in variances[m]} for m in noise_methods}
+    for k_sigma, sigma in enumerate(tqdm(cfg.position_noise, desc="position noise (post hoc)", leave=False)):
+        noise_rng = np.random.default_rng([cfg.seed + 1, k_sigma])  # the same noise for every method and variance
+        noisy_trials = [(ref, test._replace(x=test.x + sigma * noise_rng.standard_normal(test.x.shape),
+                                            xf=test.xf + sigma * noise_rng.standard_normal(test.xf.shape)), test, v)
+                        for _, _, ref, test, v in trials]
         for m in noise_methods:
-            e = np.array(per[m])
-            sweep[m].append({"rmse_mean": float(e[:, 0].mean()), "dtw_mean": float(e[:, 1].mean())})
+            for var in variances[m]:
+                vcfg = dataclasses.replace(cfg, ip_noise_var=var) if m == "IP" else dataclasses.replace(cfg, force_noise_var=var)
+                e = []
+                for ref, noisy, test, v in noisy_trials:
+                    cont = continue_movement(vcfg, models, m, ref, noisy, v, None)
+                    e.append(distances(cfg, trimmed_end(cfg, np.concatenate([test.x[: v - 1], cont.x])), ref.x))
+                e = np.array(e)
+                sweep[m][f"{var:g}"].append({"rmse_mean": float(e[:, 0].mean()), "dtw_mean": float(e[:, 1].mean())})
 
     rows = []
     table: Dict[str, dict] = {}
-    for m in METHODS:
+    for m in METHODS + (ABLATION,):
         r = results[m]
         e = np.array(r["end_err"])
         table[m] = {
@@ -431,18 +461,23 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
             "end_error_mm_mean": 1e3 * float(np.linalg.norm(e, axis=-1).mean()),
             "end_error_mean_vector_mm": (1e3 * e.mean(0)).tolist(),
         }
-        pr = PAPER_TABLE1[m]
+        pr = PAPER_TABLE1.get(m, (None, None, None, None))
         rows.append({"method": m, "rmse_mean": table[m]["rmse_mean"], "rmse_var": table[m]["rmse_var"],
                      "dtw_mean": table[m]["dtw_mean"], "dtw_var": table[m]["dtw_var"],
                      "paper_rmse": pr[0], "paper_dtw": pr[2], "end_error_mm": table[m]["end_error_mm_mean"],
                      "rmse_vs_intent": table[m]["rmse_vs_intent_mean"]})
+    rows.append({"method": "test movement itself (floor)", "rmse_mean": float(np.mean(floor_rmse)),
+                 "rmse_var": float(np.var(floor_rmse, ddof=1)) if len(floor_rmse) > 1 else 0.0,
+                 "dtw_mean": float(np.mean(floor_dtw)), "dtw_var": float(np.var(floor_dtw, ddof=1)) if len(floor_dtw) > 1 else 0.0,
+                 "paper_rmse": None, "paper_dtw": None, "end_error_mm": None, "rmse_vs_intent": None})
     metrics = {
         "table1": table,
+        "floor_test_vs_reference": {"rmse_mean": float(np.mean(floor_rmse)), "dtw_mean": float(np.mean(floor_dtw))},
         "paper_table1": {m: dict(zip(("rmse_mean", "rmse_var", "dtw_mean", "dtw_var"), v)) for m, v in PAPER_TABLE1.items()},
         "fig6_fractions": list(cfg.fractions),
         "fig6_dtw_mean_std": fig6,
         "position_noise_m": list(cfg.position_noise),
-        "position_noise_sweep_generated": sweep,
+        "position_noise_sweep_generated": sweep,  # method -> sigma^2 -> one entry per position noise
         "dtw_ratio_ip_over_phrip": table["IP"]["dtw_mean"] / table["pHRIP F"]["dtw_mean"],
         "rmse_ratio_ip_over_phrip": table["IP"]["rmse_mean"] / table["pHRIP F"]["rmse_mean"],
         "teaching_follow_error_mm": 1e3 * follow,
@@ -455,7 +490,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
 
     files = list(rig.files)
     plt = pyplot()
-    colors = dict(zip(METHODS, ("C3", "C0", "C9", "C2", "C8")))
+    colors = dict(zip(METHODS + (ABLATION,), ("C3", "C0", "C9", "C2", "C8", "C5")))
     fig, axes = plt.subplots(2, 1 + len(METHODS), figsize=(3.2 * (1 + len(METHODS)), 6.2), sharex=True)
     for col, name in enumerate(("reference",) + METHODS):
         for row, (a, b, lab) in enumerate(((0, 1, "y (m)"), (0, 2, "z (m)"))):
@@ -468,7 +503,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
                 else:
                     P = results[name]["path"][k]
                     ax.plot(P[:, a], P[:, b], colors[name], lw=0.8)
-                    ax.plot(P[v - 2, a], P[v - 2, b], "k.", ms=3)
+                    ax.plot(P[v - 1, a], P[v - 1, b], "k.", ms=3)
             ax.set_title(name if row == 0 else "", fontsize=9)
             ax.set_ylabel(lab if col == 0 else "")
             if row == 1:
@@ -511,11 +546,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     ax.set_title("DTW vs observation length (Fig. 6, post hoc)", fontsize=10)
     ax.legend(fontsize=8)
     noise_mm = 1e3 * np.array(cfg.position_noise)
-    for m in noise_methods:
-        ax2.plot(noise_mm, [e["dtw_mean"] for e in sweep[m]], color=colors[m], marker="o", label=m)
+    styles = ("-", "--", ":")
+    for m in ("IP", "pHRIP F"):
+        for var, ls in zip(variances[m], styles):
+            ax2.plot(noise_mm, [e["dtw_mean"] for e in sweep[m][f"{var:g}"]], color=colors[m], ls=ls, marker="o", ms=3,
+                     label=f"{m}, sigma^2 = {var:g}")
+    ax2.set_yscale("log")
     ax2.set_xlabel("white noise on the observed end-point positions (mm)")
     ax2.set_ylabel("DTW distance (post hoc, at the release)")
-    ax2.set_title("sensitivity: IP differentiates the positions twice", fontsize=10)
+    ax2.set_title("sensitivity to position noise and to the observation variance", fontsize=10)
     ax2.legend(fontsize=8)
     fig.tight_layout()
     files.append(atomic_save_figure(fig, out_dir / "fig6_dtw_vs_observation.png", dpi=110))

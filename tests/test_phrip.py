@@ -216,3 +216,30 @@ def test_ip_generate_continues_its_own_rollout_from_a_phase(gen):
         ip.generate(10, DT, current=x[k])
     with pytest.raises(ValueError, match="rho_last"):
         ip.generate(10, DT, rho_last=1.5)
+
+
+def test_batched_tau_with_v0_matches_single_calls(gen):
+    """One tau per batch member with a current velocity (B = n = 2, where a misaligned broadcast
+    would pass silently): batched continuations equal the per-member calls, for pHRIP and IP."""
+    traj, forces, _ = two_target(gen)
+    ph = PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64).fit(traj[2:], forces[2:], DT)
+    ip = InteractionPrimitive(2, 12, dtype=D64).fit(traj[2:], DT)
+    k, T = 40, traj.shape[1]
+    rho = (torch.arange(k, dtype=D64) / (T - 1)).expand(2, k)
+    post, _ = ph.condition(forces[:2, :k], rho=rho, noise=1e-2)
+    ip_post = ip.condition(traj[:2, :k], DT, rho=rho)
+    tau = torch.tensor([1.2, 1.7], dtype=D64)
+    cur, v0, x0 = traj[:2, k - 1], (traj[:2, k - 1] - traj[:2, k - 2]) / DT, traj[:2, 0]
+    goal = traj[:2, -1]
+    xb, *_ = post.generate(cur, rho[:, -1], goal, 30, DT, x0=x0, v0=v0, tau=tau)
+    ib, *_ = ip_post.generate(30, DT, x0=x0, tau=tau, rho_last=rho[:, -1], current=cur, v0=v0, goal=goal)
+    for j in range(2):
+        pj, _ = ph.condition(forces[j, :k], rho=rho[j], noise=1e-2)
+        xj, *_ = pj.generate(cur[j], rho[j, -1], goal[j], 30, DT, x0=x0[j], v0=v0[j], tau=tau[j])
+        torch.testing.assert_close(xb[j], xj)
+        ij, *_ = ip.condition(traj[j, :k], DT, rho=rho[j]).generate(30, DT, x0=x0[j], tau=tau[j], rho_last=rho[j, -1],
+                                                                   current=cur[j], v0=v0[j], goal=goal[j])
+        torch.testing.assert_close(ib[j], ij)
+    # the goal override is where the continuation settles
+    far, *_ = ip_post.generate(2000, DT, x0=x0, tau=tau, rho_last=rho[:, -1], current=cur, v0=v0, goal=goal)
+    torch.testing.assert_close(far[:, -1], goal, atol=2e-3, rtol=0)

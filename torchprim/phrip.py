@@ -89,6 +89,13 @@ def _forcing_observation(dmp: DMP, y: Tensor, dt: float, tau: Tensor, s: Tensor,
     return (t2 * ydd + dmp.beta * t1 * yd) / dmp.alpha + y - x0.unsqueeze(-2) * s.unsqueeze(-1)
 
 
+def _scaled_velocity(v0, tau: Tensor, dtype) -> Tensor:
+    """The DMP's scaled velocity ``tau x'``: ``v0 (..., n)`` times ``tau`` (scalar or ``(...)``, one per
+    batch member -- hence the trailing DoF axis)."""
+    t = torch.as_tensor(tau, dtype=dtype)
+    return torch.as_tensor(v0, dtype=dtype) * (t.unsqueeze(-1) if t.dim() else t)
+
+
 def _check_dt_tau(dt, tau) -> None:
     if dt is not None and not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be a finite number > 0; given {dt!r}")
@@ -226,8 +233,9 @@ class InteractionPrimitive(_DMPGaussian):
         """Mean goals ``(..., n)``."""
         return self.mean[..., self.n_weights:]
 
-    def generate(self, steps: int, dt: float, *, x0=None, tau=None, rho_last=None, current=None, v0=None):
-        """Roll the mean DMP out: ``(x, xd, xdd)`` ``(..., steps, n)`` towards the (posterior) mean goal.
+    def generate(self, steps: int, dt: float, *, x0=None, tau=None, rho_last=None, current=None, v0=None, goal=None):
+        """Roll the mean DMP out: ``(x, xd, xdd)`` ``(..., steps, n)`` towards the (posterior) mean goal
+        (or a given ``goal (..., n)``, e.g. a reference's end point as pHRIP uses).
 
         From the movement's start ``x0`` (default the demos' mean start) at phase 0; or, to continue
         after a partial observation as :meth:`PHRIP.generate` does, from the robot's ``current``
@@ -237,16 +245,17 @@ class InteractionPrimitive(_DMPGaussian):
         tau = self.tau if tau is None else torch.as_tensor(tau, dtype=self.mean.dtype)
         _check_dt_tau(dt, tau)
         x0 = self.x0 if x0 is None else torch.as_tensor(x0, dtype=self.mean.dtype)
+        g = self.goal_mean() if goal is None else torch.as_tensor(goal, dtype=self.mean.dtype)
         if rho_last is None:
             if current is not None or v0 is not None:
                 raise ValueError("current / v0 continue a movement: give rho_last, the phase of the last observation")
-            return self.dmp.rollout(x0, self.goal_mean(), tau, steps, dt, weights=self.weights())
+            return self.dmp.rollout(x0, g, tau, steps, dt, weights=self.weights())
         rl = torch.as_tensor(rho_last, dtype=self.mean.dtype, device=self.mean.device)
         if not bool(torch.isfinite(rl).all()) or bool((rl < 0).any()) or bool((rl > 1).any()):
             raise ValueError("rho_last must lie in [0, 1]")
         start = None if current is None else torch.as_tensor(current, dtype=self.mean.dtype)
-        vv = None if v0 is None else torch.as_tensor(v0, dtype=self.mean.dtype) * tau  # scaled velocity tau x'
-        return self.dmp.rollout(x0, self.goal_mean(), tau, steps, dt, weights=self.weights(), t0=rl * tau, start=start, v0=vv)
+        vv = None if v0 is None else _scaled_velocity(v0, tau, self.mean.dtype)
+        return self.dmp.rollout(x0, g, tau, steps, dt, weights=self.weights(), t0=rl * tau, start=start, v0=vv)
 
 
 class PHRIP(_DMPGaussian):
@@ -385,7 +394,7 @@ class PHRIP(_DMPGaussian):
             raise ValueError("rho_last must lie in [0, 1]")
         current = torch.as_tensor(current, dtype=self.mean.dtype)
         x0 = self.x0 if x0 is None else torch.as_tensor(x0, dtype=self.mean.dtype)
-        vv = None if v0 is None else torch.as_tensor(v0, dtype=self.mean.dtype) * tau  # scaled velocity tau x'
+        vv = None if v0 is None else _scaled_velocity(v0, tau, self.mean.dtype)
         return self.dmp.rollout(x0, goal, tau, steps, dt, weights=self.weights(), t0=rl * tau, start=current, v0=vv)
 
 

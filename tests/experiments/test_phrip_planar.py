@@ -18,13 +18,16 @@ def test_bad_config_is_refused():
 def test_collision_depth_is_the_handle_inside_the_obstacle():
     c = np.array([0.5, 0.2])
     path = np.array([[0.5, 0.0], [0.5, 0.2 - 0.05], [0.5, 0.4]])  # passes 5 cm from the centre
-    assert pp.collision(path, c, 0.04) == pytest.approx(0.04 + pp.HANDLE_RADIUS - 0.05)
+    assert pp.collision(path, c, 0.04) == pytest.approx(0.04 + pp.HANDLE_RADIUS - 0.05)  # a vertical handle
     assert pp.collision(path + np.array([0.1, 0.0]), c, 0.04) == 0.0
+    # a handle tilted in y (its axis's horizontal part 0.5): its lower end reaches 3 cm closer
+    assert pp.collision(path, c, 0.04, axis=(0.0, 0.5)) == pytest.approx(0.04 + pp.HANDLE_RADIUS - 0.05 + 0.03)
 
 
 def test_small_run_two_modes_no_demo_collides_and_ip_is_the_noise_sensitive_one(tmp_path):
-    """Noise-free, both continue the right mode; with 1 mm of noise on the observed positions IP's
-    continuation (through the second derivative of the positions) degrades, pHRIP's (forces) does not."""
+    """Noise-free, both continue the right mode; with 1 mm of noise on the observed positions and
+    IP's observation variance fixed (1e-4 m^2), IP's continuation (through the second derivative of
+    the positions) degrades, pHRIP's (forces) does not."""
     cfg = pp.Config(n_train=10, n_test=4, duration=1.5, sim_dt=0.002, robot_samples=150, force_samples_resampled=190,
                     n_basis=10, force_samples=20, fractions=(0.3,), position_noise=(0.0, 1e-3))
     m = pp.run(cfg, tmp_path).metrics

@@ -53,7 +53,10 @@ def test_recording_rates_tare_and_orientation_lock(rig_and_moves):
     cfg, rig, moves = rig_and_moves
     m = moves[0]
     T, Tf = len(m.x), len(m.f)
-    assert abs(Tf - 1 + 1 - (T - 1) * cfg.force_rate / cfg.robot_rate) <= 1.5  # 125 Hz against 100 Hz over one span
+    assert abs((Tf - 1) - (T - 1) * cfg.force_rate / cfg.robot_rate) <= 1.0  # 125 Hz against 100 Hz over one span
+    # the end point at the F/T instants: interpolated from the 100 Hz samples (not the 1 kHz record)
+    t_r, t_f = np.arange(T) / cfg.robot_rate, np.arange(Tf) / cfg.force_rate
+    np.testing.assert_allclose(m.xf[:, 0], np.interp(t_f, t_r, m.x[:, 0]), atol=1e-12)
     # tared F/T = the force the hand applies (MuJoCo's xfrc_applied), up to the handle's inertia and noise
     hand = m.raw["hand_force"][m.i0 + rig.kf * np.arange(Tf)]
     assert np.sqrt(((m.f - hand) ** 2).sum(-1).mean()) < 0.1 * np.linalg.norm(hand, axis=-1).max()

@@ -151,7 +151,7 @@ def test_orientation_and_plane_lock_hold_while_the_human_moves_the_handle():
     locked = kinesthetic_teaching(env, h, reach, damping=0.5, lock=Lock.at(env))
     turn_free = max(_angle(quat0, q) for q in free["ee_quat"])
     turn_locked = max(_angle(quat0, q) for q in locked["ee_quat"])
-    assert turn_locked < np.radians(1.0) < 5 * turn_locked < turn_free
+    assert turn_locked < np.radians(1.0) and 5 * turn_locked < turn_free
     assert np.linalg.norm(locked["ee_pos"][-1] - reach.target) < 0.01  # translation still free
     env.reset(Q0)
     planar = kinesthetic_teaching(env, h, reach, damping=0.5, lock=Lock.at(env, normal=(0, 0, 1)))

@@ -166,8 +166,9 @@ class Lock:
     orientation ``R0``, and with a ``normal`` a translational one holds its height along that
     normal at ``x0``, while the motion in the other directions stays free.
 
-    The wrench ``[0 or k_n (n.(x0 - x)) n - d_n (n.v) n ; k_r e_R - d_r w]`` (``e_R`` the rotation
-    vector of ``R0 R^T``) enters the torque through the end-effector Jacobian.
+    The wrench ``[0 or k_n (n.(x0 - x)) n - d_n (n.v) n ; k_r e_R - d_r w]`` (``e_R = sin(angle) axis``
+    of the error rotation ``R0 R^T``, from its skew part: the rotation vector for small errors,
+    saturating beyond) enters the torque through the end-effector Jacobian.
 
     Args:
         R0 (3, 3), x0 (3,): the locked orientation / point (usually the start pose).

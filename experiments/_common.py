@@ -44,3 +44,43 @@ def time_call(fn: Callable[[], object], repeats: int, warmup: int = 1, sync=None
 
 def median(xs: List[float]) -> float:
     return float(statistics.median(xs))
+
+
+def _status_kb(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    raise KeyError(key)
+
+
+def peak_memory_mb(fn: Callable[[], object]):
+    """Peak resident memory (MB) that one call of ``fn`` adds, measured in a forked child process
+    (Linux: the child resets its high-water mark through ``/proc/self/clear_refs``, runs ``fn``
+    single-threaded -- torch's thread pool does not survive a fork -- and reports ``VmHWM`` minus
+    its starting ``VmRSS``).  ``None`` where this is unsupported.  Counts torch's and NumPy's
+    allocations alike, unlike ``tracemalloc``."""
+    import os
+
+    if not hasattr(os, "fork") or not os.path.exists("/proc/self/clear_refs"):
+        return None
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: never returns
+        code = 1
+        try:
+            os.close(r)
+            torch.set_num_threads(1)
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+            base = _status_kb("VmRSS")
+            fn()
+            os.write(w, f"{(_status_kb('VmHWM') - base) / 1024:.3f}".encode())
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(w)
+    data = os.read(r, 64)
+    os.close(r)
+    _, status = os.waitpid(pid, 0)
+    return float(data) if data and status == 0 else None

@@ -1,7 +1,7 @@
 """pHRIP / DTW / kinematics benchmark.
 
 DTW of a 500 x 500 pair (torch anti-diagonal recursion vs an independent NumPy double loop, and a
-C DTW library when one is installed -- dtaidistance, part of the future bench extra), soft-DTW
+C DTW library when one is installed -- dtaidistance, from the bench extra), soft-DTW
 with its gradient, pHRIP conditioning of 10,000 observation sets in one call vs a loop, and batched
 FK / Jacobians for 10,000 configurations of a small spatial arm (the project's 7-DoF arm comes
 with the simulation layer).  Medians in one process; results checked to agree first.
@@ -83,8 +83,9 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         from dtaidistance import dtw_ndim  # optional C library (bench extra)
 
         an, bn = a.numpy().copy(), b.numpy().copy()
-        t_c = time_call(lambda: dtw_ndim.distance(an, bn), cfg.repeats)
-        rows.append({"operation": f"DTW {L} x {L}, dtaidistance (C)", "median_ms": 1e3 * median(t_c), "ratio": median(t_c) / median(t_t)})
+        t_c = time_call(lambda: dtw_ndim.distance_fast(an, bn), cfg.repeats)  # its C kernel (distance only)
+        rows.append({"operation": f"DTW {L} x {L}, dtaidistance C kernel (distance only, no path)",
+                     "median_ms": 1e3 * median(t_c), "ratio": median(t_c) / median(t_t)})
         m["dtw_dtaidistance_s"] = median(t_c)
     except ImportError:
         rows.append({"operation": "DTW, dtaidistance (C)", "median_ms": "not installed", "ratio": ""})

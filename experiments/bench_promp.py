@@ -28,13 +28,15 @@ class Config:
     n_conditionings: int = 10_000
     repeats: int = 7
     loop_repeats: int = 3
+    loop_max: int = 10_000  # the Python-loop baseline runs at most this many calls, scaled to n_conditionings
     noise: float = 1e-4
     dtype: str = "float64"
     device: str = "cpu"
     threads: int = 0  # 0: torch's default
 
     def __post_init__(self):
-        if min(self.n_demos, self.n_dof, self.n_steps, self.n_basis, self.n_conditionings, self.repeats, self.loop_repeats) < 1:
+        if min(self.n_demos, self.n_dof, self.n_steps, self.n_basis, self.n_conditionings, self.repeats, self.loop_repeats,
+               self.loop_max) < 1:
             raise ValueError("all sizes and repeat counts must be >= 1")
 
 
@@ -42,6 +44,8 @@ QUICK = {"n_demos": 12, "n_steps": 50, "n_basis": 10, "n_conditionings": 200, "r
 
 
 def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {cfg.device!r} requested, but torch has no CUDA device here (torchprim bench skips it)")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     dtype = resolve_dtype(cfg.dtype)
@@ -60,12 +64,22 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     one_times = time_call(lambda: promp.condition(z_obs, ys[0], noise=cfg.noise), cfg.repeats, sync=sync)
     batch_times = time_call(lambda: promp.condition(z_obs, ys, noise=cfg.noise), cfg.repeats, sync=sync)
 
+    n_loop = min(cfg.loop_max, cfg.n_conditionings)
+
     def loop():
-        return [promp.condition(z_obs, y, noise=cfg.noise) for y in ys]
+        return [promp.condition(z_obs, y, noise=cfg.noise) for y in ys[:n_loop]]
 
     loop_times = []
-    for _ in tqdm(range(cfg.loop_repeats), desc=f"loop of {cfg.n_conditionings} conditionings", leave=False):
-        loop_times += time_call(loop, 1, warmup=0, sync=sync)
+    for _ in tqdm(range(cfg.loop_repeats), desc=f"loop of {n_loop} conditionings", leave=False):
+        # a loop is linear in its length: timed on n_loop calls, scaled to n_conditionings
+        loop_times += [t * cfg.n_conditionings / n_loop for t in time_call(loop, 1, warmup=0, sync=sync)]
+    if device.type == "cuda":  # peak device memory of one batched call
+        torch.cuda.reset_peak_memory_stats(device)
+        promp.condition(z_obs, ys, noise=cfg.noise)
+        torch.cuda.synchronize(device)
+        peak_cuda_mb = torch.cuda.max_memory_allocated(device) / 2**20
+    else:
+        peak_cuda_mb = None
 
     # agreement check before reporting: the batched posteriors equal the looped ones
     batched = promp.condition(z_obs, ys, noise=cfg.noise)
@@ -88,12 +102,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     m["max_abs_diff_batched_vs_loop"] = max(err_mean, err_cov)
     sizes = f"{cfg.n_demos} demos x {cfg.n_dof} DoF x {cfg.n_steps} steps x {cfg.n_basis} bases"
     metrics = {**m, "sizes": sizes, "n_conditionings": cfg.n_conditionings, "device": str(device),
+               "loop_timed_on": n_loop, "peak_cuda_memory_mb": peak_cuda_mb,
                "dtype": cfg.dtype, "threads": torch.get_num_threads()}
     rows = [
         {"operation": f"fit ({sizes})", "median_ms": 1e3 * m["fit_s"], "ratio": ""},
         {"operation": "condition, one via-point set", "median_ms": 1e3 * m["condition_one_s"], "ratio": ""},
         {"operation": f"condition, {cfg.n_conditionings} sets, one batched call", "median_ms": 1e3 * m["condition_batched_s"], "ratio": 1.0},
-        {"operation": f"condition, {cfg.n_conditionings} sets, Python loop", "median_ms": 1e3 * m["condition_loop_s"],
+        {"operation": f"condition, {cfg.n_conditionings} sets, Python loop"
+                      + (f" (timed on {n_loop}, scaled)" if n_loop < cfg.n_conditionings else ""),
+         "median_ms": 1e3 * m["condition_loop_s"],
          "ratio": m["loop_over_batched"]},
     ]
     return RunResult(metrics, rows, columns=["operation", "median_ms", "ratio"])

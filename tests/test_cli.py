@@ -18,6 +18,19 @@ def test_there_are_configs():
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.stem for c in CONFIGS])
 def test_every_config_runs_quick(config, tmp_path, capsys):
+    if config.stem == "bench_peers":
+        import importlib.util
+
+        missing = [p for p in ("dtaidistance", "sklearn", "gmr", "movement_primitives", "mp_pytorch")
+                   if importlib.util.find_spec(p) is None]
+        if missing:
+            pytest.skip(f"bench_peers needs the bench extra; missing {missing}")
+    import torch
+    import yaml
+
+    if str(yaml.safe_load(config.read_text()).get("device", "cpu")).startswith("cuda") and not torch.cuda.is_available():
+        assert main(["run", str(config), "--quick", "--out", str(tmp_path / "refused")]) == 2  # a clear error
+        pytest.skip(f"{config.stem} needs a CUDA device; none here")
     out = tmp_path / config.stem
     assert main(["run", str(config), "--quick", "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
@@ -104,3 +117,33 @@ def test_tune_command_under_ddp_on_two_cpu_processes(tmp_path, capsys):
     assert main(["tune", str(ROOT / "configs" / "tune_dmp.yaml"), "--quick", "--set", "strategy=ddp",
                  "--set", "devices=2", "--set", "optimizer=lbfgs", "--out", str(tmp_path / "y")]) == 2
     assert "lbfgs" in capsys.readouterr().err
+
+
+def test_bench_command_runs_the_benchmark_configs_and_writes_json_and_markdown(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", "--quick", "--only", "bench_promp", "bench_dmp", "--out", str(out),
+                 "--configs", str(ROOT / "configs")]) == 0
+    summary = json.loads((out / "bench.json").read_text())
+    assert set(summary["benchmarks"]) == {"bench_promp", "bench_dmp"} and summary["quick"] is True
+    assert summary["machine"]["cpu_count"] >= 1 and summary["machine"]["torch"]
+    md = (out / "bench.md").read_text()
+    assert "## bench_promp" in md and "| operation |" in md
+    assert (out / "bench_promp" / "metrics.json").is_file()
+    assert main(["bench", "--only", "bench_nothing", "--out", str(tmp_path / "b2"), "--configs", str(ROOT / "configs")]) == 2
+    assert "unknown benchmarks" in capsys.readouterr().err
+
+
+def test_bench_skips_what_cannot_run_here_with_the_reason(tmp_path, monkeypatch):
+    import types
+
+    import torch
+
+    from torchprim import cli
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    gpu = types.SimpleNamespace(config=types.SimpleNamespace(device="cuda"), module=types.SimpleNamespace())
+    assert "CUDA" in cli._bench_skip_reason(gpu)
+    peers = types.SimpleNamespace(config=types.SimpleNamespace(), module=types.SimpleNamespace(missing_peers=lambda: ["gmr"]))
+    assert "gmr" in cli._bench_skip_reason(peers) and "bench" in cli._bench_skip_reason(peers)
+    ok = types.SimpleNamespace(config=types.SimpleNamespace(device="cpu"), module=types.SimpleNamespace())
+    assert cli._bench_skip_reason(ok) is None

@@ -11,13 +11,13 @@ from torchprim.dtw import _soft_dtw_autograd, dtw, pairwise_cost, soft_dtw, soft
 D64 = torch.float64
 
 
-def numpy_dtw(a, b, open_end=False):
+def numpy_dtw(a, b, open_end=False, squared=False):
     r, v = len(a), len(b)
     D = np.full((r + 1, v + 1), np.inf)
     D[0, 0] = 0.0
     for i in range(1, r + 1):
         for j in range(1, v + 1):
-            c = np.linalg.norm(a[i - 1] - b[j - 1])
+            c = np.sum((a[i - 1] - b[j - 1]) ** 2) if squared else np.linalg.norm(a[i - 1] - b[j - 1])
             D[i, j] = c + min(D[i - 1, j], D[i, j - 1], D[i - 1, j - 1])
     i = int(np.argmin(D[1:, v])) + 1 if open_end else r
     dist = D[i, v]
@@ -62,6 +62,19 @@ def test_dtw_matches_numpy_dynamic_program(gen, open_end):
     for i, j in path:
         rho[j] = max(rho[j], (i + 1) / 23)
     np.testing.assert_allclose(res.rho.numpy(), rho)
+
+
+def test_squared_costs_match_numpy_and_dtaidistance(gen):
+    """squared=True: the dynamic program on squared Euclidean costs; dtaidistance (a test oracle from
+    the bench extra) reports the square root of the same accumulated cost."""
+    a = torch.randn(31, 3, generator=gen, dtype=D64).cumsum(0)
+    b = torch.randn(26, 3, generator=gen, dtype=D64).cumsum(0)
+    res = dtw(a, b, squared=True)
+    dist, path = numpy_dtw(a.numpy(), b.numpy(), squared=True)
+    assert float(res.distance) == pytest.approx(dist, rel=1e-12)
+    np.testing.assert_array_equal(res.path[0].numpy(), path)
+    dtai = pytest.importorskip("dtaidistance.dtw_ndim", reason="dtaidistance (the bench extra) is not installed")
+    assert math.sqrt(float(res.distance)) == pytest.approx(dtai.distance(a.numpy(), b.numpy()), rel=1e-12)
 
 
 def test_batched_dtw_equals_loop(gen):

@@ -258,3 +258,27 @@ def test_bad_inputs_raise_value_error(gen):
         G.product(torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3), weights=torch.zeros(2))
     with pytest.raises(ValueError, match="covs must be"):
         G.moment_match(torch.ones(2), torch.zeros(2, 3), torch.eye(2).expand(2, 2, 2))
+
+
+def test_lowrank_marginal_log_likelihood_equals_the_dense_one_and_scipy(gen):
+    """Woodbury + determinant lemma in latent space (m = 60 observations of n = 8 latents) equals
+    the dense m x m evidence, batched, and its gradient passes gradcheck."""
+    n, m = 8, 60
+    A = torch.randn(3, n, n, generator=gen, dtype=D64)
+    L = torch.linalg.cholesky(A @ A.transpose(-1, -2) + 0.5 * torch.eye(n, dtype=D64))
+    mu = torch.randn(3, n, generator=gen, dtype=D64)
+    H = torch.randn(m, n, generator=gen, dtype=D64)
+    r = 0.1 + torch.rand(m, generator=gen, dtype=D64)
+    y = torch.randn(3, m, generator=gen, dtype=D64)
+    got = G.lowrank_marginal_log_likelihood(mu, L, y, H, r)
+    dense = G.marginal_log_likelihood(mu, L @ L.transpose(-1, -2), y, H=H, noise=r)
+    torch.testing.assert_close(got, dense)
+    C = ((H @ L[0]) @ (H @ L[0]).T).numpy() + np.diag(r.numpy())
+    ref = multivariate_normal(mean=(H @ mu[0]).numpy(), cov=C).logpdf(y[0].numpy())
+    assert float(got[0]) == pytest.approx(ref, rel=1e-10)
+    f = lambda mu_, L_: G.lowrank_marginal_log_likelihood(mu_, torch.tril(L_), y[0], H, r)
+    assert torch.autograd.gradcheck(f, (mu[0].clone().requires_grad_(), L[0].clone().requires_grad_()))
+    with pytest.raises(ValueError, match="noise variances > 0"):
+        G.lowrank_marginal_log_likelihood(mu, L, y, H, torch.zeros(m, dtype=D64))
+    with pytest.raises(ValueError, match="need y"):
+        G.lowrank_marginal_log_likelihood(mu, L, y[:, :5], H, r)

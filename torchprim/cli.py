@@ -2,6 +2,7 @@
 
     torchprim run CONFIG.yaml [key=value ...] [--quick] [--out DIR] [--overwrite] [--seed N]
     torchprim tune CONFIG.yaml [...same options]   # a tuning config (its runner sets TUNING = True)
+    torchprim bench [--quick] [--out DIR] [--only NAME ...]   # every configs/bench*.yaml -> bench.json / bench.md
     torchprim list [--configs DIR]
 
 ``run`` validates the config, runs its experiment, prints the results table, and writes
@@ -106,6 +107,75 @@ def _run_and_write(args, spec, out: Path) -> int:
     return 0
 
 
+def machine_info() -> dict:
+    """The machine a benchmark ran on: platform, CPU, threads, torch and (when present) the GPU."""
+    import torch
+
+    info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+            "python": platform.python_version(), "cuda": None,
+            "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "MKL_NUM_THREADS")}}
+    if torch.cuda.is_available():
+        info["cuda"] = {"device": torch.cuda.get_device_name(0), "version": torch.version.cuda}
+    return info
+
+
+def _bench_skip_reason(spec) -> Optional[str]:
+    """Why a benchmark cannot run here (``None``: it can)."""
+    import torch
+
+    device = str(getattr(spec.config, "device", "cpu"))
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        return f"needs a CUDA device (config device={device!r}); none here"
+    missing = getattr(spec.module, "missing_peers", None)
+    if missing is not None and missing():
+        return f"peer libraries not installed: {', '.join(missing())} (pip install -e '.[bench]')"
+    return None
+
+
+def _cmd_bench(args) -> int:
+    import json
+
+    from .config import load_experiment
+    from .outputs import atomic_write_json, atomic_write_text, make_run_dir, markdown_table
+
+    folder = Path(args.configs)
+    configs = sorted(folder.glob("bench*.yaml"))
+    if args.only:
+        unknown = sorted(set(args.only) - {p.stem for p in configs})
+        if unknown:
+            raise ValueError(f"unknown benchmarks {unknown}; the benchmark configs are {[p.stem for p in configs]}")
+        configs = [p for p in configs if p.stem in args.only]
+    if not configs:
+        raise ValueError(f"no bench*.yaml configs in {folder}")
+    out = make_run_dir("bench", root=args.runs_root, out=args.out, overwrite=args.overwrite)
+    info = machine_info()
+    summary = {"machine": info, "quick": bool(args.quick), "benchmarks": {}, "skipped": {}}
+    md = ["# torchprim benchmarks", "", f"Machine: {info['processor']}, {info['cpu_count']} CPUs, torch {info['torch']} "
+          f"({info['torch_threads']} threads), {'GPU ' + info['cuda']['device'] if info['cuda'] else 'no GPU'}"
+          f"{'; quick sizes (smoke run)' if args.quick else ''}.", ""]
+    for path in configs:
+        spec = load_experiment(path, quick=args.quick, overrides={},
+                               experiments_dir=Path(args.experiments) if args.experiments else None)
+        reason = _bench_skip_reason(spec)
+        if reason:
+            summary["skipped"][path.stem] = reason
+            md += [f"## {path.stem}", "", f"Skipped: {reason}.", ""]
+            print(f"torchprim bench: skipping {path.stem}: {reason}")
+            continue
+        sub = out / path.stem
+        sub_args = argparse.Namespace(command="bench", quick=args.quick, config=str(path))
+        _run_and_write(sub_args, spec, make_run_dir(path.stem, out=sub))
+        data = json.loads((sub / "metrics.json").read_text())
+        summary["benchmarks"][path.stem] = data
+        md += [f"## {path.stem}", "", f"{spec.reproduces}".strip(), "", markdown_table(data["rows"]).rstrip(), ""]
+    atomic_write_json(out / "bench.json", summary)
+    atomic_write_text(out / "bench.md", "\n".join(md) + "\n")
+    print(f"torchprim bench: {len(summary['benchmarks'])} run, {len(summary['skipped'])} skipped; "
+          f"{out / 'bench.md'} and {out / 'bench.json'}")
+    return 0
+
+
 def _cmd_list(args) -> int:
     from .config import load_yaml
 
@@ -137,6 +207,15 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--runs-root", default="runs", help="parent folder of timestamped runs (default: runs)")
         r.add_argument("--experiments", default=None, help="folder with the experiment runners (default: beside configs/)")
         r.set_defaults(func=_cmd_run)
+    b = sub.add_parser("bench", help="run every benchmark config (configs/bench*.yaml); bench.json and bench.md")
+    b.add_argument("--quick", action="store_true", help="tiny sizes (smoke run)")
+    b.add_argument("--out", default=None, help="write here instead of runs/bench/<timestamp>/")
+    b.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
+    b.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these benchmarks (config stems)")
+    b.add_argument("--configs", default="configs", help="folder with the bench*.yaml configs (default: configs)")
+    b.add_argument("--runs-root", default="runs", help="parent folder of timestamped runs (default: runs)")
+    b.add_argument("--experiments", default=None, help="folder with the runners (default: beside configs/)")
+    b.set_defaults(func=_cmd_bench)
     ls = sub.add_parser("list", help="list the experiment configs")
     ls.add_argument("--configs", default="configs")
     ls.set_defaults(func=_cmd_list)

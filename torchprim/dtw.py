@@ -59,9 +59,15 @@ def _check_pair(reference: Tensor, observed: Tensor):
 
 
 def pairwise_cost(reference: Tensor, observed: Tensor, squared: bool = False) -> Tensor:
-    """``c_ij = |R_i - v_j|`` (or squared): ``(..., r, D), (..., v, D) -> (..., r, v)``."""
-    diff = reference.unsqueeze(-2) - observed.unsqueeze(-3)  # (..., r, v, D)
-    d2 = diff.pow(2).sum(-1)
+    """``c_ij = |R_i - v_j|`` (or squared): ``(..., r, D), (..., v, D) -> (..., r, v)``.
+
+    Accumulated one coordinate at a time, so the peak memory is a few ``(..., r, v)`` arrays, not
+    the ``(..., r, v, D)`` differences (600 MB for 100 pairs of 500 x 3 samples); exact and
+    differentiable (soft-DTW's gradient flows through it)."""
+    d2 = None
+    for k in range(reference.shape[-1]):
+        term = (reference[..., :, None, k] - observed[..., None, :, k]) ** 2  # (..., r, v)
+        d2 = term if d2 is None else d2 + term
     return d2 if squared else d2.clamp_min(0.0).sqrt()
 
 
@@ -72,7 +78,8 @@ def _diagonals(r: int, v: int, device):
         yield i, k - i
 
 
-def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_path: bool = True) -> DTWResult:
+def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_path: bool = True,
+        squared: bool = False) -> DTWResult:
     """Multi-dimensional DTW of ``observed`` against ``reference`` with the warping path.
 
     Args:
@@ -80,13 +87,16 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         open_end: align the (partial) observation with the start of the reference only: the path
             ends at ``(argmin_i D_{i,v}, v)`` instead of ``(r, v)``.
         return_path: also return the paths (the phase vectors never need them).
+        squared: match on squared Euclidean costs (the convention of e.g. dtaidistance, whose
+            distance is the square root of this one's).
 
     Returns:
-        :class:`DTWResult`.  ``distance`` is the accumulated Euclidean cost along the path.
+        :class:`DTWResult`.  ``distance`` is the accumulated (squared, with ``squared``) Euclidean
+        cost along the path.
     """
     a, b = _check_pair(reference, observed)
     batch, r, v = a.shape[:-2], a.shape[-2], b.shape[-2]
-    C = pairwise_cost(a, b).reshape((-1, r, v))  # (B, r, v)
+    C = pairwise_cost(a, b, squared=squared).reshape((-1, r, v))  # (B, r, v)
     Bn = C.shape[0]
     inf = torch.tensor(float("inf"), dtype=C.dtype, device=C.device)
     D = torch.full((Bn, r + 1, v + 1), float("inf"), dtype=C.dtype, device=C.device)

@@ -35,6 +35,7 @@ __all__ = [
     # conditioning and evidence
     "condition",
     "marginal_log_likelihood",
+    "lowrank_marginal_log_likelihood",
     "condition_with_evidence",
     "conditional",
     "ConditionalFactors",
@@ -382,6 +383,48 @@ def marginal_log_likelihood(
     """
     Hmu, L, _ = _innovation(mean, cov, H, index, noise, noise_cov, need_gain=False)
     return _whiten(Hmu, L, y)[1]
+
+
+def lowrank_marginal_log_likelihood(mean: Tensor, scale_tril: Tensor, y: Tensor, H: Tensor, noise: Tensor) -> Tensor:
+    """``log N(y; H mu, H Sigma H^T + diag(r))`` without the ``m x m`` observation covariance.
+
+    For ``m`` observations of an ``n``-dimensional latent with ``m > n`` (a ProMP's ``T * D``
+    samples of ``D * N`` weights) the matrix determinant lemma and Woodbury's identity reduce the
+    work to ``n x n``: with ``Sigma = S S^T``, ``G = diag(r)^{-1/2} H S`` and ``M = I + G^T G``,
+    ``log|C| = sum log r + log|M|`` and ``e^T C^{-1} e = |u - G a|^2 + |a|^2`` where
+    ``u = diag(r)^{-1/2} e``, ``a = M^{-1} G^T u`` by the Cholesky factor of ``M`` (no inverse is
+    formed; the sum of squares avoids cancellation at small noise).
+
+    Args:
+        mean: ``(..., n)``; scale_tril: ``(..., n, n)`` (a Cholesky factor of ``Sigma``).
+        y: ``(..., m)``; H: ``(..., m, n)``; noise: ``(..., m)`` variances ``r > 0``.
+
+    Returns:
+        ``(...)`` log-densities, equal to :func:`marginal_log_likelihood` with ``noise``.
+    """
+    r = torch.as_tensor(noise, dtype=mean.dtype, device=mean.device)
+    if not bool((r > 0).all()):
+        raise ValueError("lowrank_marginal_log_likelihood needs noise variances > 0 (use marginal_log_likelihood)")
+    y = torch.as_tensor(y, dtype=mean.dtype, device=mean.device)
+    if y.shape[-1] != H.shape[-2] or r.shape[-1] != H.shape[-2] or mean.shape[-1] != H.shape[-1]:
+        raise ValueError(f"need y (..., m), H (..., m, n), noise (..., m), mean (..., n); given {tuple(y.shape)}, "
+                         f"{tuple(H.shape)}, {tuple(r.shape)}, {tuple(mean.shape)}")
+    if not bool(torch.isfinite(y).all()):
+        raise ValueError("observation y contains NaN or inf")
+    isr = r.rsqrt()  # (..., m)
+    G = isr.unsqueeze(-1) * (H @ scale_tril)  # (..., m, n)
+    n = G.shape[-1]
+    M = G.transpose(-1, -2) @ G + torch.eye(n, dtype=G.dtype, device=G.device)  # (..., n, n)
+    K = torch.linalg.cholesky(M)  # M >= I: always positive definite
+    u = isr * (y - (H @ mean.unsqueeze(-1)).squeeze(-1))  # (..., m)
+    # u^T (I + G G^T)^{-1} u = |u - G a|^2 + |a|^2 with a = M^{-1} G^T u: a sum of squares, free of
+    # the cancellation in |u|^2 - |K^{-1} G^T u|^2 when the noise is small against H Sigma H^T
+    a = torch.cholesky_solve(G.transpose(-1, -2) @ u.unsqueeze(-1), K)  # (..., n, 1)
+    res = u - (G @ a).squeeze(-1)  # (..., m)
+    quad = (res * res).sum(-1) + (a.squeeze(-1) ** 2).sum(-1)
+    logdet = torch.log(r).sum(-1) + 2.0 * torch.log(torch.diagonal(K, dim1=-2, dim2=-1)).sum(-1)
+    m = G.shape[-2]
+    return -0.5 * (quad + logdet + m * math.log(2 * math.pi))
 
 
 def _as_index(idx, n: int, what: str, device) -> Tensor:

@@ -394,6 +394,10 @@ class ProMP(BatchedState):
         _check_broadcast(_check_broadcast(self.batch_shape, z.shape[:-1], "z"), y.shape[:-2], "trajectories (..., T, D)")
         H = self.features(z)  # (..., T*D, D*N)
         noise = self.noise_var.unsqueeze(-2).expand(self.noise_var.shape[:-1] + (t, self.n_dof))  # (..., T, D)
+        if t * self.n_dof > self.n_weights and bool((self.noise_var > 0).all()):
+            # more samples than weights: Woodbury / determinant lemma in weight space, never the
+            # (T*D) x (T*D) covariance of the whole trajectory
+            return G.lowrank_marginal_log_likelihood(self.mean, self.scale_tril, y.flatten(-2), H, noise.flatten(-2))
         return G.marginal_log_likelihood(
             self.mean, self.covariance, y.flatten(-2), H=H, noise=noise.flatten(-2)
         )

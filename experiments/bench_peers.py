@@ -1,0 +1,364 @@
+"""torchprim against the NumPy peer libraries, in one process, on the same data (the ``bench`` extra).
+
+For every operation the results are checked to agree first (or, where the libraries' models
+differ -- their own basis functions, their own EM -- to solve the same task equally well), then
+timed: medians of ``repeats`` calls after one warm-up, at the papers' sizes and 100x larger.
+
+* DTW (paper 004's phase estimation): ``torchprim.dtw(squared=True)`` against
+  ``dtaidistance.dtw_ndim.distance_fast`` (C); the distances agree to 1e-9 (dtaidistance reports
+  the square root of the accumulated squared cost).  One pair of 500 x 3 samples, and 100 pairs
+  (torchprim batched in one call, dtaidistance in a loop).
+* GMM EM (papers 001, 003): ``torchprim.GaussianMixture`` against scikit-learn's
+  ``GaussianMixture`` and ``gmr.GMM.from_samples``, from the same initial means, to convergence;
+  checked: the same optimum (mean log-likelihood per sample within 1e-6 of scikit-learn's,
+  component means within 1e-4).  500 x 4 (K = 5) and 50,000 x 4.
+* GMR (paper 003): ``GaussianMixture.regressor`` against ``gmr.GMM.predict`` with the same mixture;
+  agree to 1e-9.  One query (the per-step control call: p50 / p99 latency) and 10,000 queries.
+* ProMP (papers 000, 001): ``torchprim.ProMP`` against ``movement_primitives.promp.ProMP``
+  (fit: its EM; conditioning on a via-point; sampling) and MP_PyTorch's ProMP (fit: the
+  least-squares weights of every demonstration, batched in torch, without the distribution),
+  7 DoFs, 20 bases, 150 steps; 48, 480 and 4,800 demonstrations (movement_primitives' EM is not
+  run above ``peer_promp_max_demos``: ~5 min at 4,800); checked: the mean trajectories follow the
+  demonstrations' mean, both conditioned means pass through the via-point.
+* DMP (papers 002, 004): ``torchprim.DMP`` against ``movement_primitives.dmp.DMP``: imitation of
+  one 7-DoF demonstration (20 bases, 150 steps) and the open-loop rollout; 1 and 100 rollouts
+  (torchprim batched, the peer in a loop); checked: both reproduce the demonstration.
+
+Ratios are torchprim / peer (below 1: torchprim is faster).  The table is written as
+``results.md`` / ``.csv`` and in ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import time
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+
+import torchprim as tp
+from torchprim.outputs import RunResult
+
+from _common import median, peak_memory_mb, time_call
+
+PEERS = ("dtaidistance", "sklearn", "gmr", "movement_primitives", "mp_pytorch")
+D64 = torch.float64
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    seed: int = 0
+    repeats: int = 7
+    dtw_len: int = 500
+    dtw_pairs: int = 100
+    gmm_n: int = 500
+    gmm_scale: int = 100  # the large GMM has gmm_n * gmm_scale samples
+    gmm_k: int = 5
+    gmr_queries: int = 10000
+    latency_calls: int = 2000
+    promp_demos: int = 48
+    promp_scale: int = 100
+    peer_promp_max_demos: int = 480  # the peer's ProMP EM is not run above this (minutes)
+    n_dof: int = 7
+    n_basis: int = 20
+    n_steps: int = 150
+    dmp_rollouts: int = 100
+
+    def __post_init__(self):
+        for name in ("repeats", "dtw_len", "dtw_pairs", "gmm_n", "gmm_scale", "gmm_k", "gmr_queries", "latency_calls",
+                     "promp_demos", "promp_scale", "peer_promp_max_demos", "n_dof", "n_basis", "n_steps", "dmp_rollouts"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive int; given {getattr(self, name)!r}")
+        if self.gmm_n < 5 * self.gmm_k:
+            raise ValueError(f"gmm_n must be >= 5 gmm_k; given {self.gmm_n}, {self.gmm_k}")
+
+
+QUICK = {"repeats": 2, "dtw_len": 60, "dtw_pairs": 4, "gmm_n": 100, "gmm_scale": 4, "gmr_queries": 200,
+         "latency_calls": 50, "promp_demos": 8, "promp_scale": 4, "peer_promp_max_demos": 16, "n_steps": 40, "dmp_rollouts": 4}
+
+
+def missing_peers() -> List[str]:
+    """The peer libraries (``pip install -e .[bench]``) that are not installed."""
+    return [p for p in PEERS if importlib.util.find_spec(p) is None]
+
+
+def _row(op: str, size: str, ours: List[float], peer: str, theirs: List[float], check: str) -> dict:
+    a, b = median(ours), median(theirs)
+    return {"operation": op, "size": size, "torchprim_ms": 1e3 * a, "peer": peer, "peer_ms": 1e3 * b,
+            "ratio": a / b, "check": check}
+
+
+_BASELINE: Dict[str, Optional[float]] = {}
+
+
+def _peak(fn: Callable[[], object], kind: str) -> Optional[float]:
+    """Peak memory (MB) of one call, less what a trivial call of the same library adds in a fresh
+    forked process (torch's first op there allocates ~15 MB of its own)."""
+    if kind not in _BASELINE:
+        trivial = (lambda: torch.ones(8, dtype=D64).sum()) if kind == "torch" else (lambda: np.ones(8).sum())
+        _BASELINE[kind] = peak_memory_mb(trivial)
+    got, base = peak_memory_mb(fn), _BASELINE[kind]
+    return None if got is None or base is None else max(0.0, got - base)
+
+
+def _memory(row: dict, ours: Callable[[], object], peer: Optional[Callable[[], object]] = None) -> dict:
+    """Add the peak memory (MB) one call adds, for torchprim and (when given) the NumPy peer."""
+    return {**row, "torchprim_peak_mb": _peak(ours, "torch"), "peer_peak_mb": _peak(peer, "numpy") if peer else None}
+
+
+def _latency(fn: Callable[[], object], n: int) -> Dict[str, float]:
+    fn()
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return {"p50_us": 1e6 * float(np.percentile(ts, 50)), "p99_us": 1e6 * float(np.percentile(ts, 99))}
+
+
+def bench_dtw(cfg: Config, rng) -> List[dict]:
+    from dtaidistance import dtw_ndim
+
+    rows = []
+    A = rng.standard_normal((cfg.dtw_pairs, cfg.dtw_len, 3)).cumsum(1) * 0.05
+    B = rng.standard_normal((cfg.dtw_pairs, cfg.dtw_len, 3)).cumsum(1) * 0.05
+    tA, tB = torch.as_tensor(A), torch.as_tensor(B)
+    ours = torch.sqrt(tp.dtw(tA, tB, squared=True, return_path=False).distance).numpy()
+    theirs = np.array([dtw_ndim.distance_fast(A[i], B[i]) for i in range(cfg.dtw_pairs)])
+    err = float(np.abs(ours - theirs).max())
+    if err > 1e-9 * max(1.0, float(np.abs(theirs).max())):
+        raise RuntimeError(f"DTW distances disagree with dtaidistance by {err}")
+    chk = f"max |diff| {err:.1e}"
+    r = cfg.repeats
+    rows.append(_row("DTW distance, one pair", f"{cfg.dtw_len} x 3", time_call(
+        lambda: tp.dtw(tA[0], tB[0], squared=True, return_path=False), r), "dtaidistance (C)",
+        time_call(lambda: dtw_ndim.distance_fast(A[0], B[0]), r), chk))
+    ours_b = lambda: tp.dtw(tA, tB, squared=True, return_path=False)
+    peer_b = lambda: [dtw_ndim.distance_fast(A[i], B[i]) for i in range(cfg.dtw_pairs)]
+    rows.append(_memory(_row("DTW distance, batch", f"{cfg.dtw_pairs} pairs x {cfg.dtw_len} x 3", time_call(ours_b, r),
+                             "dtaidistance (C), loop", time_call(peer_b, r), chk), ours_b, peer_b))
+    return rows
+
+
+def _blobs(rng, n: int, k: int, d: int = 4):
+    centres = rng.uniform(-5, 5, (k, d))
+    lab = rng.integers(0, k, n)
+    return centres[lab] + 0.5 * rng.standard_normal((n, d)), centres
+
+
+def _match(m_ref: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``m`` reordered so that each row is the nearest to the corresponding row of ``m_ref``."""
+    return m[np.argmin(((m_ref[:, None] - m[None]) ** 2).sum(-1), axis=1)]
+
+
+def bench_gmm(cfg: Config, rng) -> List[dict]:
+    from gmr import GMM
+    from sklearn.mixture import GaussianMixture as SkGMM
+
+    rows = []
+    for n in (cfg.gmm_n, cfg.gmm_n * cfg.gmm_scale):
+        X, centres = _blobs(rng, n, cfg.gmm_k)
+        init = centres + 0.3 * rng.standard_normal(centres.shape)
+        tX, tinit = torch.as_tensor(X), torch.as_tensor(init)
+
+        def ours():
+            return tp.GaussianMixture(cfg.gmm_k, 4, tol=1e-10, max_iter=300, reg_covar=1e-6, dtype=D64).fit(
+                tX, init_means=tinit, warn_not_converged=False)
+
+        def sk():
+            return SkGMM(cfg.gmm_k, tol=1e-10, max_iter=300, reg_covar=1e-6, means_init=init, random_state=0).fit(X)
+
+        g, s = ours(), sk()
+        ll_ours, ll_sk = float(g.score(tX).mean()), float(s.score(X))
+        dm = float(np.abs(_match(s.means_, g.means.numpy()) - s.means_).max())
+        if abs(ll_ours - ll_sk) > 1e-6 * max(1.0, abs(ll_sk)) or dm > 1e-4:
+            raise RuntimeError(f"GMM EM disagrees with scikit-learn: mean log-lik {ll_ours} vs {ll_sk}, means {dm}")
+        chk = f"log-lik diff {abs(ll_ours - ll_sk):.1e}, means {dm:.1e}"
+        large = n != cfg.gmm_n
+        r = max(2, cfg.repeats // 2) if large else cfg.repeats
+        t_ours = time_call(ours, r)
+        row = _row("GMM EM to convergence", f"{n} x 4, K = {cfg.gmm_k}", t_ours, "scikit-learn", time_call(sk, r), chk)
+        rows.append(_memory(row, ours, sk) if large else row)
+
+        def gm():
+            # gmr's EM has no initial means: k-means++-free random init from its own seed; timed as is
+            return GMM(cfg.gmm_k, random_state=0).from_samples(X, n_iter=300, init_params="kmeans++")
+
+        gg = gm()  # for its likelihood (timed separately below)
+        ll_gmr = float(np.mean(np.log(np.maximum(gg.to_probability_density(X), 1e-300))))
+        # gmr's NumPy EM takes ~50 s at 50,000 samples: one timed call there (no first-call costs)
+        t_gmr = time_call(gm, 1, warmup=0) if large else time_call(gm, r)
+        rows.append(_row("GMM EM to convergence", f"{n} x 4, K = {cfg.gmm_k}", t_ours, "gmr", t_gmr,
+                         f"gmr's own init; its mean log-lik {ll_gmr:.4f} vs ours {ll_ours:.4f}"))
+    return rows
+
+
+def bench_gmr(cfg: Config, rng) -> tuple:
+    from gmr import GMM
+
+    X, centres = _blobs(rng, cfg.gmm_n, cfg.gmm_k)
+    g = tp.GaussianMixture(cfg.gmm_k, 4, dtype=D64).fit(torch.as_tensor(X), init_means=torch.as_tensor(centres),
+                                                       warn_not_converged=False)
+    peer = GMM(cfg.gmm_k, priors=g.weights.numpy(), means=g.means.numpy(), covariances=g.covariances.numpy())
+    q = rng.uniform(-5, 5, (cfg.gmr_queries, 1))
+    tq = torch.as_tensor(q)
+    reg = g.regressor([0], [1, 2, 3])  # cached factorisations for the per-step call
+    ours = reg(tq)[0].numpy()
+    theirs = peer.predict(np.array([0]), q)
+    err = float(np.abs(ours - theirs).max())
+    if err > 1e-9:
+        raise RuntimeError(f"GMR disagrees with gmr by {err}")
+    chk = f"max |diff| {err:.1e}"
+    r = cfg.repeats
+    one, one_np = tq[:1], q[:1]
+    rows = [_row("GMR, one query (control step)", f"K = {cfg.gmm_k}, 1 -> 3", time_call(lambda: reg(one), r),
+                 "gmr", time_call(lambda: peer.predict(np.array([0]), one_np), r), chk),
+            _row("GMR, batch", f"{cfg.gmr_queries} queries", time_call(lambda: reg(tq), r), "gmr",
+                 time_call(lambda: peer.predict(np.array([0]), q), r), chk)]
+    lat = {"torchprim": _latency(lambda: reg(one), cfg.latency_calls),
+           "gmr": _latency(lambda: peer.predict(np.array([0]), one_np), cfg.latency_calls)}
+    return rows, lat
+
+
+def _demos(rng, n: int, cfg: Config):
+    t = np.linspace(0, 1, cfg.n_steps)
+    amp = 1 + 0.1 * rng.standard_normal((n, 1, cfg.n_dof))
+    phase = 0.2 * rng.standard_normal((n, 1, cfg.n_dof))
+    return t, amp * np.sin(2 * np.pi * t[None, :, None] + phase)  # (n, T, D)
+
+
+def bench_promp(cfg: Config, rng) -> tuple:
+    from movement_primitives.promp import ProMP as PeerProMP
+
+    rows, lat = [], {}
+    sizes = sorted({cfg.promp_demos, cfg.promp_demos * 10, cfg.promp_demos * cfg.promp_scale})
+    for n in sizes:
+        t, Y = _demos(rng, n, cfg)
+        tY = torch.as_tensor(Y)
+        Ts = np.repeat(t[None], n, 0)
+        z = tp.phase_grid(cfg.n_steps, dtype=D64)
+        ours = lambda: tp.ProMP(cfg.n_dof, cfg.n_basis, dtype=D64).fit(tY)
+        peer = lambda: PeerProMP(cfg.n_dof, cfg.n_basis).imitate(Ts, Y)
+        pm = ours()
+        target = Y.mean(0)
+        e_ours = float(np.sqrt(((pm.mean_trajectory(z).numpy() - target) ** 2).mean()))
+        size = f"{n} demos x {cfg.n_steps} x {cfg.n_dof}, {cfg.n_basis} bases"
+        r = cfg.repeats if n == cfg.promp_demos else 2
+        rows.append(_mp_pytorch_fit(cfg, t, tY, ours, e_ours, size, r))
+        if n > cfg.peer_promp_max_demos:  # the peer's EM is linear in the demos: ~5 min at 4,800
+            if e_ours > 0.05:  # 5 % of the unit amplitude
+                raise RuntimeError(f"the ProMP mean misses the demonstrations' mean by {e_ours}")
+            rows.append({**_memory(_row("ProMP fit", size, time_call(ours, r), "movement_primitives (EM)", [float("nan")], ""),
+                                   ours),
+                         "peer_ms": None, "ratio": None,
+                         "check": f"peer not run above {cfg.peer_promp_max_demos} demos (its EM is linear in the "
+                                  f"demos, see the 10x row); ours {e_ours:.1e}"})
+            continue
+        pp = PeerProMP(cfg.n_dof, cfg.n_basis)
+        pp.imitate(Ts, Y)
+        e_peer = float(np.sqrt(((pp.mean_trajectory(t) - target) ** 2).mean()))
+        if e_ours > 0.05 or e_peer > 0.05:  # 5 % of the unit amplitude
+            raise RuntimeError(f"a ProMP mean misses the demonstrations' mean: torchprim {e_ours}, peer {e_peer}")
+        chk = f"mean-trajectory RMSE: ours {e_ours:.1e}, peer {e_peer:.1e}"
+        # NumPy has no first-call costs to warm up; the peer's EM at 10x takes ~30 s: one timed call
+        t_peer = time_call(peer, r, warmup=0) if n == cfg.promp_demos else time_call(peer, 1, warmup=0)
+        rows.append(_row("ProMP fit", size, time_call(ours, r), "movement_primitives (EM)", t_peer, chk))
+        if n != cfg.promp_demos:
+            continue
+        y_via = target[cfg.n_steps // 2] + 0.2
+        zo, yo = z[cfg.n_steps // 2: cfg.n_steps // 2 + 1], torch.as_tensor(y_via)[None]
+        cond = lambda: pm.condition(zo, yo, noise=1e-6)
+        pcond = lambda: pp.condition_position(y_via, y_cov=1e-6 * np.eye(cfg.n_dof), t=t[cfg.n_steps // 2], t_max=1.0)
+        c_ours = cond().mean_trajectory(z)[cfg.n_steps // 2].numpy()
+        # the peer normalises its basis over the time points it is given: evaluate on the full grid
+        c_peer = pcond().mean_trajectory(t)[cfg.n_steps // 2]
+        err = max(float(np.abs(c_ours - y_via).max()), float(np.abs(c_peer - y_via).max()))
+        if err > 1e-3:
+            raise RuntimeError(f"a conditioned ProMP misses the via-point by {err}")
+        rows.append(_row("ProMP condition on a via-point", f"{cfg.n_dof} DoFs, {cfg.n_basis} bases", time_call(cond, r),
+                         "movement_primitives", time_call(pcond, r), f"via-point error <= {err:.1e}"))
+        rows.append(_row("ProMP sample 100 trajectories", f"{cfg.n_steps} x {cfg.n_dof}", time_call(
+            lambda: pm.sample(100, z, generator=torch.Generator().manual_seed(0)), r), "movement_primitives",
+            time_call(lambda: pp.sample_trajectories(t, 100, np.random.RandomState(0)), r), "distributions checked above"))
+        lat = {"torchprim": _latency(cond, cfg.latency_calls), "movement_primitives": _latency(pcond, cfg.latency_calls)}
+    return rows, lat
+
+
+def _mp_pytorch_fit(cfg: Config, t, tY, ours, e_ours: float, size: str, r: int) -> dict:
+    """MP_PyTorch's ProMP (torch, batched): least-squares weights of every demonstration."""
+    from mp_pytorch.mp import MPFactory
+
+    times = torch.as_tensor(np.repeat(t[None], tY.shape[0], 0))
+    mp = MPFactory.init_mp(mp_type="promp", num_dof=cfg.n_dof, tau=1.0, dtype=D64,
+                           mp_args={"num_basis": cfg.n_basis, "basis_bandwidth_factor": 2, "num_basis_outside": 0})
+    fit = lambda: mp.learn_mp_params_from_trajs(times, tY)
+    mp.update_inputs(times=times, params=fit()["params"])
+    e_peer = float(torch.sqrt(((mp.get_traj_pos().mean(0) - tY.mean(0)) ** 2).mean()))
+    if e_ours > 0.05 or e_peer > 0.05:
+        raise RuntimeError(f"a ProMP mean misses the demonstrations' mean: torchprim {e_ours}, MP_PyTorch {e_peer}")
+    return _row("ProMP fit", size, time_call(ours, r), "MP_PyTorch (per-demo weights only)", time_call(fit, r),
+                f"mean-trajectory RMSE: ours {e_ours:.1e}, peer {e_peer:.1e}")
+
+
+def bench_dmp(cfg: Config, rng) -> List[dict]:
+    from movement_primitives.dmp import DMP as PeerDMP
+
+    # point-to-point movements (a minimum-jerk reach plus a wiggle): what a DMP is made for
+    t = np.linspace(0, 1, cfg.n_steps)
+    s_mj = 10 * t**3 - 15 * t**4 + 6 * t**5
+    goal = 0.5 + 0.1 * rng.standard_normal((cfg.dmp_rollouts, 1, cfg.n_dof))
+    Y = goal * s_mj[None, :, None] + 0.05 * np.sin(2 * np.pi * t)[None, :, None]
+    dt = 1.5 / (cfg.n_steps - 1)
+    T = np.arange(cfg.n_steps) * dt
+    tY = torch.as_tensor(Y)
+    ours_fit = lambda: tp.DMP(cfg.n_dof, cfg.n_basis, "ijspeert", alpha=25.0, beta=6.25, dtype=D64).fit(tY[0], dt)
+    peer = PeerDMP(cfg.n_dof, execution_time=T[-1], dt=dt, n_weights_per_dim=cfg.n_basis)
+    peer_fit = lambda: peer.imitate(T, Y[0])
+    d = ours_fit()
+    peer_fit()
+    peer.configure(start_y=Y[0, 0], goal_y=Y[0, -1])
+    x, *_ = d.rollout(steps=cfg.n_steps, dt=dt)
+    _, yp = peer.open_loop()
+    e_ours = float(np.sqrt(((x.detach().numpy() - Y[0]) ** 2).mean()))
+    e_peer = float(np.sqrt(((yp[: cfg.n_steps] - Y[0]) ** 2).mean()))
+    if e_ours > 0.02 or e_peer > 0.02:  # 4 % of the 0.5 amplitude
+        raise RuntimeError(f"a DMP does not reproduce its demonstration: torchprim {e_ours}, peer {e_peer}")
+    chk = f"reproduction RMSE: ours {e_ours:.1e}, peer {e_peer:.1e}"
+    r = cfg.repeats
+    rows = [_row("DMP imitate", f"1 demo x {cfg.n_steps} x {cfg.n_dof}, {cfg.n_basis} bases", time_call(ours_fit, r),
+                 "movement_primitives", time_call(peer_fit, r), chk)]
+    with torch.no_grad():
+        rows.append(_row("DMP rollout", f"1 x {cfg.n_steps} steps", time_call(lambda: d.rollout(steps=cfg.n_steps, dt=dt), r),
+                         "movement_primitives (rk4, Cython)", time_call(peer.open_loop, r), chk))
+        x0, g = tY[:, 0], tY[:, -1]
+        ours_b = lambda: d.rollout(x0, g, steps=cfg.n_steps, dt=dt)
+        peer_b = lambda: [(peer.configure(start_y=Y[i, 0], goal_y=Y[i, -1]), peer.open_loop()) for i in range(cfg.dmp_rollouts)]
+        rows.append(_memory(_row("DMP rollout, batch", f"{cfg.dmp_rollouts} starts / goals", time_call(ours_b, r),
+                                 "movement_primitives, loop", time_call(peer_b, max(2, r // 2)), chk), ours_b, peer_b))
+    return rows
+
+
+def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
+    missing = missing_peers()
+    if missing:
+        raise ValueError(f"the peer libraries {missing} are not installed: pip install -e '.[bench]'")
+    torch.set_num_threads(torch.get_num_threads())
+    rng = np.random.default_rng(cfg.seed)
+    rows = bench_dtw(cfg, rng) + bench_gmm(cfg, rng)
+    r_gmr, lat_gmr = bench_gmr(cfg, rng)
+    r_promp, lat_promp = bench_promp(cfg, rng)
+    rows += r_gmr + r_promp + bench_dmp(cfg, rng)
+    import platform
+
+    metrics = {"latency_one_call": {"GMR one query": lat_gmr, "ProMP conditioning": lat_promp},
+               "machine": {"python": platform.python_version(), "torch": torch.__version__,
+                           "threads": torch.get_num_threads(), "processor": platform.processor() or platform.machine()},
+               "slower_than_peer": [f"{r['operation']} ({r['size']}) vs {r['peer']}: {r['ratio']:.2f}x" for r in rows
+                                    if r["ratio"] is not None and r["ratio"] > 1.0]}
+    for r in rows:
+        r.setdefault("torchprim_peak_mb", None)
+        r.setdefault("peer_peak_mb", None)
+    return RunResult(metrics, rows, columns=["operation", "size", "torchprim_ms", "peer", "peer_ms", "ratio",
+                                             "torchprim_peak_mb", "peer_peak_mb", "check"])

@@ -1,0 +1,46 @@
+"""The peer benchmark's agreement checks at tiny sizes (the peers come with the bench extra).
+
+Each ``bench_*`` raises when torchprim and the peer disagree, so running them is the test; the
+rows must carry both timings and a ratio."""
+
+import numpy as np
+import pytest
+
+import bench_peers as bp  # imports the peers only inside the benchmarks
+
+pytestmark = pytest.mark.skipif(bool(bp.missing_peers()), reason=f"peer libraries (bench extra) missing: {bp.missing_peers()}")
+
+TINY = bp.Config(repeats=1, dtw_len=40, dtw_pairs=3, gmm_n=60, gmm_scale=2, gmr_queries=50, latency_calls=5,
+                 promp_demos=10, promp_scale=2, peer_promp_max_demos=10, n_steps=40, dmp_rollouts=3)
+
+
+def _valid(rows):
+    assert rows
+    for r in rows:
+        assert r["torchprim_ms"] > 0 and r["check"]
+        if r["peer_ms"] is not None:
+            assert r["peer_ms"] > 0 and r["ratio"] == pytest.approx(r["torchprim_ms"] / r["peer_ms"])
+
+
+def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn():
+    rng = np.random.default_rng(0)
+    _valid(bp.bench_dtw(TINY, rng))
+    _valid(bp.bench_gmm(TINY, rng))
+
+
+def test_gmr_promp_and_dmp_agree_with_gmr_and_movement_primitives():
+    rng = np.random.default_rng(1)
+    rows, lat = bp.bench_gmr(TINY, rng)
+    _valid(rows)
+    assert lat["torchprim"]["p99_us"] >= lat["torchprim"]["p50_us"] > 0
+    rows, lat = bp.bench_promp(TINY, rng)
+    _valid(rows)
+    assert rows[-1]["peer_ms"] is None  # the large fit: the peer is not run above peer_promp_max_demos
+    _valid(bp.bench_dmp(TINY, rng))
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="positive int"):
+        bp.Config(repeats=0)
+    with pytest.raises(ValueError, match="gmm_n"):
+        bp.Config(gmm_n=10, gmm_k=5)

@@ -54,13 +54,17 @@ def _status_kb(key: str) -> int:
     raise KeyError(key)
 
 
-def peak_memory_mb(fn: Callable[[], object]):
+def peak_memory_mb(fn: Callable[[], object], timeout: float = 600.0):
     """Peak resident memory (MB) that one call of ``fn`` adds, measured in a forked child process
     (Linux: the child resets its high-water mark through ``/proc/self/clear_refs``, runs ``fn``
     single-threaded -- torch's thread pool does not survive a fork -- and reports ``VmHWM`` minus
     its starting ``VmRSS``).  ``None`` where this is unsupported.  Counts torch's and NumPy's
-    allocations alike, unlike ``tracemalloc``."""
+    allocations alike, unlike ``tracemalloc``; heap pages the parent already holds are reused
+    without counting, so small allocations read low.  An error in ``fn`` is raised here; a child
+    that does not answer within ``timeout`` s is killed (``None``)."""
     import os
+    import select
+    import signal
 
     if not hasattr(os, "fork") or not os.path.exists("/proc/self/clear_refs"):
         return None
@@ -77,10 +81,20 @@ def peak_memory_mb(fn: Callable[[], object]):
             fn()
             os.write(w, f"{(_status_kb('VmHWM') - base) / 1024:.3f}".encode())
             code = 0
+        except BaseException as e:  # report it to the parent
+            os.write(w, f"error: {type(e).__name__}: {e}"[:500].encode())
         finally:
             os._exit(code)
     os.close(w)
-    data = os.read(r, 64)
+    ready, _, _ = select.select([r], [], [], timeout)
+    if not ready:  # a fork-unsafe runtime deadlocked the child
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        os.close(r)
+        return None
+    data = os.read(r, 512).decode()
     os.close(r)
     _, status = os.waitpid(pid, 0)
+    if data.startswith("error:"):
+        raise RuntimeError(f"the measured call failed in the child process: {data[7:]}")
     return float(data) if data and status == 0 else None

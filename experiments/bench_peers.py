@@ -168,14 +168,18 @@ def bench_gmm(cfg: Config, rng) -> List[dict]:
                 tX, init_means=tinit, warn_not_converged=False)
 
         def sk():
-            return SkGMM(cfg.gmm_k, tol=1e-10, max_iter=300, reg_covar=1e-6, means_init=init, random_state=0).fit(X)
+            # the same initial means; "random_from_data" keeps scikit-learn from running a k-means
+            # first (it would with the default init_params, even with means_init given)
+            return SkGMM(cfg.gmm_k, tol=1e-10, max_iter=300, reg_covar=1e-6, means_init=init, random_state=0,
+                         init_params="random_from_data").fit(X)
 
         g, s = ours(), sk()
         ll_ours, ll_sk = float(g.score(tX).mean()), float(s.score(X))
         dm = float(np.abs(_match(s.means_, g.means.numpy()) - s.means_).max())
         if abs(ll_ours - ll_sk) > 1e-6 * max(1.0, abs(ll_sk)) or dm > 1e-4:
             raise RuntimeError(f"GMM EM disagrees with scikit-learn: mean log-lik {ll_ours} vs {ll_sk}, means {dm}")
-        chk = f"log-lik diff {abs(ll_ours - ll_sk):.1e}, means {dm:.1e}"
+        chk = (f"log-lik diff {abs(ll_ours - ll_sk):.1e}, means {dm:.1e}; iterations: ours {int(g.fit_result.n_iter)}, "
+               f"scikit-learn {s.n_iter_}")
         large = n != cfg.gmm_n
         r = max(2, cfg.repeats // 2) if large else cfg.repeats
         t_ours = time_call(ours, r)
@@ -190,8 +194,9 @@ def bench_gmm(cfg: Config, rng) -> List[dict]:
         ll_gmr = float(np.mean(np.log(np.maximum(gg.to_probability_density(X), 1e-300))))
         # gmr's NumPy EM takes ~50 s at 50,000 samples: one timed call there (no first-call costs)
         t_gmr = time_call(gm, 1, warmup=0) if large else time_call(gm, r)
-        rows.append(_row("GMM EM to convergence", f"{n} x 4, K = {cfg.gmm_k}", t_ours, "gmr", t_gmr,
-                         f"gmr's own init; its mean log-lik {ll_gmr:.4f} vs ours {ll_ours:.4f}"))
+        rows.append({**_row("GMM EM to convergence", f"{n} x 4, K = {cfg.gmm_k}", t_ours, "gmr (own init and stopping)",
+                            t_gmr, f"not the same work: gmr's own init and stopping rule; its mean log-lik {ll_gmr:.4f} "
+                                   f"vs ours {ll_ours:.4f}"), "ratio": None})
     return rows
 
 
@@ -242,29 +247,32 @@ def bench_promp(cfg: Config, rng) -> tuple:
         ours = lambda: tp.ProMP(cfg.n_dof, cfg.n_basis, dtype=D64).fit(tY)
         peer = lambda: PeerProMP(cfg.n_dof, cfg.n_basis).imitate(Ts, Y)
         pm = ours()
-        target = Y.mean(0)
+        target, spread = Y.mean(0), Y.std(0).mean()
         e_ours = float(np.sqrt(((pm.mean_trajectory(z).numpy() - target) ** 2).mean()))
+        sd_ours = float(pm.marginal(z).variance.sqrt().mean())  # the distribution, not only its mean
         size = f"{n} demos x {cfg.n_steps} x {cfg.n_dof}, {cfg.n_basis} bases"
         r = cfg.repeats if n == cfg.promp_demos else 2
-        rows.append(_mp_pytorch_fit(cfg, t, tY, ours, e_ours, size, r))
+        t_ours = time_call(ours, r)  # timed once, shared by the rows of this size
+        rows.append(_mp_pytorch_fit(cfg, t, tY, t_ours, e_ours, size, r))
+        if e_ours > 0.05 or abs(sd_ours / spread - 1) > 0.25:  # 5 % of the unit amplitude; std within 25 %
+            raise RuntimeError(f"torchprim's ProMP misses the demonstrations: mean {e_ours}, std {sd_ours} vs {spread}")
         if n > cfg.peer_promp_max_demos:  # the peer's EM is linear in the demos: ~5 min at 4,800
-            if e_ours > 0.05:  # 5 % of the unit amplitude
-                raise RuntimeError(f"the ProMP mean misses the demonstrations' mean by {e_ours}")
-            rows.append({**_memory(_row("ProMP fit", size, time_call(ours, r), "movement_primitives (EM)", [float("nan")], ""),
-                                   ours),
+            rows.append({**_memory(_row("ProMP fit", size, t_ours, "movement_primitives (EM)", [float("nan")], ""), ours),
                          "peer_ms": None, "ratio": None,
                          "check": f"peer not run above {cfg.peer_promp_max_demos} demos (its EM is linear in the "
-                                  f"demos, see the 10x row); ours {e_ours:.1e}"})
+                                  f"demos, see the 10x row); ours: mean {e_ours:.1e}, std/data {sd_ours / spread:.2f}"})
             continue
         pp = PeerProMP(cfg.n_dof, cfg.n_basis)
         pp.imitate(Ts, Y)
         e_peer = float(np.sqrt(((pp.mean_trajectory(t) - target) ** 2).mean()))
-        if e_ours > 0.05 or e_peer > 0.05:  # 5 % of the unit amplitude
-            raise RuntimeError(f"a ProMP mean misses the demonstrations' mean: torchprim {e_ours}, peer {e_peer}")
-        chk = f"mean-trajectory RMSE: ours {e_ours:.1e}, peer {e_peer:.1e}"
+        sd_peer = float(np.sqrt(pp.var_trajectory(t)).mean())
+        if e_peer > 0.05 or abs(sd_peer / spread - 1) > 0.25:
+            raise RuntimeError(f"the peer's ProMP misses the demonstrations: mean {e_peer}, std {sd_peer} vs {spread}")
+        chk = (f"mean RMSE ours {e_ours:.1e}, peer {e_peer:.1e}; pointwise std / data std: ours {sd_ours / spread:.2f}, "
+               f"peer {sd_peer / spread:.2f}")
         # NumPy has no first-call costs to warm up; the peer's EM at 10x takes ~30 s: one timed call
         t_peer = time_call(peer, r, warmup=0) if n == cfg.promp_demos else time_call(peer, 1, warmup=0)
-        rows.append(_row("ProMP fit", size, time_call(ours, r), "movement_primitives (EM)", t_peer, chk))
+        rows.append(_row("ProMP fit", size, t_ours, "movement_primitives (EM)", t_peer, chk))
         if n != cfg.promp_demos:
             continue
         y_via = target[cfg.n_steps // 2] + 0.2
@@ -279,14 +287,19 @@ def bench_promp(cfg: Config, rng) -> tuple:
             raise RuntimeError(f"a conditioned ProMP misses the via-point by {err}")
         rows.append(_row("ProMP condition on a via-point", f"{cfg.n_dof} DoFs, {cfg.n_basis} bases", time_call(cond, r),
                          "movement_primitives", time_call(pcond, r), f"via-point error <= {err:.1e}"))
+        so = float(pm.sample(400, z, generator=torch.Generator().manual_seed(0)).std(0).mean())
+        sp = float(pp.sample_trajectories(t, 400, np.random.RandomState(0)).std(0).mean())
+        if abs(so / spread - 1) > 0.3 or abs(sp / spread - 1) > 0.3:
+            raise RuntimeError(f"ProMP samples do not spread like the demonstrations: ours {so}, peer {sp}, data {spread}")
         rows.append(_row("ProMP sample 100 trajectories", f"{cfg.n_steps} x {cfg.n_dof}", time_call(
             lambda: pm.sample(100, z, generator=torch.Generator().manual_seed(0)), r), "movement_primitives",
-            time_call(lambda: pp.sample_trajectories(t, 100, np.random.RandomState(0)), r), "distributions checked above"))
+            time_call(lambda: pp.sample_trajectories(t, 100, np.random.RandomState(0)), r),
+            f"sample std / data std: ours {so / spread:.2f}, peer {sp / spread:.2f}"))
         lat = {"torchprim": _latency(cond, cfg.latency_calls), "movement_primitives": _latency(pcond, cfg.latency_calls)}
     return rows, lat
 
 
-def _mp_pytorch_fit(cfg: Config, t, tY, ours, e_ours: float, size: str, r: int) -> dict:
+def _mp_pytorch_fit(cfg: Config, t, tY, t_ours: List[float], e_ours: float, size: str, r: int) -> dict:
     """MP_PyTorch's ProMP (torch, batched): least-squares weights of every demonstration."""
     from mp_pytorch.mp import MPFactory
 
@@ -298,7 +311,7 @@ def _mp_pytorch_fit(cfg: Config, t, tY, ours, e_ours: float, size: str, r: int) 
     e_peer = float(torch.sqrt(((mp.get_traj_pos().mean(0) - tY.mean(0)) ** 2).mean()))
     if e_ours > 0.05 or e_peer > 0.05:
         raise RuntimeError(f"a ProMP mean misses the demonstrations' mean: torchprim {e_ours}, MP_PyTorch {e_peer}")
-    return _row("ProMP fit", size, time_call(ours, r), "MP_PyTorch (per-demo weights only)", time_call(fit, r),
+    return _row("ProMP fit", size, t_ours, "MP_PyTorch (per-demo weights only)", time_call(fit, r),
                 f"mean-trajectory RMSE: ours {e_ours:.1e}, peer {e_peer:.1e}")
 
 
@@ -314,12 +327,13 @@ def bench_dmp(cfg: Config, rng) -> List[dict]:
     T = np.arange(cfg.n_steps) * dt
     tY = torch.as_tensor(Y)
     ours_fit = lambda: tp.DMP(cfg.n_dof, cfg.n_basis, "ijspeert", alpha=25.0, beta=6.25, dtype=D64).fit(tY[0], dt)
-    peer = PeerDMP(cfg.n_dof, execution_time=T[-1], dt=dt, n_weights_per_dim=cfg.n_basis)
+    # the same work on both sides: RK4 with one step per sample (the peer substeps at int_dt)
+    peer = PeerDMP(cfg.n_dof, execution_time=T[-1], dt=dt, int_dt=dt, n_weights_per_dim=cfg.n_basis)
     peer_fit = lambda: peer.imitate(T, Y[0])
     d = ours_fit()
     peer_fit()
     peer.configure(start_y=Y[0, 0], goal_y=Y[0, -1])
-    x, *_ = d.rollout(steps=cfg.n_steps, dt=dt)
+    x, *_ = d.rollout(steps=cfg.n_steps, dt=dt, integrator="rk4")
     _, yp = peer.open_loop()
     e_ours = float(np.sqrt(((x.detach().numpy() - Y[0]) ** 2).mean()))
     e_peer = float(np.sqrt(((yp[: cfg.n_steps] - Y[0]) ** 2).mean()))
@@ -330,10 +344,11 @@ def bench_dmp(cfg: Config, rng) -> List[dict]:
     rows = [_row("DMP imitate", f"1 demo x {cfg.n_steps} x {cfg.n_dof}, {cfg.n_basis} bases", time_call(ours_fit, r),
                  "movement_primitives", time_call(peer_fit, r), chk)]
     with torch.no_grad():
-        rows.append(_row("DMP rollout", f"1 x {cfg.n_steps} steps", time_call(lambda: d.rollout(steps=cfg.n_steps, dt=dt), r),
-                         "movement_primitives (rk4, Cython)", time_call(peer.open_loop, r), chk))
+        rows.append(_row("DMP rollout, RK4", f"1 x {cfg.n_steps} steps",
+                         time_call(lambda: d.rollout(steps=cfg.n_steps, dt=dt, integrator="rk4"), r),
+                         "movement_primitives (RK4, Cython)", time_call(peer.open_loop, r), chk))
         x0, g = tY[:, 0], tY[:, -1]
-        ours_b = lambda: d.rollout(x0, g, steps=cfg.n_steps, dt=dt)
+        ours_b = lambda: d.rollout(x0, g, steps=cfg.n_steps, dt=dt, integrator="rk4")
         peer_b = lambda: [(peer.configure(start_y=Y[i, 0], goal_y=Y[i, -1]), peer.open_loop()) for i in range(cfg.dmp_rollouts)]
         rows.append(_memory(_row("DMP rollout, batch", f"{cfg.dmp_rollouts} starts / goals", time_call(ours_b, r),
                                  "movement_primitives, loop", time_call(peer_b, max(2, r // 2)), chk), ours_b, peer_b))
@@ -344,7 +359,6 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     missing = missing_peers()
     if missing:
         raise ValueError(f"the peer libraries {missing} are not installed: pip install -e '.[bench]'")
-    torch.set_num_threads(torch.get_num_threads())
     rng = np.random.default_rng(cfg.seed)
     rows = bench_dtw(cfg, rng) + bench_gmm(cfg, rng)
     r_gmr, lat_gmr = bench_gmr(cfg, rng)

@@ -129,6 +129,11 @@ def test_bench_command_runs_the_benchmark_configs_and_writes_json_and_markdown(t
     md = (out / "bench.md").read_text()
     assert "## bench_promp" in md and "| operation |" in md
     assert (out / "bench_promp" / "metrics.json").is_file()
+    assert main(["bench", "--quick", "--only", "bench_dmp", "--out", str(out), "--configs", str(ROOT / "configs")]) == 2
+    assert "already holds files" in capsys.readouterr().err  # never overwritten without asking
+    assert main(["bench", "--quick", "--only", "bench_dmp", "--out", str(out), "--overwrite",
+                 "--configs", str(ROOT / "configs")]) == 0
+    assert set(json.loads((out / "bench.json").read_text())["benchmarks"]) == {"bench_dmp"}
     assert main(["bench", "--only", "bench_nothing", "--out", str(tmp_path / "b2"), "--configs", str(ROOT / "configs")]) == 2
     assert "unknown benchmarks" in capsys.readouterr().err
 

@@ -6,6 +6,7 @@ import torch
 from scipy.stats import multivariate_normal
 
 import contextlib
+import math
 
 import torchprim.gaussian as G
 
@@ -282,3 +283,26 @@ def test_lowrank_marginal_log_likelihood_equals_the_dense_one_and_scipy(gen):
         G.lowrank_marginal_log_likelihood(mu, L, y, H, torch.zeros(m, dtype=D64))
     with pytest.raises(ValueError, match="need y"):
         G.lowrank_marginal_log_likelihood(mu, L, y[:, :5], H, r)
+
+
+def test_lowrank_evidence_stays_accurate_at_tiny_noise(gen):
+    """Noise 1e-10 against O(1) signal: the sum-of-squares form matches a 50-digit dense reference
+    (mpmath, which torch's sympy brings along), where the float64 dense evidence loses digits."""
+    mpmath = pytest.importorskip("mpmath", reason="mpmath (a dependency of torch's sympy) is missing")
+    n, m = 5, 30
+    A = torch.randn(n, n, generator=gen, dtype=D64)
+    L = torch.linalg.cholesky(A @ A.T + 0.1 * torch.eye(n, dtype=D64))
+    mu = torch.randn(n, generator=gen, dtype=D64)
+    H = torch.randn(m, n, generator=gen, dtype=D64)
+    r = torch.full((m,), 1e-10, dtype=D64)
+    y = H @ (mu + L @ torch.randn(n, generator=gen, dtype=D64)) + 1e-5 * torch.randn(m, generator=gen, dtype=D64)
+    got = G.lowrank_marginal_log_likelihood(mu, L, y, H, r)
+    with mpmath.workdps(50):
+        Hm, Lm = mpmath.matrix(H.tolist()), mpmath.matrix(L.tolist())
+        C = Hm * Lm * Lm.T * Hm.T + mpmath.diag([mpmath.mpf(float(v)) for v in r])
+        e = mpmath.matrix(y.tolist()) - Hm * mpmath.matrix(mu.tolist())
+        K = mpmath.cholesky(C)
+        quad = (e.T * mpmath.cholesky_solve(C, e))[0]
+        logdet = 2 * sum(mpmath.log(K[i, i]) for i in range(m))
+        ref = float(-(quad + logdet + m * mpmath.log(2 * mpmath.pi)) / 2)
+    assert float(got) == pytest.approx(ref, rel=1e-9)

@@ -127,9 +127,9 @@ def _bench_skip_reason(spec) -> Optional[str]:
     device = str(getattr(spec.config, "device", "cpu"))
     if device.startswith("cuda") and not torch.cuda.is_available():
         return f"needs a CUDA device (config device={device!r}); none here"
-    missing = getattr(spec.module, "missing_peers", None)
-    if missing is not None and missing():
-        return f"peer libraries not installed: {', '.join(missing())} (pip install -e '.[bench]')"
+    missing = getattr(spec.module, "missing_peers", lambda: [])()
+    if missing:
+        return f"peer libraries not installed: {', '.join(missing)} (pip install -e '.[bench]')"
     return None
 
 
@@ -165,15 +165,22 @@ def _cmd_bench(args) -> int:
             continue
         sub = out / path.stem
         sub_args = argparse.Namespace(command="bench", quick=args.quick, config=str(path))
-        _run_and_write(sub_args, spec, make_run_dir(path.stem, out=sub))
+        try:
+            _run_and_write(sub_args, spec, make_run_dir(path.stem, out=sub, overwrite=args.overwrite))
+        except Exception as e:  # e.g. an agreement check failed: keep the others and say so
+            summary.setdefault("failed", {})[path.stem] = f"{type(e).__name__}: {e}"
+            md += [f"## {path.stem}", "", f"Failed: {type(e).__name__}: {e}", ""]
+            print(f"torchprim bench: {path.stem} failed: {type(e).__name__}: {e}", file=sys.stderr)
+            continue
         data = json.loads((sub / "metrics.json").read_text())
         summary["benchmarks"][path.stem] = data
         md += [f"## {path.stem}", "", f"{spec.reproduces}".strip(), "", markdown_table(data["rows"]).rstrip(), ""]
     atomic_write_json(out / "bench.json", summary)
     atomic_write_text(out / "bench.md", "\n".join(md) + "\n")
-    print(f"torchprim bench: {len(summary['benchmarks'])} run, {len(summary['skipped'])} skipped; "
+    failed = summary.get("failed", {})
+    print(f"torchprim bench: {len(summary['benchmarks'])} run, {len(summary['skipped'])} skipped, {len(failed)} failed; "
           f"{out / 'bench.md'} and {out / 'bench.json'}")
-    return 0
+    return 1 if failed else 0
 
 
 def _cmd_list(args) -> int:

@@ -19,7 +19,11 @@ def _valid(rows):
     for r in rows:
         assert r["torchprim_ms"] > 0 and r["check"]
         if r["peer_ms"] is not None:
-            assert r["peer_ms"] > 0 and r["ratio"] == pytest.approx(r["torchprim_ms"] / r["peer_ms"])
+            assert r["peer_ms"] > 0
+        if r["ratio"] is not None:  # rows of unequal work (gmr's own EM) carry no ratio
+            assert r["ratio"] == pytest.approx(r["torchprim_ms"] / r["peer_ms"])
+        else:
+            assert r["peer_ms"] is None or "not the same work" in r["check"]
 
 
 def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn():

@@ -32,7 +32,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Dict, List, Tuple
 
@@ -46,8 +45,8 @@ from torchprim.phrip import TauModel
 from torchprim.sim import HumanPartner
 
 from _common import pyplot
-from phrip_reaching import (D64, HANDLE_RADIUS, Models, Rig, continue_movement, distances, handle_points, sample_reach,
-                            trimmed_end)
+from phrip_reaching import (D64, HANDLE_RADIUS, Models, Rig, continue_movement, distances, force_samples_until,
+                            handle_points, sample_reach, trimmed_end)
 from phrip_reaching import Config as ReachingConfig
 
 PAPER_TABLE2 = {"successful": (2.3482, 0.2704, 0.1697), "unsuccessful": (3.3793, 0.8941, 0.2202)}  # DTW mu, var; RMSE
@@ -243,7 +242,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         if cond == "fixed":
             return float(ph.tau), float("nan")
         if cond == "observed":  # the test movement's own duration, from the DTW phase at the release
-            vf = int(math.floor((v - 1) * dt * rcfg.force_rate + 1e-9)) + 1
+            vf = force_samples_until(rcfg, v)
             rho = float(tp.dtw(torch.as_tensor(ref.f), torch.as_tensor(test.f[:vf]), open_end=True,
                                return_path=False).phase[-1])
             g = (v - 1) / max(rho, 1.0 / len(ref.x)) + 1.0
@@ -262,12 +261,10 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
             shaped = trimmed_end(rcfg, path)
             rmse, dtw_d = distances(rcfg, shaped, ref.x)
             # forcing-term magnitude along the continuation (Fig. 11b): s phi(s)^T w of the posterior
-            post, _ = ph.condition(torch.as_tensor(test.f[: int(math.floor((v - 1) * dt * rcfg.force_rate + 1e-9)) + 1]),
-                                   reference=torch.as_tensor(ref.f), noise=cfg.force_noise_var)
             t_c = cont.rho * tau + np.arange(len(cont.x)) * dt
             s = torch.exp(-ph.dmp.alpha_s * torch.as_tensor(t_c) / tau)
             with torch.no_grad():
-                f = torch.einsum("tm,nm->tn", ph.dmp._design(s), post.weights())  # (T, 3)
+                f = torch.einsum("tm,nm->tn", ph.dmp._design(s), cont.weights)  # (T, 3)
             results[cond].append({"config": c, "tau": tau, "gamma": g, "reference_duration": (len(ref.x) - 1) * dt,
                                   "test_duration": (len(test.x) - 1) * dt, "success": ok_zone and not hit,
                                   "in_zone": ok_zone, "collision": hit, "rmse": rmse, "dtw": dtw_d, "path": path,

@@ -284,13 +284,20 @@ def fit_models(cfg: Config, demos: List[Movement], kin, n_basis: Optional[int] =
 
 class Continuation(NamedTuple):
     """A method's continuation at the robot rate from the release: Cartesian ``x``/``xd (N, 3)``,
-    the joint path ``q``/``qd (N, 7)`` for pHRIP-q (else ``None``), and the phase at the release."""
+    the joint path ``q``/``qd (N, 7)`` for pHRIP-q (else ``None``), the phase at the release and
+    the conditioned mean DMP weights ``(n, M)``."""
 
     x: np.ndarray
     xd: np.ndarray
     q: Optional[np.ndarray]
     qd: Optional[np.ndarray]
     rho: float
+    weights: torch.Tensor
+
+
+def force_samples_until(cfg: Config, v: int) -> int:
+    """The number of F/T samples up to (and at) the time of robot sample ``v - 1``."""
+    return int(np.floor((v - 1) * (1.0 / cfg.robot_rate) * cfg.force_rate + 1e-9)) + 1
 
 
 def continue_movement(cfg: Config, models: Models, method: str, ref: Movement, test: Movement, v: int,
@@ -299,8 +306,7 @@ def continue_movement(cfg: Config, models: Models, method: str, ref: Movement, t
     the same instant), with the reference ``ref`` for the DTW phase and the goal; continue the
     DMP from the last observed sample to the end of its phase plus ``settle``."""
     dt = 1.0 / cfg.robot_rate
-    t_rel = (v - 1) * dt
-    vf = int(np.floor(t_rel * cfg.force_rate + 1e-9)) + 1  # F/T samples up to the release
+    vf = force_samples_until(cfg, v)  # F/T samples up to the release
     fobs = torch.as_tensor(test.f[:vf])
     fref = torch.as_tensor(ref.f)
     joint = method.startswith("pHRIP-q")
@@ -313,7 +319,7 @@ def continue_movement(cfg: Config, models: Models, method: str, ref: Movement, t
         goal = torch.as_tensor(ref.x[-1]) if method == ABLATION else None  # None: IP's posterior goal
         x, xd, _ = post.generate(n, dt, x0=obs[0], tau=tau_, rho_last=rho, current=obs[-1],
                                  v0=torch.as_tensor(test.x[v - 1] - test.x[v - 2]) / dt, goal=goal)
-        return Continuation(x.numpy(), xd.numpy(), None, None, rho)
+        return Continuation(x.numpy(), xd.numpy(), None, None, rho, post.weights())
     model = models.phripq if joint else models.phrip
     tau_ = model.tau if tau is None else torch.tensor(tau, dtype=D64)
     with_traj = method.endswith("F+T")
@@ -327,8 +333,8 @@ def continue_movement(cfg: Config, models: Models, method: str, ref: Movement, t
     x, xd, _ = post.generate(torch.as_tensor(y[v - 1]), rl, goal, n, dt, x0=torch.as_tensor(y[0]),
                              v0=torch.as_tensor(y[v - 1] - y[v - 2]) / dt, tau=tau_)
     if joint:
-        return Continuation(models.phripq.cartesian(x).numpy(), None, x.numpy(), xd.numpy(), rl)
-    return Continuation(x.numpy(), xd.numpy(), None, None, rl)
+        return Continuation(models.phripq.cartesian(x).numpy(), None, x.numpy(), xd.numpy(), rl, post.weights())
+    return Continuation(x.numpy(), xd.numpy(), None, None, rl, post.weights())
 
 
 def distances(cfg: Config, path: np.ndarray, ref: np.ndarray) -> Tuple[float, float]:

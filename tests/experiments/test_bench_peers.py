@@ -26,10 +26,20 @@ def _valid(rows):
             assert r["peer_ms"] is None or "not the same work" in r["check"]
 
 
-def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn():
+def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn(monkeypatch):
     rng = np.random.default_rng(0)
-    _valid(bp.bench_dtw(TINY, rng))
-    _valid(bp.bench_gmm(TINY, rng))
+    rows = bp.bench_dtw(TINY, rng)
+    _valid(rows)
+    assert all(float(r["check"].split()[-1]) < 1e-9 for r in rows)  # "max |diff| <value>"
+    rows = bp.bench_gmm(TINY, rng)
+    _valid(rows)
+    sk = [r for r in rows if r["peer"] == "scikit-learn"]
+    assert len(sk) == 2 and all(float(r["check"].split()[2].rstrip(",")) < 1e-6 for r in sk)  # log-lik diff
+    # the checks bite: a DTW that is off by 1e-6 relative is refused before anything is timed
+    real = bp.tp.dtw
+    monkeypatch.setattr(bp.tp, "dtw", lambda *a, **k: real(*a, **k)._replace(distance=real(*a, **k).distance * (1 + 1e-6)))
+    with pytest.raises(RuntimeError, match="disagree with dtaidistance"):
+        bp.bench_dtw(TINY, np.random.default_rng(0))
 
 
 def test_gmr_promp_and_dmp_agree_with_gmr_and_movement_primitives():

@@ -287,6 +287,19 @@ def bench_promp(cfg: Config, rng) -> tuple:
             raise RuntimeError(f"a conditioned ProMP misses the via-point by {err}")
         rows.append(_row("ProMP condition on a via-point", f"{cfg.n_dof} DoFs, {cfg.n_basis} bases", time_call(cond, r),
                          "movement_primitives", time_call(pcond, r), f"via-point error <= {err:.1e}"))
+        # the per-step form: cached prior factors, the posterior weights as tensors (the peer's
+        # condition_position also returns the posterior mean and covariance)
+        conditioner = pm.conditioner(noise=1e-6)
+        fast = lambda: conditioner(zo, yo)
+        fm, fc = fast()
+        post = cond()
+        dm = float((fm - post.mean).abs().max())
+        dc = float((fc - post.covariance).abs().max()) / float(post.covariance.abs().max())
+        if dm > 1e-9 or dc > 1e-9:
+            raise RuntimeError(f"the cached conditioner disagrees with ProMP.condition: mean {dm:.1e}, covariance {dc:.1e}")
+        rows.append(_row("ProMP condition on a via-point, cached conditioner", f"{cfg.n_dof} DoFs, {cfg.n_basis} bases",
+                         time_call(fast, r), "movement_primitives", time_call(pcond, r),
+                         f"vs ProMP.condition (checked above): mean {dm:.1e}, covariance {dc:.1e} (relative)"))
         so = float(pm.sample(400, z, generator=torch.Generator().manual_seed(0)).std(0).mean())
         sp = float(pp.sample_trajectories(t, 400, np.random.RandomState(0)).std(0).mean())
         if abs(so / spread - 1) > 0.3 or abs(sp / spread - 1) > 0.3:
@@ -295,7 +308,8 @@ def bench_promp(cfg: Config, rng) -> tuple:
             lambda: pm.sample(100, z, generator=torch.Generator().manual_seed(0)), r), "movement_primitives",
             time_call(lambda: pp.sample_trajectories(t, 100, np.random.RandomState(0)), r),
             f"sample std / data std: ours {so / spread:.2f}, peer {sp / spread:.2f}"))
-        lat = {"torchprim": _latency(cond, cfg.latency_calls), "movement_primitives": _latency(pcond, cfg.latency_calls)}
+        lat = {"torchprim": _latency(cond, cfg.latency_calls), "torchprim conditioner": _latency(fast, cfg.latency_calls),
+               "movement_primitives": _latency(pcond, cfg.latency_calls)}
     return rows, lat
 
 

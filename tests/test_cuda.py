@@ -59,3 +59,25 @@ def test_dtw_phrip_and_dmp_follow_the_device():
     d = tp.DMP(3, 10, dtype=D64).fit(X[0], 0.01)
     dg = tp.DMP(3, 10, dtype=D64).to(CUDA).fit(X[0].to(CUDA), 0.01)
     torch.testing.assert_close(dg.rollout(steps=60, dt=0.01)[0].cpu(), d.rollout(steps=60, dt=0.01)[0])
+
+
+def test_cached_conditioner_batched_dtw_and_rk4_follow_the_device():
+    Y = _demos()
+    z = tp.phase_grid(60, dtype=D64)
+    cpu = tp.ProMP(3, 8, dtype=D64).fit(Y)
+    gpu = tp.ProMP(3, 8, dtype=D64).to(CUDA).fit(Y.to(CUDA))
+    ys = Y[:, 30:32]  # (12, 2, 3): a batch of observation sets
+    mc, cc = cpu.conditioner(noise=1e-4)(z[30:32], ys)
+    mg, cg = gpu.conditioner(noise=1e-4)(z[30:32].to(CUDA), ys.to(CUDA))
+    assert mg.device.type == "cuda"
+    torch.testing.assert_close(mg.cpu(), mc)
+    torch.testing.assert_close(cg.cpu(), cc)
+    a, b = _demos(12, 40), _demos(12, 30, seed=4)  # 12 pairs: the batched path on both devices
+    rc, rg = tp.dtw(a, b, open_end=True), tp.dtw(a.to(CUDA), b.to(CUDA), open_end=True)
+    assert torch.equal(rg.distance.cpu(), rc.distance)
+    assert all(torch.equal(p, q) for p, q in zip(rg.path, rc.path))
+    d = tp.DMP(3, 10, dtype=D64).fit(Y[0], 0.01)
+    dg = tp.DMP(3, 10, dtype=D64).to(CUDA).fit(Y[0].to(CUDA), 0.01)
+    goals = Y[:, -1]
+    torch.testing.assert_close(dg.rollout(goal=goals.to(CUDA), steps=60, dt=0.01, integrator="rk4")[0].cpu(),
+                               d.rollout(goal=goals, steps=60, dt=0.01, integrator="rk4")[0])

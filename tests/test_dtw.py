@@ -1,5 +1,6 @@
 """DTW against an independent O(r v) NumPy dynamic program; open-end phase; soft-DTW."""
 
+import importlib
 import math
 
 import numpy as np
@@ -78,14 +79,69 @@ def test_squared_costs_match_numpy_and_dtaidistance(gen):
 
 
 def test_batched_dtw_equals_loop(gen):
-    a = torch.randn(4, 15, 2, generator=gen, dtype=D64)
-    b = torch.randn(4, 9, 2, generator=gen, dtype=D64)
+    """12 pairs (the batched torch path) against one call per pair (the NumPy path)."""
+    a = torch.randn(12, 15, 2, generator=gen, dtype=D64)
+    b = torch.randn(12, 9, 2, generator=gen, dtype=D64)
     res = dtw(a, b, open_end=True)
-    for n in range(4):
+    for n in range(12):
         single = dtw(a[n], b[n], open_end=True)
         torch.testing.assert_close(res.distance[n], single.distance)
         torch.testing.assert_close(res.rho[n], single.rho)
         assert torch.equal(res.path[n], single.path[0])
+
+
+@pytest.fixture(params=["numpy pairs", "torch batch"])
+def dtw_path(request, monkeypatch):
+    """Run a test through both implementations: CPU pair-by-pair NumPy (small batches) and the
+    batched torch path (large batches, other devices), by moving the batch-size threshold."""
+    mod = importlib.import_module("torchprim.dtw")  # the module (torchprim.dtw the name is the function)
+    monkeypatch.setattr(mod, "_NUMPY_MAX_PAIRS", 8 if request.param == "numpy pairs" else 0)
+    return request.param
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 6), (7, 1), (2, 9), (13, 13), (40, 25)])
+def test_both_paths_equal_numpy_on_ties_and_edges(gen, shape, dtw_path):
+    """Both implementations equal the textbook program bitwise, including its tie rule (diagonal,
+    up, left) on plateaus: a robot at rest repeats its samples, which makes ties common."""
+    r, v = shape
+    a = torch.randn(r, 2, generator=gen, dtype=D64).round()  # integer grid: many exact ties
+    b = torch.randn(v, 2, generator=gen, dtype=D64).round()
+    a[: r // 2] = a[0]  # a plateau at the start
+    for open_end in (False, True):
+        dist, path = numpy_dtw(a.numpy(), b.numpy(), open_end, squared=True)
+        single = dtw(a, b, open_end=open_end, squared=True)
+        batch = dtw(torch.stack([a, a + 1.0]), torch.stack([b, b + 1.0]), open_end=open_end, squared=True)
+        for res, n in ((single, None), (batch, 0), (batch, 1)):
+            d = res.distance if n is None else res.distance[n]
+            assert float(d) == dist  # bitwise: the same operations in the same order
+            np.testing.assert_array_equal(res.path[0 if n is None else n].numpy(), path)
+        rho = np.zeros(v)
+        for i, j in path:
+            rho[j] = max(rho[j], (i + 1) / r)
+        np.testing.assert_array_equal(single.rho.numpy(), rho)
+
+
+def test_float32_and_distance_gradient_along_the_path(gen, dtw_path):
+    a = torch.randn(11, 3, generator=gen, dtype=D64)
+    b = torch.randn(8, 3, generator=gen, dtype=D64)
+    res32 = dtw(a.float(), b.float())
+    assert res32.distance.dtype == torch.float32
+    assert float(res32.distance) == pytest.approx(numpy_dtw(a.numpy(), b.numpy())[0], rel=1e-5)
+    # the distance is the cost summed along the optimal path: gradcheck (the path is locally constant)
+    ag, bg = a.clone().requires_grad_(True), b.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x, y: dtw(x, y).distance, (ag, bg))
+    ab = torch.randn(3, 9, 2, generator=gen, dtype=D64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: dtw(x, b[:, :2], open_end=True).distance, (ab,))
+    # the gradient is the cost's, summed along the optimal path (brute force: mask of the path cells)
+    res = dtw(ag, bg)
+    (grad_a,) = torch.autograd.grad(res.distance, ag)
+    mask = torch.zeros(11, 8, dtype=D64)
+    mask[res.path[0][:, 0], res.path[0][:, 1]] = 1.0
+    diff = a[:, None] - b[None]  # (11, 8, 3)
+    expected = (mask[..., None] * diff / diff.norm(dim=-1, keepdim=True)).sum(1)
+    torch.testing.assert_close(grad_a, expected)
+    # and its value is bitwise the one without autograd
+    assert float(dtw(ag, bg).distance.detach()) == float(dtw(a, b).distance)
 
 
 def test_open_end_recovers_the_phase_of_a_partial_warped_copy():

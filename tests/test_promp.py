@@ -204,6 +204,80 @@ def test_gradcheck_condition_and_log_prob(gen):
     assert torch.autograd.gradcheck(logp, (mu, cov))
 
 
+@pytest.mark.parametrize("dofs, with_velocity, t_obs", [(None, False, 1), ([1], False, 3), ([1, 0], True, 2)])
+def test_conditioner_equals_condition_and_the_dense_oracle(fitted, gen, dofs, with_velocity, t_obs):
+    """The per-step conditioner (no dense H, no new module) gives ProMP.condition's posterior,
+    checked against the dense NumPy formula with an explicit H."""
+    p, *_ = fitted
+    z_obs = torch.linspace(0.15, 0.85, t_obs, dtype=D64)
+    c = 2 * (2 if dofs is None else len(dofs)) if with_velocity else (2 if dofs is None else len(dofs))
+    y = torch.randn(t_obs, c, generator=gen, dtype=D64)
+    noise = torch.linspace(1e-3, 2e-3, c, dtype=D64)
+    cond = p.conditioner(dofs, noise=noise, with_velocity=with_velocity)
+    mean, cov = cond(z_obs, y, phase_speed=1.5)
+    ref = p.condition(z_obs, y, noise=noise, dofs=dofs, with_velocity=with_velocity, phase_speed=1.5)
+    torch.testing.assert_close(mean, ref.mean, rtol=1e-9, atol=1e-11)
+    torch.testing.assert_close(cov, ref.covariance, rtol=1e-8, atol=1e-11)
+    H = p.features(z_obs, dofs, with_velocity=with_velocity, phase_speed=1.5).numpy()
+    mu, S = p.mean.numpy(), p.covariance.numpy()
+    Syy = H @ S @ H.T + np.diag(np.tile(noise.numpy(), t_obs))
+    gain = S @ H.T @ np.linalg.inv(Syy)
+    np.testing.assert_allclose(mean.numpy(), mu + gain @ (y.numpy().ravel() - H @ mu), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(cov.numpy(), S - gain @ H @ S, rtol=1e-6, atol=1e-10)
+    assert cond(z_obs, y, phase_speed=1.5, covariance=False)[1] is None
+
+
+def test_conditioner_batches_equal_loops(fitted, gen):
+    p, *_ = fitted
+    z_obs = torch.tensor([0.3, 0.6], dtype=D64)
+    y = torch.randn(5, 3, 2, 2, generator=gen, dtype=D64)  # many observation sets, one prior
+    cond = p.conditioner(noise=1e-3)
+    mean, cov = cond(z_obs, y)
+    assert mean.shape == (5, 3, 16) and cov.shape == (16, 16)
+    for i in np.ndindex(5, 3):
+        m1, c1 = cond(z_obs, y[i])
+        torch.testing.assert_close(mean[i], m1)
+        torch.testing.assert_close(cov, c1)
+    # a batch of priors: batched means with one covariance (a conditioned ProMP), and batched both
+    post = p.condition(torch.tensor([0.5], dtype=D64), torch.randn(4, 1, 2, generator=gen, dtype=D64), noise=1e-2)
+    scales = torch.tensor([0.5, 1.0, 2.0, 3.0], dtype=D64)[:, None, None]
+    both = tp.ProMP.from_gaussian(post.mean, post.covariance * scales, 2, 8)
+    yb = torch.randn(4, 2, 2, generator=gen, dtype=D64)
+    for prior, covs in ((post, post.covariance.expand(4, 16, 16)), (both, post.covariance * scales)):
+        mb, cb = prior.conditioner(noise=1e-3)(z_obs, yb)
+        for i in range(4):
+            single = tp.ProMP.from_gaussian(prior.mean[i], covs[i], 2, 8)
+            m1, c1 = single.conditioner(noise=1e-3)(z_obs, yb[i])
+            torch.testing.assert_close(mb[i], m1)
+            torch.testing.assert_close(cb if cb.dim() == 2 else cb[i], c1)
+
+
+def test_conditioner_gradcheck_and_bad_inputs(gen):
+    Y, *_ = make_demos(gen, n_demos=6, T=12, D=1, N=3)
+    p = tp.ProMP(1, 3, dtype=D64).fit(Y)
+    z_obs = torch.tensor([0.3, 0.8], dtype=D64)
+    mu = p.mean.clone().requires_grad_(True)
+    cov = p.covariance.clone().requires_grad_(True)
+    y = torch.randn(2, 1, generator=gen, dtype=D64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda y, mu, cov: tp.ProMP.from_gaussian(mu, cov, 1, 3).conditioner(
+        noise=0.05)(z_obs, y), (y, mu, cov))
+    cond = p.conditioner(noise=0.05)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 2, 1\)"):
+        cond(z_obs, torch.zeros(3, 1, dtype=D64))
+    with pytest.raises(ValueError, match="NaN"):
+        cond(z_obs, torch.full((2, 1), float("nan"), dtype=D64))
+    with pytest.raises(ValueError, match="T_obs"):
+        cond(z_obs[None], torch.zeros(2, 1, dtype=D64))
+    with pytest.raises(ValueError, match="noise"):
+        p.conditioner(noise=0.0)
+    with pytest.raises(ValueError, match="noise"):
+        p.conditioner(noise=torch.ones(3))
+    with pytest.raises(ValueError, match="phase_speed"):
+        p.conditioner(noise=0.05, with_velocity=True)(z_obs, torch.zeros(2, 2, dtype=D64), phase_speed=0.0)
+    with pytest.raises(ValueError, match="dofs"):
+        p.conditioner([3])
+
+
 def test_log_prob_matches_scipy(fitted):
     p, Y, *_ = fitted
     Yb = Y[:3, ::6]  # (3, 10, 2)

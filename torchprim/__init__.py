@@ -28,7 +28,7 @@ from .kinematics import IKResult, Kinematics, rotation_error
 from .observer import ModelMomentumObserver, MomentumObserver, MujocoMomentumObserver, contact_force, kalman_filter, kalman_smooth
 from .phase import canonical_phase, linear_phase, phase_grid, phase_speed, time_grid
 from .phrip import PHRIP, InteractionPrimitive, PHRIPq, TauModel, resample
-from .promp import ProMP, blend
+from .promp import ProMP, ViaPointConditioner, blend
 from .stiffness import attractor, blend_stiffness, estimate_stiffness
 from .tpgmm import TPGMM, frames_from_poses, to_frames
 
@@ -56,6 +56,7 @@ __all__ = [
     "canonical_phase",
     # primitives
     "ProMP",
+    "ViaPointConditioner",
     "blend",
     # interaction primitives and model-free control (papers 001, 000)
     "InteractionProMP",

@@ -350,12 +350,7 @@ class DMP(nn.Module):
             f = f * (sc.unsqueeze(-2) if sc.dim() > 0 else sc)  # (..., 1, D) against the step axis
         s = s.unsqueeze(-1)  # (..., S, 1)
         drive, kx, kv = self._drive(s, f, x0, goal)  # (..., S, D)
-        drive = drive.movedim(-2, 0).contiguous()  # (S, ..., D): each step reads one contiguous block
         inv_tau = 1.0 / tau_b  # (..., 1)
-
-        def accel(xx, vv, j):  # dv/dt = (drive - k_x x - k_v v) / tau
-            return (drive[j] - kx * xx - kv * vv) * inv_tau
-
         if start is not None:
             st = torch.as_tensor(start, dtype=ref.dtype, device=ref.device)
             if st.dim() < 1 or st.shape[-1] != D or not bool(torch.isfinite(st).all()):
@@ -368,30 +363,58 @@ class DMP(nn.Module):
             x = st.expand(batch + (D,))
         else:
             x = x0.expand(batch + (D,))
-        xs, vs, acc = [x], [v], []
+        # One step of either integrator is affine in the state: (x, v)_{k+1} = P (x, v)_k + b_k, with P
+        # from the gains and tau only and b_k from the drive only.  Both come out of the integrator's own
+        # step function (P: applied to unit states without drive; b: applied to the zero state, for all
+        # steps at once), so the loop below is four fused multiply-adds per step instead of ~30 small ops
+        # (paper 004 eq. 1 / the ijspeert form, integrated by semi-implicit Euler or RK4).
+        stride = 1 if integrator == "euler" else 2
+        d0 = drive[..., 0: stride * (steps - 1): stride, :]  # (..., steps-1, D) drive at t_k
+        if integrator == "euler":
+            d1 = d2 = None
+        else:
+            d1 = drive[..., 1: 2 * steps - 2: 2, :]  # t_k + dt/2
+            d2 = drive[..., 2: 2 * steps - 1: 2, :]  # t_k + dt
+        step = _euler_step if integrator == "euler" else _rk4_step
+        one, zero = torch.ones((), dtype=ref.dtype, device=ref.device), torch.zeros((), dtype=ref.dtype, device=ref.device)
+        p00, p10 = step(one, zero, None, None, None, kx, kv, inv_tau, dt)  # (..., D) response to x = 1
+        p01, p11 = step(zero, one, None, None, None, kx, kv, inv_tau, dt)  # response to v = 1
+        bx, bv = step(zero, zero, d0, d1, d2, kx, kv, inv_tau.unsqueeze(-2), dt)  # (..., steps-1, D)
+        bx, bv = bx.movedim(-2, 0), bv.movedim(-2, 0)  # (steps-1, ..., D): one block per step
+        xs, vs = [x], [v]
         for k in range(steps - 1):
-            if integrator == "euler":
-                a = accel(x, v, k)
-                v = v + dt * a  # semi-implicit Euler: velocity first
-                x = x + (dt * inv_tau) * v
-            else:
-                j = 2 * k
-                k1x, k1v = v * inv_tau, accel(x, v, j)
-                a = k1v
-                k2x, k2v = (v + h * k1v) * inv_tau, accel(x + h * k1x, v + h * k1v, j + 1)
-                k3x, k3v = (v + h * k2v) * inv_tau, accel(x + h * k2x, v + h * k2v, j + 1)
-                k4x, k4v = (v + dt * k3v) * inv_tau, accel(x + dt * k3x, v + dt * k3v, j + 2)
-                x = x + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-                v = v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-            acc.append(a)
+            x, v = (torch.addcmul(bx[k], p00, x).addcmul_(p01, v),
+                    torch.addcmul(bv[k], p10, x).addcmul_(p11, v))
             xs.append(x)
             vs.append(v)
-        last = steps - 1 if integrator == "euler" else 2 * (steps - 1)
-        acc.append(accel(x, v, last))
         X = torch.stack(xs, -2)  # (..., steps, D)
         V = torch.stack(vs, -2)
-        A = torch.stack(acc, -2)
+        # v' at each sample (the first RK4 stage, as the integrator saw it), for all samples at once
+        A = (drive[..., 0: stride * (steps - 1) + 1: stride, :] - kx * X - kv * V) * inv_tau.unsqueeze(-2)
         return X, V * inv_tau.unsqueeze(-2), A * inv_tau.unsqueeze(-2)  # x' = v / tau, x'' = v' / tau
+
+
+
+def _accel(x, v, d, kx, kv, inv_tau):
+    """``dv/dt = (drive - k_x x - k_v v) / tau``; ``d = None`` is no drive."""
+    a = -(kx * x + kv * v) if d is None else d - kx * x - kv * v
+    return a * inv_tau
+
+
+def _euler_step(x, v, d0, d1, d2, kx, kv, inv_tau, dt):
+    """Semi-implicit Euler: ``v`` first, then ``x`` with the new ``v``."""
+    v = v + dt * _accel(x, v, d0, kx, kv, inv_tau)
+    return x + (dt * inv_tau) * v, v
+
+
+def _rk4_step(x, v, d0, d1, d2, kx, kv, inv_tau, dt):
+    """Classic RK4 on ``x' = v / tau``, ``v' = accel``; drives ``d0, d1, d2`` at ``t, t + dt/2, t + dt``."""
+    h = dt / 2
+    k1x, k1v = v * inv_tau, _accel(x, v, d0, kx, kv, inv_tau)
+    k2x, k2v = (v + h * k1v) * inv_tau, _accel(x + h * k1x, v + h * k1v, d1, kx, kv, inv_tau)
+    k3x, k3v = (v + h * k2v) * inv_tau, _accel(x + h * k2x, v + h * k2v, d1, kx, kv, inv_tau)
+    k4x, k4v = (v + dt * k3v) * inv_tau, _accel(x + dt * k3x, v + dt * k3v, d2, kx, kv, inv_tau)
+    return x + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x), v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
 
 
 class CoupledDMP(nn.Module):

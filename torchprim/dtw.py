@@ -11,8 +11,11 @@ Soft-DTW (Cuturi & Blondel 2017) replaces ``min`` by ``softmin_gamma`` on square
 it is differentiable in both inputs (a custom backward pass) and tends to DTW (on squared costs)
 as ``gamma -> 0``.
 
-All recursions run along anti-diagonals: one vectorised torch step per diagonal (``r + v - 1``
-steps for an ``r x v`` pair), batched over leading dims.
+All recursions run along anti-diagonals: one vectorised step per diagonal (``r + v - 1`` steps for
+an ``r x v`` pair), batched over leading dims.  DTW's sweep works on strided views of a
+batch-innermost layout (no index tensors per step).  On the CPU, up to 8 pairs run pair by pair in
+NumPy with a scalar backtracking loop; larger batches and other devices run batched in torch.  Both
+give the textbook program's values bitwise (the same operations in the same order).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple, Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -78,6 +82,136 @@ def _diagonals(r: int, v: int, device):
         yield i, k - i
 
 
+def _sweep(C, D, tmp, minimum, add) -> None:
+    """Fill the accumulated costs ``D (r + 1, v + 1, B)`` from ``C (r, v, B)`` in place, one
+    anti-diagonal ``i + j = k`` per step.
+
+    With the batch innermost, the cells of a diagonal are rows ``v`` apart in the flattened ``D``
+    (``D[i, k - i]`` is row ``i v + k``) and ``v - 1`` apart in the flattened ``C``, so every operand
+    is a strided *view* (basic slicing, no index tensors, no copies).  Each cell is
+    ``c + min(min(up, left), diag)``: the recursion's own operations, so the result is bitwise the
+    textbook dynamic program.  ``minimum`` / ``add`` are NumPy's or torch's (same IEEE arithmetic)."""
+    r, v = C.shape[0], C.shape[1]
+    Df, Cf = D.reshape(-1, D.shape[-1]), C.reshape(-1, C.shape[-1])  # ((r+1)(v+1), B), (r v, B)
+    cstep = max(v - 1, 1)  # v = 1: every diagonal holds one cell, any step works
+    for k in range(2, r + v + 1):
+        i0 = max(1, k - v)
+        n = min(r, k - 1) - i0 + 1
+        s = i0 * v + k  # row of D[i0, k - i0]
+        e = s + (n - 1) * v + 1
+        t = tmp[:n]
+        minimum(Df[s - v - 1: e - v - 1: v], Df[s - 1: e - 1: v], out=t)  # D[i-1, j], D[i, j-1]
+        minimum(t, Df[s - v - 2: e - v - 2: v], out=t)  # D[i-1, j-1]
+        c0 = i0 * (v - 1) + k - v - 1  # row of C[i0 - 1, k - i0 - 1]
+        add(Cf[c0: c0 + (n - 1) * cstep + 1: cstep], t, out=Df[s: e: v])
+
+
+def _cost_layout(a: Tensor, b: Tensor, squared: bool) -> Tensor:
+    """The costs of :func:`pairwise_cost` for the sweep, batch innermost and without autograd:
+    ``(B, r, D), (B, v, D) -> (r, v, B)``.  In-place accumulation (2.5x faster than the
+    differentiable form for 100 x 500 x 500, and no permuted copy); the same operations per
+    element, so bitwise equal to it."""
+    at, bt = a.detach().permute(1, 2, 0), b.detach().permute(1, 2, 0)  # (r, D, B), (v, D, B)
+    d2 = torch.sub(at[:, None, 0], bt[None, :, 0]).square_()  # (r, v, B)
+    tmp = torch.empty_like(d2) if a.shape[-1] > 1 else None
+    for k in range(1, a.shape[-1]):
+        torch.sub(at[:, None, k], bt[None, :, k], out=tmp).square_()
+        d2.add_(tmp)
+    return d2 if squared else d2.sqrt_()
+
+
+_NUMPY_MAX_PAIRS = 8  # CPU batches up to this size run pair by pair in NumPy (see _dtw_numpy)
+
+
+def _accumulate(Ct: Tensor) -> Tensor:
+    """Accumulated costs ``(r, v, B) -> (r + 1, v + 1, B)`` (inf borders, ``D[0, 0] = 0``) in torch,
+    no grad: the batched path (any device)."""
+    r, v, Bn = Ct.shape
+    D = Ct.new_full((r + 1, v + 1, Bn), float("inf"))
+    D[0, 0] = 0.0
+    _sweep(Ct, D, Ct.new_empty((min(r, v), Bn)), torch.minimum, torch.add)
+    return D
+
+
+def _dtw_numpy(a3: Tensor, b3: Tensor, squared: bool, open_end: bool):
+    """Pair by pair on the CPU: the sweep in NumPy (per-operation overhead well below torch's: 4.8
+    against 12.7 ms for 500 x 500 here) and a scalar backtracking loop (0.5 ms against ~40 ms of
+    batched tensor steps).  Up to :data:`_NUMPY_MAX_PAIRS` pairs this beats the batched path, and it
+    keeps one pair's matrices in memory at a time.  Returns ``dist (B,)``, 1-based ``end (B,)``,
+    ``rho_idx (B, v)`` and the 1-based cells of every path."""
+    r, v = a3.shape[-2], b3.shape[-2]
+    dist, end, rho_idx, members = [], [], [], []
+    for n in range(a3.shape[0]):
+        Cn = _cost_layout(a3[n: n + 1], b3[n: n + 1], squared).numpy()  # (r, v, 1)
+        D = np.full((r + 1, v + 1, 1), np.inf, dtype=Cn.dtype)
+        D[0, 0] = 0.0
+        _sweep(Cn, D, np.empty((min(r, v), 1), dtype=Cn.dtype), np.minimum, np.add)
+        D = D[..., 0]  # (r + 1, v + 1)
+        i = int(np.argmin(D[1:, v])) + 1 if open_end else r
+        cells, ridx = _backtrack_one(D, i, v)
+        dist.append(D[i, v])
+        end.append(i)
+        rho_idx.append(ridx)
+        members.append(torch.from_numpy(cells))
+    return (torch.tensor(np.array(dist), dtype=a3.dtype), torch.tensor(end), torch.from_numpy(np.stack(rho_idx)),
+            members)
+
+
+def _backtrack_one(D, i: int, v: int):
+    """Warping path of one pair from its accumulated costs ``D (r + 1, v + 1)`` (NumPy), starting at
+    the 1-based cell ``(i, v)``; ties go diagonal, then up, then left (the batched rule).  Returns the
+    1-based cells from the start ``(L, 2)`` and the largest reference index per observed sample."""
+    j = v
+    cells = [(i, j)]
+    inf = float("inf")
+    while i > 1 or j > 1:
+        dg = D[i - 1, j - 1] if (i > 1 and j > 1) else inf
+        up = D[i - 1, j] if i > 1 else inf
+        lf = D[i, j - 1] if j > 1 else inf
+        if dg <= up and dg <= lf:
+            i, j = i - 1, j - 1
+        elif up <= lf:
+            i -= 1
+        else:
+            j -= 1
+        cells.append((i, j))
+    cells = np.asarray(cells[::-1], dtype=np.int64)  # (L, 2), i and j non-decreasing
+    rho_idx = np.zeros(v, dtype=np.int64)
+    np.maximum.at(rho_idx, cells[:, 1] - 1, cells[:, 0])  # eq. 9: the largest i matched to each j
+    return cells, rho_idx
+
+
+def _backtrack_batch(D: Tensor, end: Tensor, v: int):
+    """Batched backtracking with tensor ops (one step per path cell, all members at once): ``D
+    (r + 1, v + 1, B)``, 1-based ``end (B,)``.  Returns the 1-based steps ``I, J (B, S)``, their
+    validity ``A (B, S)`` (from the path's end backwards) and ``rho_idx (B, v)``."""
+    Bn = D.shape[-1]
+    Df = D.reshape(-1)  # cell (i, j) of member b at (i (v + 1) + j) B + b
+    rows = torch.arange(Bn, device=D.device)
+    inf = torch.tensor(float("inf"), dtype=D.dtype, device=D.device)
+    ii, jj = end.clone(), torch.full((Bn,), v, dtype=torch.long, device=D.device)
+    rho_idx = torch.zeros(Bn, v, dtype=torch.long, device=D.device)
+    rho_idx[rows, jj - 1] = ii
+    steps = [(ii, jj, torch.ones(Bn, dtype=torch.bool, device=D.device))]
+    for s in range(D.shape[0] + v):  # a path has at most r + v - 1 cells
+        active = (ii > 1) | (jj > 1)
+        if s % 16 == 0 and not bool(active.any()):  # a host sync every 16 steps only
+            break
+        lin = ii * (v + 1) + jj  # (B,)
+        cand = Df[(torch.stack([lin - v - 2, lin - v - 1, lin - 1], -1) * Bn + rows[:, None]).clamp_min(0)]
+        cand = torch.where(torch.stack([(ii > 1) & (jj > 1), ii > 1, jj > 1], -1), cand, inf)  # diag, up, left
+        move = cand.argmin(-1)  # ties: the first, as in _backtrack_one
+        ii = torch.where(active, ii - (move <= 1).long(), ii)
+        jj = torch.where(active, jj - (move != 1).long(), jj)
+        cur = rho_idx[rows, jj - 1]
+        rho_idx[rows, jj - 1] = torch.where(active, torch.maximum(cur, ii), cur)
+        steps.append((ii, jj, active))
+    I = torch.stack([t[0] for t in steps], -1)  # (B, S)
+    J = torch.stack([t[1] for t in steps], -1)
+    A = torch.stack([t[2] for t in steps], -1)
+    return I, J, A, rho_idx
+
+
 def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_path: bool = True,
         squared: bool = False) -> DTWResult:
     """Multi-dimensional DTW of ``observed`` against ``reference`` with the warping path.
@@ -92,49 +226,36 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
 
     Returns:
         :class:`DTWResult`.  ``distance`` is the accumulated (squared, with ``squared``) Euclidean
-        cost along the path.
+        cost along the path, bitwise the textbook dynamic program.  It is differentiable almost
+        everywhere w.r.t. both sequences: its gradient is that of the costs summed along the optimal
+        path (the path itself is piecewise constant); :func:`soft_dtw` is the smooth alternative.
     """
     a, b = _check_pair(reference, observed)
     batch, r, v = a.shape[:-2], a.shape[-2], b.shape[-2]
-    C = pairwise_cost(a, b, squared=squared).reshape((-1, r, v))  # (B, r, v)
-    Bn = C.shape[0]
-    inf = torch.tensor(float("inf"), dtype=C.dtype, device=C.device)
-    D = torch.full((Bn, r + 1, v + 1), float("inf"), dtype=C.dtype, device=C.device)
-    D[:, 0, 0] = 0.0
-    for i, j in _diagonals(r, v, C.device):  # one vectorised step per anti-diagonal
-        prev = torch.minimum(torch.minimum(D[:, i - 1, j], D[:, i, j - 1]), D[:, i - 1, j - 1])
-        D[:, i, j] = C[:, i - 1, j - 1] + prev
-    if open_end:
-        end = D[:, 1:, v].argmin(-1) + 1  # (B,) 1-based reference index
+    dim = a.shape[-1]
+    a3, b3 = a.reshape((-1, r, dim)), b.reshape((-1, v, dim))  # (B, r, D), (B, v, D)
+    Bn = a3.shape[0]
+    grad = torch.is_grad_enabled() and (a3.requires_grad or b3.requires_grad)
+    if a3.device.type == "cpu" and Bn <= _NUMPY_MAX_PAIRS:
+        dist, end, rho_idx, members = _dtw_numpy(a3, b3, squared, open_end)
     else:
-        end = torch.full((Bn,), r, dtype=torch.long, device=C.device)
-    rows = torch.arange(Bn, device=C.device)
-    dist = D[rows, end, v]
-    # backtracking, batched with tensor ops only (no per-member Python); steps kept for the paths
-    ii, jj = end.clone(), torch.full((Bn,), v, dtype=torch.long, device=C.device)
-    rho_idx = torch.zeros(Bn, v, dtype=torch.long, device=C.device)
-    rho_idx[rows, jj - 1] = ii  # the largest reference index matched to each observed sample (eq. 9)
-    steps = [(ii.clone(), jj.clone(), torch.ones(Bn, dtype=torch.bool, device=C.device))]
-    for _ in range(r + v):  # a path has at most r + v - 1 cells
-        active = (ii > 1) | (jj > 1)
-        if not bool(active.any()):
-            break
-        cand = torch.stack([D[rows, ii - 1, jj - 1], D[rows, ii - 1, jj], D[rows, ii, jj - 1]], -1)  # diag, up, left
-        cand = torch.where(torch.stack([(ii > 1) & (jj > 1), ii > 1, jj > 1], -1), cand, inf)
-        move = cand.argmin(-1)
-        ii = torch.where(active, ii - (move <= 1).long(), ii)
-        jj = torch.where(active, jj - (move != 1).long(), jj)
-        cur = rho_idx[rows, jj - 1]
-        rho_idx[rows, jj - 1] = torch.where(active, torch.maximum(cur, ii), cur)
-        steps.append((ii.clone(), jj.clone(), active))
-    paths = None
-    if return_path:
-        I = torch.stack([s_[0] for s_ in steps], -1) - 1  # (B, S) 0-based
-        J = torch.stack([s_[1] for s_ in steps], -1) - 1
-        A = torch.stack([s_[2] for s_ in steps], -1)
-        paths = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0).cpu() for n in range(Bn)]
-    rho = rho_idx.to(C.dtype) / r  # eq. 9
-    phase = (rho_idx - 1).to(C.dtype) / max(r - 1, 1)
+        D = _accumulate(_cost_layout(a3, b3, squared))  # (r + 1, v + 1, B)
+        if open_end:
+            end = D[1:, v].argmin(0) + 1  # (B,) 1-based reference index
+        else:
+            end = torch.full((Bn,), r, dtype=torch.long, device=D.device)
+        dist = D[end, v, torch.arange(Bn, device=D.device)]  # (B,)
+        I, J, A, rho_idx = _backtrack_batch(D, end, v)
+        members = None
+        if return_path or grad:
+            members = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0) for n in range(Bn)]
+    if grad:  # value bitwise from D, gradient of the costs along each optimal path
+        C = pairwise_cost(a3, b3, squared=squared)  # (B, r, v), differentiable
+        on_path = torch.stack([C[n, m[:, 0] - 1, m[:, 1] - 1].sum() for n, m in enumerate(members)])
+        dist = dist + (on_path - on_path.detach())
+    paths = [(m - 1).cpu() for m in members] if return_path else None  # 0-based (L, 2)
+    rho = rho_idx.to(a3.dtype) / r  # eq. 9
+    phase = (rho_idx - 1).to(a3.dtype) / max(r - 1, 1)
     return DTWResult(dist.reshape(batch), end.reshape(batch) - 1, paths, rho.reshape(batch + (v,)), phase.reshape(batch + (v,)))
 
 

@@ -28,7 +28,7 @@ from ._state import BatchedState
 from .basis import GaussianBasis
 from .phase import phase_grid
 
-__all__ = ["ProMP", "blend"]
+__all__ = ["ProMP", "ViaPointConditioner", "blend"]
 
 DemoInput = Union[Tensor, Sequence[Tensor]]
 
@@ -533,8 +533,105 @@ class ProMP(BatchedState):
         mean, cov = G.condition(self.mean, self.covariance, y.flatten(-2), H=H, noise=noise.flatten(-2))
         return self._derived(mean, G.psd_safe_cholesky(cov, name="posterior weight covariance"))
 
+    def conditioner(self, dofs=None, *, noise=1e-4, with_velocity: bool = False) -> "ViaPointConditioner":
+        """A :class:`ViaPointConditioner`: :meth:`condition` for a control loop, with everything
+        that does not change between steps (``Sigma_w``, its observed rows, the checked noise)
+        computed once.  A snapshot: rebuild it after the ProMP changes."""
+        return ViaPointConditioner(self, dofs, noise=noise, with_velocity=with_velocity)
+
     def extra_repr(self) -> str:
         return f"n_dof={self.n_dof}, n_basis={self.n_basis}, batch_shape={tuple(self.batch_shape)}"
+
+
+class ViaPointConditioner:
+    """Per-step ProMP conditioning on via-points, with the prior's factors cached.
+
+    Built by :meth:`ProMP.conditioner`.  A call returns the posterior weight distribution of
+    :meth:`ProMP.condition` (the conditioning of :func:`torchprim.gaussian.condition`, ``mu' = mu + Sigma H^T S^-1 (y - H mu)``,
+    ``Sigma' = Sigma - Sigma H^T S^-1 H Sigma`` with ``S = H Sigma H^T + R``) without building the
+    dense observation matrix ``H``: ``H Sigma`` is the basis row times the cached rows of
+    ``Sigma_w`` of the observed DoFs (Kronecker structure), and only the ``m x m`` innovation
+    ``S`` (``m = T_obs * C``) is factorised per call.  Nor does it build a new module or the
+    posterior's Cholesky factor (:meth:`ProMP.condition` does both): it returns tensors.
+
+    Args:
+        promp: the prior (any ``batch_shape``).
+        dofs: observed DoF indices (default all); ``C = |dofs|`` channels, ``2 |dofs|`` with
+            ``with_velocity`` (``[q..., qd...]``, as in :meth:`ProMP.condition`).
+        noise: observation variance ``> 0``, a scalar or ``(C,)``.
+        with_velocity: observe velocities too.
+    """
+
+    def __init__(self, promp: ProMP, dofs=None, *, noise=1e-4, with_velocity: bool = False) -> None:
+        self.basis = promp.basis
+        self.d = promp._check_dofs(dofs)  # (K,)
+        self.with_velocity = bool(with_velocity)
+        D, N, K = promp.n_dof, promp.n_basis, self.d.numel()
+        self.n_dof, self.n_basis, self.n_channels = D, N, K * (2 if with_velocity else 1)
+        self.mean = promp.mean  # (..., D*N)
+        self.cov = promp.covariance  # (..., D*N, D*N)
+        # rows of Sigma_w that belong to the observed DoFs, per basis function
+        self.rows = self.cov.reshape(self.cov.shape[:-2] + (D, N, D * N))[..., self.d, :, :]  # (..., K, N, D*N)
+        self.w_obs = promp.unflatten_weights(self.mean)[..., self.d, :]  # (..., K, N)
+        r = torch.as_tensor(noise, dtype=self.mean.dtype, device=self.mean.device)
+        if r.dim() > 1 or (r.dim() == 1 and r.shape[0] != self.n_channels):
+            raise ValueError(f"noise must be a scalar or ({self.n_channels},); given shape {tuple(r.shape)}")
+        if not bool(torch.isfinite(r).all()) or not bool((r > 0).all()):
+            raise ValueError("noise variances must be finite and > 0")
+        self.noise = r.expand(self.n_channels).clone()  # (C,)
+
+    def __call__(self, z_obs: Tensor, y_obs: Tensor, *, phase_speed: float = 1.0,
+                 covariance: bool = True) -> Tuple[Tensor, Optional[Tensor]]:
+        """Posterior weights given ``y_obs`` at the phases ``z_obs``.
+
+        Args:
+            z_obs: phases ``(T_obs,)`` shared by the batch.
+            y_obs: ``(..., T_obs, C)``; extra leading dims give many observation sets at once
+                (the factorisation is shared across them).
+            phase_speed: ``dz/dt`` for the velocity channels.
+            covariance: also return the posterior covariance (it does not depend on ``y_obs``).
+
+        Returns:
+            ``(mean (..., D*N), cov (..., D*N, D*N) or None)``, equal to :meth:`ProMP.condition`'s
+            ``mean`` / ``covariance``; differentiable w.r.t. ``y_obs`` and the prior.
+        """
+        dt, dev = self.mean.dtype, self.mean.device
+        z = torch.as_tensor(z_obs, dtype=dt, device=dev)
+        y = torch.as_tensor(y_obs, dtype=dt, device=dev)
+        if z.dim() != 1:
+            raise ValueError(f"z_obs must be (T_obs,) (use ProMP.condition for batched phases); given {tuple(z.shape)}")
+        T, C, N, K = z.shape[0], self.n_channels, self.n_basis, self.d.numel()
+        if y.dim() < 2 or y.shape[-2:] != (T, C):
+            raise ValueError(f"y_obs must be (..., {T}, {C}); given {tuple(y.shape)}")
+        if not bool(torch.isfinite(y).all()):
+            raise ValueError("y_obs contains NaN or inf")
+        phi = self.basis(z)  # (T, N)
+        if self.with_velocity:
+            if not (phase_speed > 0 and math.isfinite(phase_speed)):
+                raise ValueError(f"phase_speed must be finite and > 0; given {phase_speed!r}")
+            phi = torch.stack([phi, self.basis.derivative(z, 1) * phase_speed], -2).reshape(2 * T, N)  # (T*A, N)
+        m, n, batch = T * C, self.mean.shape[-1], self.rows.shape[:-3]  # batch: the covariance's
+        HS = (phi @ self.rows).transpose(-3, -2).reshape(batch + (m, n))  # (..., K, TA, n) -> (..., m, n), rows (t, a, k)
+        HSo = HS.reshape(batch + (m, self.n_dof, N))[..., self.d, :]  # (..., m, K, N)
+        S = (HSo @ phi.T).transpose(-2, -1).reshape(batch + (m, m))  # (..., m, K, TA) -> (..., m, TA, K): H Sigma H^T
+        S.diagonal(dim1=-2, dim2=-1).add_(self.noise if T == 1 else self.noise.repeat(T))  # + R, (..., m, m)
+        L, info = torch.linalg.cholesky_ex(S)
+        if bool((info > 0).any()):  # ill-conditioned: the library's one jitter path
+            L = G.psd_safe_cholesky(S, name="innovation covariance")
+        Hmu = (phi @ self.w_obs.transpose(-1, -2)).reshape(self.w_obs.shape[:-2] + (m,))  # (..., TA, K) -> (..., m)
+        e = y.reshape(y.shape[:-2] + (m,)) - Hmu  # (..., m) innovation
+        if e.shape[:-1] == batch:  # one observation set per prior: a single solve for gain and innovation
+            X = torch.linalg.solve_triangular(L, torch.cat([HS, e.unsqueeze(-1)], -1), upper=False)  # (..., m, n + 1)
+            A, white = X[..., :n], X[..., n]  # L^-1 H Sigma (..., m, n), L^-1 e (..., m)
+        else:
+            A = torch.linalg.solve_triangular(L, HS, upper=False)  # (..., m, n)
+            white = G._solve_lower_vec(L, e)  # (..., m), L shared by the extra observation dims
+        mean = self.mean + (white.unsqueeze(-2) @ A).squeeze(-2)  # (..., n)
+        if not covariance:
+            return mean, None
+        # Sigma - A^T A; symmetric up to rounding (ProMP.condition also symmetrises it)
+        cov = torch.addmm(self.cov, A.T, A, alpha=-1.0) if A.dim() == 2 else self.cov - A.transpose(-1, -2) @ A
+        return mean, cov
 
 
 def blend(

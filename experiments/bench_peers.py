@@ -309,6 +309,7 @@ def bench_promp(cfg: Config, rng) -> tuple:
             time_call(lambda: pp.sample_trajectories(t, 100, np.random.RandomState(0)), r),
             f"sample std / data std: ours {so / spread:.2f}, peer {sp / spread:.2f}"))
         lat = {"torchprim": _latency(cond, cfg.latency_calls), "torchprim conditioner": _latency(fast, cfg.latency_calls),
+               "torchprim conditioner, mean only": _latency(lambda: conditioner(zo, yo, covariance=False), cfg.latency_calls),
                "movement_primitives": _latency(pcond, cfg.latency_calls)}
     return rows, lat
 

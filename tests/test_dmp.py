@@ -102,21 +102,32 @@ def test_batched_rollout_equals_loop():
 
 
 @pytest.mark.parametrize("form", ["pastor", "ijspeert"])
-def test_gradcheck_weights_goal_tau_gains(form):
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_gradcheck_weights_goal_tau_gains(form, integrator):
     d = DMP(1, 4, form, dtype=D64, learnable=("weights", "alpha", "beta", "width")).fit(demo(T=30)[:, :1], 0.03)
     w = d.weights.detach().clone().requires_grad_(True)
     goal = torch.tensor([0.8], dtype=D64, requires_grad=True)
     tau = torch.tensor(0.9, dtype=D64, requires_grad=True)
 
-    def f(w, goal, tau):
-        return d.rollout(goal=goal, tau=tau, weights=w, steps=12, dt=0.05)[0]
+    def f(w, goal, tau):  # positions, velocities and accelerations
+        return d.rollout(goal=goal, tau=tau, weights=w, steps=12, dt=0.05, integrator=integrator)
 
     assert torch.autograd.gradcheck(f, (w, goal, tau))
-    # gains and basis widths are parameters: gradients reach them
-    x, *_ = d.rollout(steps=12, dt=0.05)
-    x.sum().backward()
+    # gains and basis widths are parameters: gradients reach them and match central differences
+    # (the gains enter the rollout through the step matrix P and the drive coefficients q)
+    loss = lambda: sum(o.pow(2).sum() for o in d.rollout(steps=12, dt=0.05, integrator=integrator))
+    loss().backward()
     for p in (d.alpha, d.beta, d.basis.width):
         assert p.grad is not None and torch.isfinite(p.grad).all() and float(p.grad.abs().sum()) > 0
+    for p in (d.alpha, d.beta):
+        with torch.no_grad():
+            h = 1e-6 * float(p.abs().max())
+            p += h
+            up = float(loss())
+            p -= 2 * h
+            down = float(loss())
+            p += h
+        assert float(p.grad.sum()) == pytest.approx((up - down) / (2 * h), rel=1e-5)
 
 
 def test_coupled_motion_and_force_share_the_phase():

@@ -78,22 +78,24 @@ class GaussianBasis(nn.Module):
         w = f"{float(self.width):.3g}" if self.width.dim() == 0 else f"({self.n_basis},)"
         return f"n_basis={self.n_basis}, width={w}, normalized={self.normalized}"
 
-    def _terms(self, z: Tensor):
+    def _log_terms(self, z: Tensor):
+        """``log b (..., T, N)``, ``z - c (..., T, N)`` and the widths ``h``."""
         z = torch.as_tensor(z)
         if not z.is_floating_point():
             z = z.to(self.centers.dtype)
         if not bool(torch.isfinite(z).all()):
             raise ValueError("phase z contains NaN or inf")
-        c = self.centers.to(z)  # (N,)
         h = self.width.to(z)
-        diff = z.unsqueeze(-1) - c  # (..., T, N)
-        log_b = -0.5 * diff.pow(2) / h  # (..., T, N)
-        g = -diff / h  # (..., T, N)  d log b_i / dz
-        return log_b, g, h
+        diff = z.unsqueeze(-1) - self.centers.to(z)  # (..., T, N)
+        return -0.5 * diff.pow(2) / h, diff, h
+
+    def _terms(self, z: Tensor):
+        log_b, diff, h = self._log_terms(z)
+        return log_b, -diff / h, h  # g = d log b_i / dz, (..., T, N)
 
     def forward(self, z: Tensor) -> Tensor:
         """Basis values ``Phi(z)``: ``z (..., T) -> (..., T, N)``."""
-        log_b, _, _ = self._terms(z)
+        log_b = self._log_terms(z)[0]  # the derivative terms are not needed here (per-step calls)
         return torch.softmax(log_b, dim=-1) if self.normalized else log_b.exp()
 
     def derivative(self, z: Tensor, order: int = 1) -> Tensor:

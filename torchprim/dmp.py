@@ -363,24 +363,24 @@ class DMP(nn.Module):
             x = st.expand(batch + (D,))
         else:
             x = x0.expand(batch + (D,))
-        # One step of either integrator is affine in the state: (x, v)_{k+1} = P (x, v)_k + b_k, with P
-        # from the gains and tau only and b_k from the drive only.  Both come out of the integrator's own
-        # step function (P: applied to unit states without drive; b: applied to the zero state, for all
-        # steps at once), so the loop below is four fused multiply-adds per step instead of ~30 small ops
-        # (paper 004 eq. 1 / the ijspeert form, integrated by semi-implicit Euler or RK4).
-        stride = 1 if integrator == "euler" else 2
-        d0 = drive[..., 0: stride * (steps - 1): stride, :]  # (..., steps-1, D) drive at t_k
-        if integrator == "euler":
-            d1 = d2 = None
-        else:
-            d1 = drive[..., 1: 2 * steps - 2: 2, :]  # t_k + dt/2
-            d2 = drive[..., 2: 2 * steps - 1: 2, :]  # t_k + dt
+        # One step of either integrator is affine in the state and the drive:
+        #   (x, v)_{k+1} = P (x, v)_k + q0 d(t_k) + q1 d(t_k + dt/2) + q2 d(t_k + dt)   (q1 = q2 = 0: Euler)
+        # with P and q from the gains and tau only.  They come out of the integrator's own step function,
+        # applied once to the five unit inputs stacked on a leading axis, so the loop below is four fused
+        # multiply-adds per step instead of ~30 small ops, and the drive enters through a few passes.
         step = _euler_step if integrator == "euler" else _rk4_step
-        one, zero = torch.ones((), dtype=ref.dtype, device=ref.device), torch.zeros((), dtype=ref.dtype, device=ref.device)
-        p00, p10 = step(one, zero, None, None, None, kx, kv, inv_tau, dt)  # (..., D) response to x = 1
-        p01, p11 = step(zero, one, None, None, None, kx, kv, inv_tau, dt)  # response to v = 1
-        bx, bv = step(zero, zero, d0, d1, d2, kx, kv, inv_tau.unsqueeze(-2), dt)  # (..., steps-1, D)
-        bx, bv = bx.movedim(-2, 0), bv.movedim(-2, 0)  # (steps-1, ..., D): one block per step
+        unit = torch.eye(5, dtype=ref.dtype, device=ref.device).reshape((5, 5) + (1,) * (inv_tau.dim()))  # (5, 5, 1.., 1)
+        ux, uv, u0, u1, u2 = unit.unbind(0)  # each (5, 1.., 1): one unit input per row
+        px, pv = step(ux, uv, u0, u1, u2, kx, kv, inv_tau, dt)  # (5, ..., D or 1): responses to x, v, d0, d1, d2
+        stride = 1 if integrator == "euler" else 2
+        drive_t = drive.movedim(-2, 0).contiguous()  # (S, ..., D): each step reads one contiguous block
+        d0 = drive_t[0: stride * (steps - 1): stride]  # (steps-1, ..., D) drive at t_k
+        bx, bv = d0 * px[2], d0 * pv[2]  # (steps-1, ..., D)
+        if integrator == "rk4":
+            d1, d2 = drive_t[1: 2 * steps - 2: 2], drive_t[2: 2 * steps - 1: 2]  # t_k + dt/2, t_k + dt
+            bx = bx.addcmul_(d1, px[3]).addcmul_(d2, px[4])
+            bv = bv.addcmul_(d1, pv[3]).addcmul_(d2, pv[4])
+        p00, p01, p10, p11 = px[0], px[1], pv[0], pv[1]
         xs, vs = [x], [v]
         for k in range(steps - 1):
             x, v = (torch.addcmul(bx[k], p00, x).addcmul_(p01, v),
@@ -389,20 +389,23 @@ class DMP(nn.Module):
             vs.append(v)
         X = torch.stack(xs, -2)  # (..., steps, D)
         V = torch.stack(vs, -2)
-        # v' at each sample (the first RK4 stage, as the integrator saw it), for all samples at once
-        A = (drive[..., 0: stride * (steps - 1) + 1: stride, :] - kx * X - kv * V) * inv_tau.unsqueeze(-2)
-        return X, V * inv_tau.unsqueeze(-2), A * inv_tau.unsqueeze(-2)  # x' = v / tau, x'' = v' / tau
+        # x'' = v' / tau at each sample (the first RK4 stage, as the integrator saw it), for all samples at
+        # once in three fused passes: (drive - k_x x - k_v v) / tau^2
+        it = inv_tau.unsqueeze(-2)  # (..., 1, 1)
+        kx_t, kv_t = torch.as_tensor(kx, dtype=ref.dtype, device=ref.device), torch.as_tensor(kv, dtype=ref.dtype, device=ref.device)
+        A = torch.addcmul(drive[..., 0: stride * (steps - 1) + 1: stride, :], kx_t, X, value=-1.0)
+        A = A.addcmul_(kv_t, V, value=-1.0).mul_(it * it)  # (..., steps, D)
+        return X, V * it, A  # x' = v / tau
 
 
 
 def _accel(x, v, d, kx, kv, inv_tau):
-    """``dv/dt = (drive - k_x x - k_v v) / tau``; ``d = None`` is no drive."""
-    a = -(kx * x + kv * v) if d is None else d - kx * x - kv * v
-    return a * inv_tau
+    """``dv/dt = (drive - k_x x - k_v v) / tau``."""
+    return (d - kx * x - kv * v) * inv_tau
 
 
 def _euler_step(x, v, d0, d1, d2, kx, kv, inv_tau, dt):
-    """Semi-implicit Euler: ``v`` first, then ``x`` with the new ``v``."""
+    """Semi-implicit Euler: ``v`` first, then ``x`` with the new ``v`` (``d1, d2`` unused)."""
     v = v + dt * _accel(x, v, d0, kx, kv, inv_tau)
     return x + (dt * inv_tau) * v, v
 

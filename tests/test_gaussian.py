@@ -161,6 +161,35 @@ def test_product_gradcheck(gen):
     assert torch.autograd.gradcheck(lambda a, b, c: G.product(a, b, c), (means, covs, w))
 
 
+def test_moment_match_batched_with_a_shared_stack_equals_loop(gen):
+    """GMR's case: many weight rows against one shared stack of component moments."""
+    k, n = 4, 3
+    means = torch.randn(50, k, n, generator=gen, dtype=D64)
+    covs = random_spd(n, batch=(1, k), gen=gen)  # broadcast over the 50 rows
+    w = torch.rand(50, k, generator=gen, dtype=D64)
+    m, S = G.moment_match(w, means, covs)
+    for i in range(0, 50, 7):
+        mi, Si = G.moment_match(w[i], means[i], covs[0])
+        torch.testing.assert_close(m[i], mi)
+        torch.testing.assert_close(S[i], Si)
+
+
+@pytest.mark.parametrize("shape", [(3, 5), (5000, 5), (300, 40), (100, 200)])
+def test_softmax_equals_torch_in_both_branches(gen, shape):
+    """The explicit form (many short rows) and torch.softmax (the rest) agree, with gradients;
+    -inf entries (a zero weight) stay exactly zero."""
+    x = torch.randn(shape, generator=gen, dtype=D64) * 30
+    x[0, 0] = -float("inf")
+    got = G.softmax(x)
+    torch.testing.assert_close(got, torch.softmax(x, -1), rtol=1e-13, atol=1e-300)
+    assert float(got[0, 0]) == 0.0
+    torch.testing.assert_close(G.softmax(x.T, 0), torch.softmax(x.T, 0))
+    xs = torch.randn(5000, 3, generator=gen, dtype=D64, requires_grad=True)
+    g1 = torch.autograd.grad((G.softmax(xs) * torch.arange(3.0, dtype=D64)).sum(), xs)[0]
+    g2 = torch.autograd.grad((torch.softmax(xs, -1) * torch.arange(3.0, dtype=D64)).sum(), xs)[0]
+    torch.testing.assert_close(g1, g2)  # the explicit branch's gradient against torch's own
+
+
 def test_moment_match_matches_closed_form_and_monte_carlo(gen):
     k, n = 3, 2
     means = torch.randn(k, n, generator=gen, dtype=D64) * 2

@@ -17,6 +17,8 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
+from . import gaussian as G
+
 __all__ = ["GaussianBasis"]
 
 
@@ -96,7 +98,7 @@ class GaussianBasis(nn.Module):
     def forward(self, z: Tensor) -> Tensor:
         """Basis values ``Phi(z)``: ``z (..., T) -> (..., T, N)``."""
         log_b = self._log_terms(z)[0]  # the derivative terms are not needed here (per-step calls)
-        return torch.softmax(log_b, dim=-1) if self.normalized else log_b.exp()
+        return G.softmax(log_b) if self.normalized else log_b.exp()
 
     def derivative(self, z: Tensor, order: int = 1) -> Tensor:
         """Analytic derivative ``d^k Phi / dz^k`` for ``k = order`` in {0, 1, 2}: ``(..., T) -> (..., T, N)``.
@@ -115,7 +117,7 @@ class GaussianBasis(nn.Module):
             if order == 1:
                 return b * g
             return b * (g.pow(2) - 1.0 / h)
-        phi = torch.softmax(log_b, dim=-1)  # (..., T, N)
+        phi = G.softmax(log_b)  # (..., T, N)
         if order == 0:
             return phi
         gbar = (phi * g).sum(-1, keepdim=True)  # (..., T, 1)

@@ -236,7 +236,7 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
     a3, b3 = a.reshape((-1, r, dim)), b.reshape((-1, v, dim))  # (B, r, D), (B, v, D)
     Bn = a3.shape[0]
     grad = torch.is_grad_enabled() and (a3.requires_grad or b3.requires_grad)
-    if a3.device.type == "cpu" and Bn <= _NUMPY_MAX_PAIRS:
+    if a3.device.type == "cpu" and Bn <= _NUMPY_MAX_PAIRS and a3.dtype in (torch.float32, torch.float64):
         dist, end, rho_idx, members = _dtw_numpy(a3, b3, squared, open_end)
     else:
         D = _accumulate(_cost_layout(a3, b3, squared))  # (r + 1, v + 1, B)

@@ -30,6 +30,7 @@ __all__ = [
     "NumericalWarning",
     "default_jitter",
     "symmetrize",
+    "softmax",
     "psd_safe_cholesky",
     "to_mvn",
     # conditioning and evidence
@@ -61,6 +62,22 @@ class NumericalWarning(RuntimeWarning):
 def default_jitter(dtype: torch.dtype) -> float:
     """Initial relative jitter for :func:`psd_safe_cholesky`: 1e-6 (half/float32), 1e-10 (float64)."""
     return 1e-10 if dtype == torch.float64 else 1e-6
+
+
+def softmax(x: Tensor, dim: int = -1) -> Tensor:
+    """``torch.softmax`` that stays fast for many short rows.
+
+    On the CPU ``torch.softmax`` along a short last dim is slow: for ``(10000, 5)`` it takes 540 µs
+    against 160 µs for ``exp(x - max) / sum`` (float64 and float32 alike; measured here), which is
+    what GMR's responsibilities over ``K`` components and a basis over ``N`` functions at many phases
+    are.  Short last dims of large tensors take the explicit form (the same values to rounding);
+    everything else calls ``torch.softmax``.  Differentiable either way.
+    """
+    last = dim in (-1, x.dim() - 1)
+    if last and x.numel() >= 4096 and (x.shape[-1] <= 8 or (x.dtype == torch.float64 and x.shape[-1] <= 64)):
+        e = (x - x.detach().amax(-1, keepdim=True)).exp()  # the shift does not change the value
+        return e / e.sum(-1, keepdim=True)
+    return torch.softmax(x, dim)
 
 
 def symmetrize(a: Tensor) -> Tensor:
@@ -595,8 +612,10 @@ def moment_match(weights: Tensor, means: Tensor, covs: Tensor) -> Tuple[Tensor, 
     weights = torch.as_tensor(weights, dtype=means.dtype, device=means.device)
     _check_weights(weights, k, "moment_match")
     w = weights / weights.sum(-1, keepdim=True)  # (..., K)
-    mean = (w.unsqueeze(-1) * means).sum(-2)  # (..., n)
+    # contractions over K as (batched) matrix products: no (..., K, n, n) temporaries, and a shared
+    # covariance stack (GMR: one per component, many queries) enters as one matrix
+    mean = torch.einsum("...k,...kn->...n", w, means)  # (..., n)
     d = means - mean.unsqueeze(-2)  # (..., K, n)
-    spread = d.unsqueeze(-1) * d.unsqueeze(-2)  # (..., K, n, n)
-    cov = (w[..., None, None] * (covs + spread)).sum(-3)  # (..., n, n)
+    spread = torch.einsum("...ki,...kj->...ij", w.unsqueeze(-1) * d, d)  # (..., n, n)
+    cov = torch.einsum("...k,...kij->...ij", w, covs) + spread  # (..., n, n)
     return mean, symmetrize(cov)

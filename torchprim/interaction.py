@@ -341,7 +341,7 @@ class MixtureInteractionProMP(nn.Module):
         zz = torch.as_tensor(z_obs, dtype=comps.mean.dtype)
         post, log_ev = comps.condition_with_evidence(zz.unsqueeze(-2) if zz.dim() > 1 else zz, y.unsqueeze(-3), noise, dofs)
         log_post = log_ev + self.gmm.weights.clamp_min(torch.finfo(log_ev.dtype).tiny).log()  # (..., K)
-        resp = torch.softmax(log_post, -1)
+        resp = G.softmax(log_post)
         return MixturePrediction(resp, resp.argmax(-1), post, log_ev)
 
 
@@ -421,7 +421,7 @@ def estimate_speed(
     y = torch.as_tensor(observed, dtype=dtype, device=device)
     z_obs = (alphas[:, None] * t_obs).clamp(0.0, 1.0)  # (J, T_obs)  z = alpha t (eq. 12)
     post, log_ev = model.condition_with_evidence(z_obs, y.unsqueeze(-3), noise, dofs)  # batch (..., J)
-    w = torch.softmax(log_ev, -1)  # (..., J) p(alpha_j | D), eq. 14
+    w = G.softmax(log_ev)  # (..., J) p(alpha_j | D), eq. 14
     a_mean = (w * alphas).sum(-1)
     a_std = (w * (alphas - a_mean.unsqueeze(-1)) ** 2).sum(-1).clamp_min(0.0).sqrt()
     z_q = (alphas[:, None] * t_query).clamp(0.0, 1.0)  # (J, T)

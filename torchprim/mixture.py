@@ -652,7 +652,7 @@ class GMR:
         if x_in.dim() < 2 or x_in.shape[-1] != self.n_in:
             raise ValueError(f"x_in must be (..., Q, {self.n_in}); given {tuple(x_in.shape)}")
         mean, log_p = G.apply_conditional(self.factors, x_in.unsqueeze(-2))  # (..., Q, K, O), (..., Q, K)
-        h = torch.softmax(self.log_weights + log_p, dim=-1)  # (..., Q, K)  paper 003 eq. 16
+        h = G.softmax(self.log_weights + log_p)  # (..., Q, K)  paper 003 eq. 16
         return h, mean, self.factors.cov_out.squeeze(-4)
 
     def __call__(self, x_in: Tensor) -> Tuple[Tensor, Tensor]:

@@ -95,7 +95,8 @@ def dtw_path(request, monkeypatch):
     """Run a test through both implementations: CPU pair-by-pair NumPy (small batches) and the
     batched torch path (large batches, other devices), by moving the batch-size threshold."""
     mod = importlib.import_module("torchprim.dtw")  # the module (torchprim.dtw the name is the function)
-    monkeypatch.setattr(mod, "_NUMPY_MAX_PAIRS", 8 if request.param == "numpy pairs" else 0)
+    monkeypatch.setattr(mod, "_NUMPY_MAX_PAIRS", 10**9 if request.param == "numpy pairs" else 0)
+    monkeypatch.setattr(mod, "_NUMPY_MIN_CELLS", 10**12)
     return request.param
 
 
@@ -127,6 +128,9 @@ def test_float32_and_distance_gradient_along_the_path(gen, dtw_path):
     res32 = dtw(a.float(), b.float())
     assert res32.distance.dtype == torch.float32
     assert float(res32.distance) == pytest.approx(numpy_dtw(a.numpy(), b.numpy())[0], rel=1e-5)
+    res16 = dtw(a.to(torch.bfloat16), b.to(torch.bfloat16))  # no NumPy dtype: the torch path on any batch size
+    assert res16.distance.dtype == torch.bfloat16
+    assert float(res16.distance) == pytest.approx(numpy_dtw(a.numpy(), b.numpy())[0], rel=5e-2)
     # the distance is the cost summed along the optimal path: gradcheck (the path is locally constant)
     ag, bg = a.clone().requires_grad_(True), b.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda x, y: dtw(x, y).distance, (ag, bg))

@@ -76,6 +76,22 @@ def test_grid_controller_interpolates_the_exact_one(learned):
     torch.testing.assert_close(fast(z, q, qd), exact(z, q, qd), rtol=2e-3, atol=2e-3)
     on_grid = torch.linspace(0, 1, 201, dtype=D64)[[40, 100]]  # exactly on grid points: no interpolation error
     torch.testing.assert_close(fast.gains(on_grid).K, exact.gains(on_grid).K)
+    # between grid points every gain is the linear interpolation of its two neighbours (brute force)
+    grid = torch.linspace(0, 1, 201, dtype=D64)
+    zq = torch.tensor([0.3013, 0.7777], dtype=D64)
+    i = torch.searchsorted(grid, zq)  # right neighbours
+    a = (zq - grid[i - 1]) / (grid[i] - grid[i - 1])
+    g0, g1, got = exact.gains(grid[i - 1]), exact.gains(grid[i]), fast.gains(zq)
+    for lo, hi, val in zip(g0, g1, got):
+        aa = a.reshape(a.shape + (1,) * (lo.dim() - 1))
+        torch.testing.assert_close(val, lo + aa * (hi - lo))
+    # a state_dict round trip into a controller on other data keeps the packed table in step
+    other = mf.controller(z_grid=grid)
+    other.grid_K.mul_(2.0)
+    other._pack_grid()  # now its table differs from fast's
+    assert not torch.allclose(other.gains(zq).K, got.K)
+    other.load_state_dict(fast.state_dict())
+    torch.testing.assert_close(other.gains(zq).K, got.K)
 
 
 def test_backup_weight_and_blending(learned):

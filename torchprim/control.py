@@ -91,12 +91,13 @@ class PD:
         if gravity is not None:
             named["gravity"] = gravity
         vals = dict(zip(named, _vectors(n, **named)))
-        q, qd, q_des = vals["q"], vals["qd"], vals["q_des"]
-        qd_des = vals.get("qd_des", torch.zeros_like(q_des))
-        tau = _apply_gain(self.kp.to(q), q_des - q, "kp") + _apply_gain(self.kd.to(q), qd_des - qd, "kd")
-        if gravity is not None:
-            tau = tau + vals["gravity"]
-        return tau
+        return self._torque(vals["q"], vals["qd"], vals["q_des"], vals.get("qd_des"), vals.get("gravity"))
+
+    def _torque(self, q: Tensor, qd: Tensor, q_des: Tensor, qd_des: Optional[Tensor], gravity: Optional[Tensor]) -> Tensor:
+        """The law on already-checked tensors (a controller's own per-step targets skip the checks)."""
+        e_d = -qd if qd_des is None else qd_des - qd
+        tau = _apply_gain(self.kp.to(q), q_des - q, "kp") + _apply_gain(self.kd.to(q), e_d, "kd")
+        return tau if gravity is None else tau + gravity
 
 
 class CartesianImpedance:

@@ -13,8 +13,9 @@ as ``gamma -> 0``.
 
 All recursions run along anti-diagonals: one vectorised step per diagonal (``r + v - 1`` steps for
 an ``r x v`` pair), batched over leading dims.  DTW's sweep works on strided views of a
-batch-innermost layout (no index tensors per step).  On the CPU, up to 8 pairs run pair by pair in
-NumPy with a scalar backtracking loop; larger batches and other devices run batched in torch.  Both
+batch-innermost layout (no index tensors per step).  On the CPU, up to 8 pairs, or pairs of
+``r v >= 100,000`` cells, run pair by pair in NumPy with a scalar backtracking loop; other batches
+and other devices run batched in torch.  Both
 give the textbook program's values bitwise (the same operations in the same order).
 """
 
@@ -120,7 +121,11 @@ def _cost_layout(a: Tensor, b: Tensor, squared: bool) -> Tensor:
     return d2 if squared else d2.sqrt_()
 
 
-_NUMPY_MAX_PAIRS = 8  # CPU batches up to this size run pair by pair in NumPy (see _dtw_numpy)
+# CPU batches run pair by pair in NumPy (see _dtw_numpy) up to this many pairs, or when each pair's
+# matrices are large (r v >= _NUMPY_MIN_CELLS: the batched sweep is then memory bound; 100 pairs of
+# 500 x 500 take 600 ms pair by pair and 780 ms batched here, with 4 instead of 390 MB)
+_NUMPY_MAX_PAIRS = 8
+_NUMPY_MIN_CELLS = 100_000
 
 
 def _accumulate(Ct: Tensor) -> Tensor:
@@ -136,8 +141,8 @@ def _accumulate(Ct: Tensor) -> Tensor:
 def _dtw_numpy(a3: Tensor, b3: Tensor, squared: bool, open_end: bool):
     """Pair by pair on the CPU: the sweep in NumPy (per-operation overhead well below torch's: 4.8
     against 12.7 ms for 500 x 500 here) and a scalar backtracking loop (0.5 ms against ~40 ms of
-    batched tensor steps).  Up to :data:`_NUMPY_MAX_PAIRS` pairs this beats the batched path, and it
-    keeps one pair's matrices in memory at a time.  Returns ``dist (B,)``, 1-based ``end (B,)``,
+    batched tensor steps).  For a few pairs, or large ones, this beats the batched path, and it keeps
+    one pair's matrices in memory at a time.  Returns ``dist (B,)``, 1-based ``end (B,)``,
     ``rho_idx (B, v)`` and the 1-based cells of every path."""
     r, v = a3.shape[-2], b3.shape[-2]
     dist, end, rho_idx, members = [], [], [], []
@@ -236,7 +241,8 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
     a3, b3 = a.reshape((-1, r, dim)), b.reshape((-1, v, dim))  # (B, r, D), (B, v, D)
     Bn = a3.shape[0]
     grad = torch.is_grad_enabled() and (a3.requires_grad or b3.requires_grad)
-    if a3.device.type == "cpu" and Bn <= _NUMPY_MAX_PAIRS and a3.dtype in (torch.float32, torch.float64):
+    pairwise = Bn <= _NUMPY_MAX_PAIRS or r * v >= _NUMPY_MIN_CELLS
+    if a3.device.type == "cpu" and pairwise and a3.dtype in (torch.float32, torch.float64):
         dist, end, rho_idx, members = _dtw_numpy(a3, b3, squared, open_end)
     else:
         D = _accumulate(_cost_layout(a3, b3, squared))  # (r + 1, v + 1, B)

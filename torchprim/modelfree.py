@@ -269,6 +269,15 @@ class ModelFreeController(nn.Module):
             self.grid = zg
             for name, t in zip(("K", "k", "cov", "mean_x", "scale_tril_x"), g):
                 self.register_buffer(f"grid_{name}", t)
+            # the same gains packed in one (G, P) table, so a call interpolates them with one gather and
+            # one lerp instead of five (derived from the buffers above: not saved in the state_dict)
+            self._pack_grid()
+            self.register_load_state_dict_post_hook(lambda module, keys: module._pack_grid())  # stays in step
+
+    def _pack_grid(self) -> None:
+        g = [getattr(self, f"grid_{name}") for name in ("K", "k", "cov", "mean_x", "scale_tril_x")]
+        self._shapes = [tuple(t.shape[1:]) for t in g]
+        self.register_buffer("_grid_packed", torch.cat([t.reshape(t.shape[0], -1) for t in g], -1), persistent=False)
 
     def gains(self, z: Tensor) -> FeedbackGains:
         """Gains at ``z (...)``: exact, or interpolated on the precomputed grid."""
@@ -279,12 +288,13 @@ class ModelFreeController(nn.Module):
         i = torch.searchsorted(self.grid, zc.contiguous(), right=True).clamp(1, self.grid.numel() - 1)
         z0, z1 = self.grid[i - 1], self.grid[i]
         a = ((zc - z0) / (z1 - z0)).clamp(0.0, 1.0)  # (...)
-        out = []
-        for name in ("K", "k", "cov", "mean_x", "scale_tril_x"):
-            t = getattr(self, f"grid_{name}")
-            lo, hi = t[i - 1], t[i]
-            aa = a.reshape(a.shape + (1,) * (t.dim() - 1))
-            out.append(lo + aa * (hi - lo))
+        table = self._grid_packed  # (G, P)
+        flat = torch.lerp(table[i - 1], table[i], a.unsqueeze(-1))  # (..., P) linear in the phase
+        out, start = [], 0
+        for shape in self._shapes:
+            size = math.prod(shape)
+            out.append(flat[..., start: start + size].reshape(z.shape + shape))
+            start += size
         return FeedbackGains(*out)
 
     def _state(self, q, qd, f) -> Tensor:
@@ -333,6 +343,10 @@ class ModelFreeController(nn.Module):
         q_t, qd_t = g.mean_x[..., :D], g.mean_x[..., D: 2 * D]  # track the ProMP mean
         qq = x[..., :D]
         grav = self.gravity(qq) if self.gravity is not None else None
-        u_pd = self.backup(qq, x[..., D: 2 * D], q_t, qd_t, gravity=grav)
+        if grav is not None:
+            grav = torch.as_tensor(grav, dtype=qq.dtype, device=qq.device)
+            if grav.shape[-1:] != (D,) or not bool(torch.isfinite(grav).all()):
+                raise ValueError(f"gravity(q) must return finite (..., {D}); given {tuple(grav.shape)}")
+        u_pd = self.backup._torque(qq, x[..., D: 2 * D], q_t, qd_t, grav)  # x was checked by _state
         w = self._weight(g, x).unsqueeze(-1)
         return w * u + (1.0 - w) * u_pd

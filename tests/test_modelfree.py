@@ -151,3 +151,6 @@ def test_forces_in_the_state_and_bad_inputs(gen):
         ModelFreeProMP(2, 5).fit(bad, qd, u, dt=0.01)
     with pytest.raises(ValueError, match="support"):
         mf.controller(support=(0.9, 0.5))
+    with pytest.raises(ValueError, match=r"gravity\(q\) must return finite \(\.\.\., 2\)"):
+        mf.controller(backup=PD(10.0, 1.0), gravity=lambda q: torch.zeros(3, dtype=D64))(
+            torch.tensor(0.5), q[0, 3], qd[0, 3], f[0, 3])

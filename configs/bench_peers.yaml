@@ -8,3 +8,6 @@ seed: 0
 repeats: 7
 quick:
   repeats: 2
+# one thread per library (torch and the peers' BLAS / OpenMP pools): two libraries' default pools
+# in one process contend for the 2 cores and made timings vary up to 5x (0: the libraries' defaults)
+threads: 1

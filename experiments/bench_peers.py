@@ -43,7 +43,7 @@ from torchprim.outputs import RunResult
 
 from _common import median, peak_memory_mb, time_call
 
-PEERS = ("dtaidistance", "sklearn", "gmr", "movement_primitives", "mp_pytorch")
+PEERS = ("dtaidistance", "sklearn", "gmr", "movement_primitives", "mp_pytorch", "threadpoolctl")
 D64 = torch.float64
 
 
@@ -65,12 +65,19 @@ class Config:
     n_basis: int = 20
     n_steps: int = 150
     dmp_rollouts: int = 100
+    # threads per library: torch's intra-op pool and the peers' BLAS / OpenMP pools (threadpoolctl);
+    # 0 keeps every library's default.  Two libraries' default pools in one process contend for
+    # the cores: after a NumPy (OpenBLAS) call, torch's batched matmuls ran up to 5x slower here on
+    # 2 cores, in some runs and not others, so the default is one thread each (stable, per core).
+    threads: int = 1
 
     def __post_init__(self):
         for name in ("repeats", "dtw_len", "dtw_pairs", "gmm_n", "gmm_scale", "gmm_k", "gmr_queries", "latency_calls",
                      "promp_demos", "promp_scale", "peer_promp_max_demos", "n_dof", "n_basis", "n_steps", "dmp_rollouts"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive int; given {getattr(self, name)!r}")
+        if not isinstance(self.threads, int) or self.threads < 0:
+            raise ValueError(f"threads must be an int >= 0 (0: the libraries' defaults); given {self.threads!r}")
         if self.gmm_n < 5 * self.gmm_k:
             raise ValueError(f"gmm_n must be >= 5 gmm_k; given {self.gmm_n}, {self.gmm_k}")
 
@@ -374,16 +381,26 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     missing = missing_peers()
     if missing:
         raise ValueError(f"the peer libraries {missing} are not installed: pip install -e '.[bench]'")
+    from threadpoolctl import threadpool_limits
+
     rng = np.random.default_rng(cfg.seed)
-    rows = bench_dtw(cfg, rng) + bench_gmm(cfg, rng)
-    r_gmr, lat_gmr = bench_gmr(cfg, rng)
-    r_promp, lat_promp = bench_promp(cfg, rng)
-    rows += r_gmr + r_promp + bench_dmp(cfg, rng)
+    torch_threads = torch.get_num_threads()
+    try:
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        with threadpool_limits(cfg.threads or None):  # None: leave the peers' pools as they are
+            rows = bench_dtw(cfg, rng) + bench_gmm(cfg, rng)
+            r_gmr, lat_gmr = bench_gmr(cfg, rng)
+            r_promp, lat_promp = bench_promp(cfg, rng)
+            rows += r_gmr + r_promp + bench_dmp(cfg, rng)
+        threads = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(torch_threads)
     import platform
 
     metrics = {"latency_one_call": {"GMR one query": lat_gmr, "ProMP conditioning": lat_promp},
                "machine": {"python": platform.python_version(), "torch": torch.__version__,
-                           "threads": torch.get_num_threads(), "processor": platform.processor() or platform.machine()},
+                           "threads": threads, "peer_threads": cfg.threads or "default", "processor": platform.processor() or platform.machine()},
                "slower_than_peer": [f"{r['operation']} ({r['size']}) vs {r['peer']}: {r['ratio']:.2f}x" for r in rows
                                     if r["ratio"] is not None and r["ratio"] > 1.0]}
     for r in rows:

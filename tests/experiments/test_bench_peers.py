@@ -5,6 +5,7 @@ rows must carry both timings and a ratio."""
 
 import numpy as np
 import pytest
+import torch
 
 import bench_peers as bp  # imports the peers only inside the benchmarks
 
@@ -58,3 +59,14 @@ def test_bad_config():
         bp.Config(repeats=0)
     with pytest.raises(ValueError, match="gmm_n"):
         bp.Config(gmm_n=10, gmm_k=5)
+    with pytest.raises(ValueError, match="threads"):
+        bp.Config(threads=-1)
+
+
+def test_run_limits_and_restores_the_thread_pools(tmp_path):
+    """threads = 1: torch and the peers' pools run single-threaded inside the run, and torch's
+    setting is restored afterwards (the benchmark must not change the caller's process)."""
+    before = torch.get_num_threads()
+    res = bp.run(bp.Config(**{**bp.QUICK, "threads": 1}), tmp_path, quick=True)
+    assert res.metrics["machine"]["threads"] == 1 and res.metrics["machine"]["peer_threads"] == 1
+    assert torch.get_num_threads() == before

@@ -77,7 +77,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         raise RuntimeError("torch and NumPy DTW disagree")
     t_n = time_call(lambda: numpy_dtw(a[:Ln].numpy(), b[:Ln].numpy()), 1, warmup=0)
     m.update(dtw_torch_s=median(t_t), dtw_numpy_s=median(t_n), dtw_distance=float(res.distance))
-    rows.append({"operation": f"DTW {L} x {L} (3-D) with path, torch anti-diagonals", "median_ms": 1e3 * median(t_t), "ratio": 1.0})
+    rows.append({"operation": f"DTW {L} x {L} (3-D) with path, strided anti-diagonal sweep", "median_ms": 1e3 * median(t_t), "ratio": 1.0})
     rows.append({"operation": f"DTW {Ln} x {Ln}, NumPy double loop", "median_ms": 1e3 * median(t_n), "ratio": median(t_n) / median(t_t)})
     try:
         from dtaidistance import dtw_ndim  # optional C library (bench extra)

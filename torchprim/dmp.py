@@ -398,7 +398,6 @@ class DMP(nn.Module):
         return X, V * it, A  # x' = v / tau
 
 
-
 def _accel(x, v, d, kx, kv, inv_tau):
     """``dv/dt = (drive - k_x x - k_v v) / tau``."""
     return (d - kx * x - kv * v) * inv_tau

@@ -15,8 +15,8 @@ All recursions run along anti-diagonals: one vectorised step per diagonal (``r +
 an ``r x v`` pair), batched over leading dims.  DTW's sweep works on strided views of a
 batch-innermost layout (no index tensors per step).  On the CPU, up to 8 pairs, or pairs of
 ``r v >= 100,000`` cells, run pair by pair in NumPy with a scalar backtracking loop; other batches
-and other devices run batched in torch.  Both
-give the textbook program's values bitwise (the same operations in the same order).
+and other devices run batched in torch.  Both give the textbook program's values bitwise (the same
+operations in the same order).
 """
 
 from __future__ import annotations
@@ -139,8 +139,8 @@ def _accumulate(Ct: Tensor) -> Tensor:
 
 
 def _dtw_numpy(a3: Tensor, b3: Tensor, squared: bool, open_end: bool):
-    """Pair by pair on the CPU: the sweep in NumPy (per-operation overhead well below torch's: 4.8
-    against 12.7 ms for 500 x 500 here) and a scalar backtracking loop (0.5 ms against ~40 ms of
+    """Pair by pair on the CPU: the sweep in NumPy (per-operation overhead well below torch's: 6.0
+    against 13.4 ms for 500 x 500 here) and a scalar backtracking loop (0.4 ms against 60 ms of
     batched tensor steps).  For a few pairs, or large ones, this beats the batched path, and it keeps
     one pair's matrices in memory at a time.  Returns ``dist (B,)``, 1-based ``end (B,)``,
     ``rho_idx (B, v)`` and the 1-based cells of every path."""

@@ -547,11 +547,11 @@ class ViaPointConditioner:
     """Per-step ProMP conditioning on via-points, with the prior's factors cached.
 
     Built by :meth:`ProMP.conditioner`.  A call returns the posterior weight distribution of
-    :meth:`ProMP.condition` (the conditioning of :func:`torchprim.gaussian.condition`, ``mu' = mu + Sigma H^T S^-1 (y - H mu)``,
-    ``Sigma' = Sigma - Sigma H^T S^-1 H Sigma`` with ``S = H Sigma H^T + R``) without building the
-    dense observation matrix ``H``: ``H Sigma`` is the basis row times the cached rows of
-    ``Sigma_w`` of the observed DoFs (Kronecker structure), and only the ``m x m`` innovation
-    ``S`` (``m = T_obs * C``) is factorised per call.  Nor does it build a new module or the
+    :meth:`ProMP.condition` (the conditioning of :func:`torchprim.gaussian.condition`:
+    ``mu' = mu + Sigma H^T S^-1 (y - H mu)``, ``Sigma' = Sigma - Sigma H^T S^-1 H Sigma`` with
+    ``S = H Sigma H^T + R``) without building the dense observation matrix ``H``: ``H Sigma`` is
+    the basis row times the cached rows of ``Sigma_w`` of the observed DoFs (Kronecker structure),
+    and only the ``m x m`` innovation ``S`` (``m = T_obs * C``) is factorised per call.  Nor does it build a new module or the
     posterior's Cholesky factor (:meth:`ProMP.condition` does both): it returns tensors.
 
     Args:

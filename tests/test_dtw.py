@@ -144,6 +144,13 @@ def test_float32_and_distance_gradient_along_the_path(gen, dtw_path):
     diff = a[:, None] - b[None]  # (11, 8, 3)
     expected = (mask[..., None] * diff / diff.norm(dim=-1, keepdim=True)).sum(1)
     torch.testing.assert_close(grad_a, expected)
+    # coincident samples (a shared start point, a cell off the path at distance 0): finite gradients,
+    # zero at the coincident cell, instead of sqrt's 0 / 0
+    x = torch.tensor([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]], dtype=D64, requires_grad=True)
+    y = torch.tensor([[0.0, 0.0], [10.0, 1.0], [3.0, 0.0], [10.0, 2.0]], dtype=D64, requires_grad=True)
+    gx, gy = torch.autograd.grad(dtw(x, y).distance, (x, y))
+    assert bool(torch.isfinite(gx).all()) and bool(torch.isfinite(gy).all())
+    assert torch.isfinite(torch.autograd.grad(pairwise_cost(x, y).sum(), x)[0]).all()
     # and its value is bitwise the one without autograd
     assert float(dtw(ag, bg).distance.detach()) == float(dtw(a, b).distance)
 

@@ -1,6 +1,8 @@
 """Model-free ProMP controller on a linear system with a known time-varying feedback law."""
 
+import copy
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -85,13 +87,17 @@ def test_grid_controller_interpolates_the_exact_one(learned):
     for lo, hi, val in zip(g0, g1, got):
         aa = a.reshape(a.shape + (1,) * (lo.dim() - 1))
         torch.testing.assert_close(val, lo + aa * (hi - lo))
-    # a state_dict round trip into a controller on other data keeps the packed table in step
+    # the grid buffers stay the source of the packed table: in-place edits, a state_dict round trip,
+    # a dtype change and pickling all reach the interpolated gains
     other = mf.controller(z_grid=grid)
-    other.grid_K.mul_(2.0)
-    other._pack_grid()  # now its table differs from fast's
-    assert not torch.allclose(other.gains(zq).K, got.K)
+    with torch.no_grad():
+        other.grid_K.mul_(2.0)
+    torch.testing.assert_close(other.gains(zq).K, 2.0 * got.K)
     other.load_state_dict(fast.state_dict())
     torch.testing.assert_close(other.gains(zq).K, got.K)
+    assert copy.deepcopy(other).to(torch.float32).gains(zq.float()).K.dtype == torch.float32  # a copy: .to() also converts the model
+    clone = pickle.loads(pickle.dumps(fast))
+    torch.testing.assert_close(clone.gains(zq).K, got.K)
 
 
 def test_backup_weight_and_blending(learned):

@@ -276,6 +276,9 @@ def test_conditioner_gradcheck_and_bad_inputs(gen):
         p.conditioner(noise=0.05, with_velocity=True)(z_obs, torch.zeros(2, 2, dtype=D64), phase_speed=0.0)
     with pytest.raises(ValueError, match="dofs"):
         p.conditioner([3])
+    batched = p.condition(z_obs[:1], torch.randn(3, 1, 1, generator=gen, dtype=D64), noise=0.05)  # batch (3,)
+    with pytest.raises(ValueError, match=r"do not broadcast against \(3,\)"):
+        batched.conditioner(noise=0.05)(z_obs, torch.zeros(5, 2, 2, 1, dtype=D64))
 
 
 def test_log_prob_matches_scipy(fitted):

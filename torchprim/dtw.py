@@ -73,7 +73,14 @@ def pairwise_cost(reference: Tensor, observed: Tensor, squared: bool = False) ->
     for k in range(reference.shape[-1]):
         term = (reference[..., :, None, k] - observed[..., None, :, k]) ** 2  # (..., r, v)
         d2 = term if d2 is None else d2 + term
-    return d2 if squared else d2.clamp_min(0.0).sqrt()
+    return d2 if squared else _safe_sqrt(d2)
+
+
+def _safe_sqrt(d2: Tensor) -> Tensor:
+    """``sqrt(d2)`` for ``d2 >= 0`` with a zero (sub)gradient at 0 instead of ``0 / 0 = NaN``:
+    coincident samples (two movements that start at the same point) are common."""
+    pos = d2 > 0
+    return torch.where(pos, torch.where(pos, d2, torch.ones_like(d2)).sqrt(), torch.zeros_like(d2))
 
 
 def _diagonals(r: int, v: int, device):
@@ -255,9 +262,13 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         members = None
         if return_path or grad:
             members = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0) for n in range(Bn)]
-    if grad:  # value bitwise from D, gradient of the costs along each optimal path
-        C = pairwise_cost(a3, b3, squared=squared)  # (B, r, v), differentiable
-        on_path = torch.stack([C[n, m[:, 0] - 1, m[:, 1] - 1].sum() for n, m in enumerate(members)])
+    if grad:  # value bitwise from D, gradient of the costs along each optimal path (only its cells)
+        on_path = []
+        for n, m in enumerate(members):
+            m = m.to(a3.device)
+            d2 = (a3[n, m[:, 0] - 1] - b3[n, m[:, 1] - 1]).pow(2).sum(-1)  # (L,) squared costs of the path cells
+            on_path.append((d2 if squared else _safe_sqrt(d2)).sum())
+        on_path = torch.stack(on_path)  # (B,)
         dist = dist + (on_path - on_path.detach())
     paths = [(m - 1).cpu() for m in members] if return_path else None  # 0-based (L, 2)
     rho = rho_idx.to(a3.dtype) / r  # eq. 9

@@ -65,7 +65,7 @@ def default_jitter(dtype: torch.dtype) -> float:
 
 
 def softmax(x: Tensor, dim: int = -1) -> Tensor:
-    """``torch.softmax`` that stays fast for many short rows.
+    """``torch.softmax`` that stays fast for many short rows: ``x (..., n) -> (..., n)`` along ``dim``.
 
     On the CPU ``torch.softmax`` along a short last dim is slow: for ``(10000, 5)`` it takes 540 µs
     against 160 µs for ``exp(x - max) / sum`` (float64 and float32 alike; measured here), which is

@@ -239,6 +239,9 @@ def _chi2_quantile(p: float, dof: int) -> float:
     return float(chi2.ppf(p, dof))
 
 
+_GRID = ("K", "k", "cov", "mean_x", "scale_tril_x")  # the FeedbackGains fields, in order
+
+
 class ModelFreeController(nn.Module):
     """``u = w (K_t x + k_t) + (1 - w) u_PD`` (see the module docstring for ``w``).
 
@@ -267,17 +270,27 @@ class ModelFreeController(nn.Module):
                 raise ValueError("z_grid must be increasing phases (G,) with G >= 2")
             g = model.gains(zg, phase_speed)
             self.grid = zg
-            for name, t in zip(("K", "k", "cov", "mean_x", "scale_tril_x"), g):
+            for name, t in zip(_GRID, g):
                 self.register_buffer(f"grid_{name}", t)
             # the same gains packed in one (G, P) table, so a call interpolates them with one gather and
-            # one lerp instead of five (derived from the buffers above: not saved in the state_dict)
+            # one lerp instead of five.  The buffers above stay the source (state_dict, in-place edits,
+            # .to()): the table is rebuilt whenever one of them was replaced or written to.
             self._pack_grid()
-            self.register_load_state_dict_post_hook(lambda module, keys: module._pack_grid())  # stays in step
+
+    def _grid_key(self) -> tuple:
+        """Identity and version of every grid buffer: it changes on replacement, ``.to()``, in-place writes."""
+        return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in (getattr(self, f"grid_{n}") for n in _GRID))
 
     def _pack_grid(self) -> None:
-        g = [getattr(self, f"grid_{name}") for name in ("K", "k", "cov", "mean_x", "scale_tril_x")]
+        g = [getattr(self, f"grid_{name}") for name in _GRID]
         self._shapes = [tuple(t.shape[1:]) for t in g]
-        self.register_buffer("_grid_packed", torch.cat([t.reshape(t.shape[0], -1) for t in g], -1), persistent=False)
+        self._packed = torch.cat([t.reshape(t.shape[0], -1) for t in g], -1)  # (G, P)
+        self._packed_key = self._grid_key()
+
+    def _grid_table(self) -> Tensor:
+        if self._packed_key != self._grid_key():
+            self._pack_grid()
+        return self._packed
 
     def gains(self, z: Tensor) -> FeedbackGains:
         """Gains at ``z (...)``: exact, or interpolated on the precomputed grid."""
@@ -288,7 +301,7 @@ class ModelFreeController(nn.Module):
         i = torch.searchsorted(self.grid, zc.contiguous(), right=True).clamp(1, self.grid.numel() - 1)
         z0, z1 = self.grid[i - 1], self.grid[i]
         a = ((zc - z0) / (z1 - z0)).clamp(0.0, 1.0)  # (...)
-        table = self._grid_packed  # (G, P)
+        table = self._grid_table()  # (G, P)
         flat = torch.lerp(table[i - 1], table[i], a.unsqueeze(-1))  # (..., P) linear in the phase
         out, start = [], 0
         for shape in self._shapes:

@@ -577,8 +577,9 @@ class ViaPointConditioner:
         if r.dim() > 1 or (r.dim() == 1 and r.shape[0] != self.n_channels):
             raise ValueError(f"noise must be a scalar or ({self.n_channels},); given shape {tuple(r.shape)}")
         if not bool(torch.isfinite(r).all()) or not bool((r > 0).all()):
-            raise ValueError("noise variances must be finite and > 0")
+            raise ValueError(f"noise variances must be finite and > 0; given {r.tolist()}")
         self.noise = r.expand(self.n_channels).clone()  # (C,)
+        self.batch_shape = torch.broadcast_shapes(self.mean.shape[:-1], self.cov.shape[:-2])
 
     def __call__(self, z_obs: Tensor, y_obs: Tensor, *, phase_speed: float = 1.0,
                  covariance: bool = True) -> Tuple[Tensor, Optional[Tensor]]:
@@ -603,6 +604,7 @@ class ViaPointConditioner:
         T, C, N, K = z.shape[0], self.n_channels, self.n_basis, self.d.numel()
         if y.dim() < 2 or y.shape[-2:] != (T, C):
             raise ValueError(f"y_obs must be (..., {T}, {C}); given {tuple(y.shape)}")
+        _check_broadcast(self.batch_shape, y.shape[:-2], "y_obs (..., T_obs, C)")
         if not bool(torch.isfinite(y).all()):
             raise ValueError("y_obs contains NaN or inf")
         phi = self.basis(z)  # (T, N)

@@ -81,3 +81,22 @@ def test_cached_conditioner_batched_dtw_and_rk4_follow_the_device():
     goals = Y[:, -1]
     torch.testing.assert_close(dg.rollout(goal=goals.to(CUDA), steps=60, dt=0.01, integrator="rk4")[0].cpu(),
                                d.rollout(goal=goals, steps=60, dt=0.01, integrator="rk4")[0])
+
+
+def test_model_free_grid_controller_follows_the_device():
+    from torchprim.modelfree import ModelFreeProMP
+
+    g = torch.Generator().manual_seed(5)
+    t = torch.linspace(0, 1, 40, dtype=D64)
+    q = torch.randn(10, 1, 2, generator=g, dtype=D64) * torch.sin(torch.pi * t)[:, None] + 0.01 * torch.randn(10, 40, 2, generator=g, dtype=D64)
+    qd = torch.gradient(q, spacing=0.025, dim=1)[0]
+    u = -3.0 * q + 0.05 * torch.randn(10, 40, 2, generator=g, dtype=D64)
+    grid = torch.linspace(0, 1, 101, dtype=D64)
+    cpu = ModelFreeProMP(2, 6, dtype=D64).fit(q, qd, u, dt=0.025).controller(backup=tp.PD(20.0, 2.0), z_grid=grid)
+    gpu = ModelFreeProMP(2, 6, dtype=D64).to(CUDA).fit(q.to(CUDA), qd.to(CUDA), u.to(CUDA), dt=0.025).controller(
+        backup=tp.PD(20.0, 2.0), z_grid=grid.to(CUDA))
+    z = torch.tensor([0.13, 0.5, 0.91], dtype=D64)
+    uc = cpu(z, q[:3, 20], qd[:3, 20])
+    ug = gpu(z.to(CUDA), q[:3, 20].to(CUDA), qd[:3, 20].to(CUDA))
+    assert ug.device.type == "cuda"
+    torch.testing.assert_close(ug.cpu(), uc)

@@ -185,6 +185,20 @@ def test_soft_dtw_matches_numpy_tends_to_dtw_and_gradcheck(gen):
     assert torch.autograd.gradcheck(lambda x, y: soft_dtw(x, y, 0.3), (ab, bb))
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 5), (6, 1), (9, 4)])
+def test_soft_dtw_edge_shapes_match_numpy_with_gradients(gen, shape):
+    r, v = shape
+    a = torch.randn(2, r, 2, generator=gen, dtype=D64, requires_grad=True)
+    b = torch.randn(2, v, 2, generator=gen, dtype=D64)
+    val = soft_dtw(a, b, 0.4)
+    for n in range(2):
+        assert float(val[n].detach()) == pytest.approx(numpy_soft_dtw(a[n].detach().numpy(), b[n].numpy(), 0.4), rel=1e-12)
+    # the custom backward against autograd through the out-of-place recursion
+    (g1,) = torch.autograd.grad(val.sum(), a)
+    (g2,) = torch.autograd.grad(_soft_dtw_autograd(pairwise_cost(a, b, squared=True), 0.4).sum(), a)
+    torch.testing.assert_close(g1, g2, rtol=1e-10, atol=1e-12)
+
+
 def test_anti_diagonal_vectorisation_handles_500_by_500(gen):
     a = torch.randn(500, 2, generator=gen, dtype=D64).cumsum(0)
     b = a[::2] + 0.01 * torch.randn(250, 2, generator=gen, dtype=D64)

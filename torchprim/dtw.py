@@ -83,13 +83,6 @@ def _safe_sqrt(d2: Tensor) -> Tensor:
     return torch.where(pos, torch.where(pos, d2, torch.ones_like(d2)).sqrt(), torch.zeros_like(d2))
 
 
-def _diagonals(r: int, v: int, device):
-    """For k = 2..r+v: 1-based indices (i, j) with i + j = k, 1 <= i <= r, 1 <= j <= v."""
-    for k in range(2, r + v + 1):
-        i = torch.arange(max(1, k - v), min(r, k - 1) + 1, device=device)
-        yield i, k - i
-
-
 def _sweep(C, D, tmp, minimum, add) -> None:
     """Fill the accumulated costs ``D (r + 1, v + 1, B)`` from ``C (r, v, B)`` in place, one
     anti-diagonal ``i + j = k`` per step.
@@ -290,19 +283,42 @@ def _softmin(a: Tensor, b: Tensor, c: Tensor, gamma: float) -> Tensor:
     return -gamma * torch.logsumexp(-stack / gamma, -1)
 
 
+def _soft_diagonals(r: int, v: int):
+    """For every anti-diagonal ``k = i + j`` of the padded ``(r + 2, v + 2)`` soft-DTW matrices: the
+    flat row of its first cell ``(i0, k - i0)``, one past its last, the step between its cells,
+    and the flat row of the first cost ``C[i0 - 1, k - i0 - 1]`` with its step (see :func:`_sweep`)."""
+    W = v + 2
+    for k in range(2, r + v + 1):
+        i0 = max(1, k - v)
+        n = min(r, k - 1) - i0 + 1
+        s = i0 * (W - 1) + k  # D[i, k - i] sits at row i (W - 1) + k
+        c0 = i0 * (v - 1) + k - v - 1
+        yield n, s, s + (n - 1) * (W - 1) + 1, W - 1, c0, max(v - 1, 1)
+
+
 class _SoftDTW(torch.autograd.Function):
-    """Soft-DTW value of a batch of cost matrices ``(B, r, v)`` with the Cuturi-Blondel backward."""
+    """Soft-DTW value of a batch of cost matrices ``(B, r, v)`` with the Cuturi-Blondel backward.
+
+    Both passes run one anti-diagonal per step on strided views of batch-innermost ``(r + 2,
+    v + 2, B)`` matrices, as :func:`_sweep` does for DTW: no index tensors per step."""
 
     @staticmethod
     def forward(ctx, C: Tensor, gamma: float) -> Tensor:
         Bn, r, v = C.shape
-        R = torch.full((Bn, r + 2, v + 2), float("inf"), dtype=C.dtype, device=C.device)
-        R[:, 0, 0] = 0.0
-        for i, j in _diagonals(r, v, C.device):
-            R[:, i, j] = C[:, i - 1, j - 1] + _softmin(R[:, i - 1, j - 1], R[:, i - 1, j], R[:, i, j - 1], gamma)
+        W = v + 2
+        Ct = C.detach().permute(1, 2, 0).contiguous()  # (r, v, B)
+        R = C.new_full((r + 2, W, Bn), float("inf"))  # (r + 2, v + 2, B), inf borders
+        R[0, 0] = 0.0
+        Rf, Cf = R.view(-1, Bn), Ct.view(-1, Bn)  # flat rows
+        buf = C.new_empty((3, min(r, v), Bn))
+        for n, s, e, st, c0, cs in _soft_diagonals(r, v):
+            b = torch.stack([Rf[s - W - 1: e - W - 1: st], Rf[s - W: e - W: st], Rf[s - 1: e - 1: st]],
+                            out=buf[:, :n])  # (3, n, B): R[i-1, j-1], R[i-1, j], R[i, j-1]
+            lse = torch.logsumexp(b.div_(-gamma), 0)  # softmin_gamma = -gamma logsumexp(-x / gamma)
+            torch.add(Cf[c0: c0 + (n - 1) * cs + 1: cs], lse, alpha=-gamma, out=Rf[s: e: st])
         ctx.save_for_backward(C, R)
         ctx.gamma = gamma
-        return R[:, r, v].clone()
+        return R[r, v].clone()
 
     @staticmethod
     @torch.autograd.function.once_differentiable  # the hand-written backward is first order only
@@ -310,22 +326,24 @@ class _SoftDTW(torch.autograd.Function):
         C, R = ctx.saved_tensors
         gamma = ctx.gamma
         Bn, r, v = C.shape
-        Cp = torch.zeros((Bn, r + 2, v + 2), dtype=C.dtype, device=C.device)
-        Cp[:, 1: r + 1, 1: v + 1] = C
+        W = v + 2
+        Cp = C.new_zeros((r + 2, W, Bn))  # (r + 2, v + 2, B) zero-padded costs
+        Cp[1: r + 1, 1: v + 1] = C.permute(1, 2, 0)
         R = R.clone()
-        R[:, :, v + 1] = -float("inf")
-        R[:, r + 1, :] = -float("inf")
-        R[:, r + 1, v + 1] = R[:, r, v]
-        E = torch.zeros((Bn, r + 2, v + 2), dtype=C.dtype, device=C.device)
-        E[:, r + 1, v + 1] = 1.0
-        for k in range(r + v, 1, -1):  # reverse anti-diagonals
-            i = torch.arange(max(1, k - v), min(r, k - 1) + 1, device=C.device)
-            j = k - i
-            a = torch.exp((R[:, i + 1, j] - R[:, i, j] - Cp[:, i + 1, j]) / gamma)
-            b = torch.exp((R[:, i, j + 1] - R[:, i, j] - Cp[:, i, j + 1]) / gamma)
-            c = torch.exp((R[:, i + 1, j + 1] - R[:, i, j] - Cp[:, i + 1, j + 1]) / gamma)
-            E[:, i, j] = E[:, i + 1, j] * a + E[:, i, j + 1] * b + E[:, i + 1, j + 1] * c
-        return grad_out[:, None, None] * E[:, 1: r + 1, 1: v + 1], None
+        R[:, v + 1] = -float("inf")
+        R[r + 1, :] = -float("inf")
+        R[r + 1, v + 1] = R[r, v]
+        E = C.new_zeros((r + 2, W, Bn))  # expected alignment, E[r+1, v+1] = 1
+        E[r + 1, v + 1] = 1.0
+        Rf, Cf, Ef = R.view(-1, Bn), Cp.view(-1, Bn), E.view(-1, Bn)
+        b1, b2 = C.new_empty((3, min(r, v), Bn)), C.new_empty((3, min(r, v), Bn))
+        for n, s, e, st, _, _ in reversed(list(_soft_diagonals(r, v))):  # reverse anti-diagonals
+            nb = [(s + W, e + W), (s + 1, e + 1), (s + W + 1, e + W + 1)]  # (i+1, j), (i, j+1), (i+1, j+1)
+            x = torch.stack([Rf[a: z: st] for a, z in nb], out=b1[:, :n]).sub_(Rf[s: e: st])  # (3, n, B)
+            x.sub_(torch.stack([Cf[a: z: st] for a, z in nb], out=b2[:, :n])).div_(gamma).exp_()
+            out = torch.mul(Ef[nb[0][0]: nb[0][1]: st], x[0], out=Ef[s: e: st])
+            out.addcmul_(Ef[nb[1][0]: nb[1][1]: st], x[1]).addcmul_(Ef[nb[2][0]: nb[2][1]: st], x[2])
+        return grad_out[:, None, None] * E[1: r + 1, 1: v + 1].permute(2, 0, 1), None
 
 
 def soft_dtw(reference: Tensor, observed: Tensor, gamma: float = 0.1) -> Tensor:

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import time
 from typing import Callable, Dict, List, Optional
 
 import numpy as np
@@ -116,12 +115,7 @@ def _memory(row: dict, ours: Callable[[], object], peer: Optional[Callable[[], o
 
 
 def _latency(fn: Callable[[], object], n: int) -> Dict[str, float]:
-    fn()
-    ts = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
+    ts = time_call(fn, n)  # one warm-up call, then n timed calls
     return {"p50_us": 1e6 * float(np.percentile(ts, 50)), "p99_us": 1e6 * float(np.percentile(ts, 99))}
 
 

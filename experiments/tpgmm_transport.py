@@ -43,7 +43,7 @@ from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import HumanPartner, ft_wrench, write_model
 from torchprim.sim.human import minimum_jerk
 
-from _common import pyplot
+from _common import pyplot, time_call
 
 D64 = torch.float64
 G = 9.81
@@ -373,7 +373,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         plan0["gmr"](one)
         tp.blend_stiffness(h, stiff)
 
-    lat = np.array([t for t in _latencies(step_call, cfg.timing_repeats)]) * 1e3
+    lat = np.array(time_call(step_call, cfg.timing_repeats)) * 1e3
     metrics_timing = {"learning_s": learned["learn_s"], "gmr_stiffness_step_ms_p50": float(np.percentile(lat, 50)),
                       "gmr_stiffness_step_ms_p99": float(np.percentile(lat, 99))}
 
@@ -455,16 +455,6 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     files = [out_dir / "transport_robot.xml"] + _plots(cfg, out_dir, learned, demos, frames_train, frames_test, plan0,
                                                          examples, bic)
     return RunResult(metrics, rows, columns=list(rows[0]), files=files)
-
-
-def _latencies(fn, repeats):
-    fn()
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return out
 
 
 def _plots(cfg, out_dir, learned, demos, frames_train, frames_test, plan0, examples, bic):

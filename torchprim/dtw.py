@@ -256,12 +256,13 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         if return_path or grad:
             members = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0) for n in range(Bn)]
     if grad:  # value bitwise from D, gradient of the costs along each optimal path (only its cells)
-        on_path = []
-        for n, m in enumerate(members):
-            m = m.to(a3.device)
-            d2 = (a3[n, m[:, 0] - 1] - b3[n, m[:, 1] - 1]).pow(2).sum(-1)  # (L,) squared costs of the path cells
-            on_path.append((d2 if squared else _safe_sqrt(d2)).sum())
-        on_path = torch.stack(on_path)  # (B,)
+        cells = torch.nn.utils.rnn.pad_sequence([m.to(a3.device) for m in members], batch_first=True)  # (B, L, 2), 0 = pad
+        valid = cells[..., 0] > 0  # (B, L)
+        rows = torch.arange(Bn, device=a3.device)[:, None]
+        idx = (cells - 1).clamp_min(0)
+        d2 = (a3[rows, idx[..., 0]] - b3[rows, idx[..., 1]]).pow(2).sum(-1)  # (B, L) squared costs of the path cells
+        cost = d2 if squared else _safe_sqrt(d2)
+        on_path = torch.where(valid, cost, torch.zeros_like(cost)).sum(-1)  # (B,)
         dist = dist + (on_path - on_path.detach())
     paths = [(m - 1).cpu() for m in members] if return_path else None  # 0-based (L, 2)
     rho = rho_idx.to(a3.dtype) / r  # eq. 9

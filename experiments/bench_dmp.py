@@ -64,7 +64,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     demo = amp * mj[:, None] + wig * torch.sin(2 * math.pi * z)[:, None] * torch.sin(math.pi * z)[:, None]
     dmp = DMP(cfg.n_dof, cfg.n_basis, dtype=dtype)
     rows, m = [], {}
-    t_fit = time_call(lambda: dmp.fit(demo, cfg.dt), cfg.repeats)
+    t_fit = time_call(lambda: dmp.fit(demo, dt=cfg.dt), cfg.repeats)
     t_roll = time_call(lambda: dmp.rollout(steps=cfg.demo_steps, dt=cfg.dt), cfg.repeats)
     x, *_ = dmp.rollout(steps=cfg.demo_steps, dt=cfg.dt)
     m.update(fit_s=median(t_fit), rollout_s=median(t_roll), rollout_per_step_s=median(t_roll) / cfg.demo_steps,

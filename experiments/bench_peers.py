@@ -207,7 +207,7 @@ def bench_gmr(cfg: Config, rng) -> tuple:
     X, centres = _blobs(rng, cfg.gmm_n, cfg.gmm_k)
     g = tp.GaussianMixture(cfg.gmm_k, 4, dtype=D64).fit(torch.as_tensor(X), init_means=torch.as_tensor(centres),
                                                        warn_not_converged=False)
-    peer = GMM(cfg.gmm_k, priors=g.weights.numpy(), means=g.means.numpy(), covariances=g.covariances.numpy())
+    peer = GMM(cfg.gmm_k, priors=g.mixing_weights.numpy(), means=g.means.numpy(), covariances=g.covariances.numpy())
     q = rng.uniform(-5, 5, (cfg.gmr_queries, 1))
     tq = torch.as_tensor(q)
     reg = g.regressor([0], [1, 2, 3])  # cached factorisations for the per-step call
@@ -342,7 +342,7 @@ def bench_dmp(cfg: Config, rng) -> List[dict]:
     dt = 1.5 / (cfg.n_steps - 1)
     T = np.arange(cfg.n_steps) * dt
     tY = torch.as_tensor(Y)
-    ours_fit = lambda: tp.DMP(cfg.n_dof, cfg.n_basis, "ijspeert", alpha=25.0, beta=6.25, dtype=D64).fit(tY[0], dt)
+    ours_fit = lambda: tp.DMP(cfg.n_dof, cfg.n_basis, "ijspeert", alpha=25.0, beta=6.25, dtype=D64).fit(tY[0], dt=dt)
     # the same work on both sides: RK4 with one step per sample (the peer substeps at int_dt)
     peer = PeerDMP(cfg.n_dof, execution_time=T[-1], dt=dt, int_dt=dt, n_weights_per_dim=cfg.n_basis)
     peer_fit = lambda: peer.imitate(T, Y[0])

@@ -99,15 +99,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     t = torch.linspace(0, 1, T, dtype=dtype)
     traj = torch.randn(B, 1, 3, generator=gen, dtype=dtype) * (3 * t**2 - 2 * t**3)[:, None]
     forces = torch.randn(B, 1, 3, generator=gen, dtype=dtype) * torch.sin(math.pi * t)[:, None]
-    ph = PHRIP(3, 3, 20, 50, dtype=dtype, cov_reg=1e-6).fit(traj, forces, 0.01)
+    ph = PHRIP(3, 3, 20, 50, dtype=dtype, cov_reg=1e-6).fit(traj, forces, dt=0.01)
     k = 30
     Fobs = forces[torch.randint(0, B, (cfg.n_sets,), generator=gen), :k] + 0.05 * torch.randn(cfg.n_sets, k, 3, generator=gen, dtype=dtype)
     rho = torch.arange(1, k + 1, dtype=dtype) / T
     t_b = time_call(lambda: ph.condition(Fobs, rho=rho, noise=1e-2), cfg.repeats)
     Lp = cfg.loop_sets
     t_l = time_call(lambda: [ph.condition(Fobs[i], rho=rho, noise=1e-2) for i in range(Lp)], 1)
-    pb, _ = ph.condition(Fobs[:Lp], rho=rho, noise=1e-2)
-    err = max(float((pb.mean[i] - ph.condition(Fobs[i], rho=rho, noise=1e-2)[0].mean).abs().max()) for i in range(0, Lp, max(1, Lp // 10)))
+    pb = ph.condition(Fobs[:Lp], rho=rho, noise=1e-2)
+    err = max(float((pb.mean[i] - ph.condition(Fobs[i], rho=rho, noise=1e-2).mean).abs().max()) for i in range(0, Lp, max(1, Lp // 10)))
     if err > 1e-8:
         raise RuntimeError(f"batched and looped pHRIP conditioning disagree: {err:.2e}")
     loop_scaled = median(t_l) / Lp * cfg.n_sets

@@ -283,10 +283,10 @@ def _fit_model(cfg: Config, demo: dict, fz_kf: np.ndarray, dt: float):
     split = lo + int(np.argmin(speed[lo:onset]))
     X = torch.as_tensor(demo["x"])
     f64 = dict(dtype=torch.float64, alpha_s=cfg.alpha_s)
-    move = tp.DMP(3, cfg.motion_basis, alpha=cfg.motion_gains[0], beta=cfg.motion_gains[1], **f64).fit(X[: split + 1], dt)
+    move = tp.DMP(3, cfg.motion_basis, alpha=cfg.motion_gains[0], beta=cfg.motion_gains[1], **f64).fit(X[: split + 1], dt=dt)
     clean = tp.CoupledDMP(tp.DMP(3, cfg.motion_basis, alpha=cfg.motion_gains[0], beta=cfg.motion_gains[1], **f64),
                           tp.DMP(1, cfg.force_basis, alpha=cfg.force_gains[0], beta=cfg.force_gains[1], **f64))
-    clean.fit(X[split:], torch.as_tensor(np.clip(fz_kf[split:], 0.0, None))[:, None], dt)
+    clean.fit(X[split:], torch.as_tensor(np.clip(fz_kf[split:], 0.0, None))[:, None], dt=dt)
     return move, clean, split
 
 

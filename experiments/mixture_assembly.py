@@ -109,7 +109,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     labels = labels[rng.permutation(labels.size)]  # unlabeled, shuffled
     H, R, _ = _interactions(cfg, kin, rng, labels)
     mix = tp.MixtureInteractionProMP(1, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5)
-    mix.fit(H, R, n_components=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
+    mix.fit(H, R, candidates=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
     single = tp.InteractionProMP(3, 7, cfg.n_basis, cov_reg=1e-6, dtype=torch.float64).fit(H, R)
     W = mix.base.demo_weights(H, R)  # (B, W)
     found = mix.gmm.responsibilities(W).argmax(-1).numpy()

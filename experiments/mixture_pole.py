@@ -112,7 +112,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     if demo_hits:
         raise RuntimeError(f"{demo_hits} scripted demonstrations touch the pole: increase side_offset")
     sel = tp.MixtureInteractionProMP(1, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5)
-    sel.fit(H, R, n_components=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
+    sel.fit(H, R, candidates=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
     K = int(sel.n_components)
     z = tp.phase_grid(cfg.n_steps, dtype=torch.float64)
     rows, preds = [], {}

@@ -89,7 +89,9 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     t, kp, ref = _law(cfg)
     demo_law = lambda k, q, qd: kp[k] * (ref[k] - q) - cfg.damping * qd + cfg.noise * torch.randn(q.shape, generator=gen, dtype=torch.float64)
     Q, QD, U = simulate(cfg, demo_law, cfg.n_demos, gen)
-    mf = tp.ModelFreeProMP(cfg.n_dof, cfg.n_basis, margin=0.1, dtype=torch.float64).fit(Q, QD, U, dt=cfg.dt)
+    # cov_reg is relative to the mean weight variance, which the control weights dominate (~2.5e3 here, the
+    # position weights ~1e-3): 4e-12 is the absolute 1e-8 this reproduction was written with
+    mf = tp.ModelFreeProMP(cfg.n_dof, cfg.n_basis, margin=0.1, cov_reg=4e-12, dtype=torch.float64).fit(Q, QD, U, dt=cfg.dt)
     z = tp.phase_grid(cfg.n_steps, dtype=torch.float64)
     c = mf.controller(z_grid=z)
     learned = lambda k, q, qd: c(z[k].expand(q.shape[0]), q, qd, sample=True, generator=gen)

@@ -74,7 +74,9 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     demo_law = lambda k, q, qd, e: kp[k] * (ref[k] - q) - cfg.damping * qd + e.gravity() + cfg.noise * rng.standard_normal(q.shape)
     Q, QD, U = rollout(cfg, env, demo_law, q0, qd0, n_ctrl, sub)
     D64 = torch.float64
-    mf = tp.ModelFreeProMP(2, cfg.n_basis, margin=0.1, dtype=D64).fit(torch.as_tensor(Q), torch.as_tensor(QD), torch.as_tensor(U),
+    # cov_reg is relative to the mean weight variance (~40 here, dominated by the torque weights; the
+    # position weights ~1e-3): 2.5e-10 is the absolute 1e-8 this reproduction was written with
+    mf = tp.ModelFreeProMP(2, cfg.n_basis, margin=0.1, cov_reg=2.5e-10, dtype=D64).fit(torch.as_tensor(Q), torch.as_tensor(QD), torch.as_tensor(U),
                                                                      dt=cfg.control_dt)
     z = tp.phase_grid(n_ctrl, dtype=D64)
     promp_only = mf.controller(z_grid=z)

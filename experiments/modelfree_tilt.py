@@ -113,8 +113,10 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     Q, QD, F, U = (torch.as_tensor(np.stack(x)) for x in (Q, QD, F, U))
     n_s = Q.shape[1]
     dt_s = cfg.sample_period
-    with_f = tp.ModelFreeProMP(7, cfg.n_basis, n_force=6, margin=0.1, cov_reg=1e-6, dtype=torch.float64).fit(Q, QD, U, F, dt=dt_s)
-    no_f = tp.ModelFreeProMP(7, cfg.n_basis, margin=0.1, cov_reg=1e-6, dtype=torch.float64).fit(Q, QD, U, dt=dt_s)
+    # cov_reg is relative to the mean weight variance, which the torque / force weights dominate (~500 here,
+    # the joint-position weights ~0.05): 2e-9 is the absolute 1e-6 these controllers were tuned with
+    with_f = tp.ModelFreeProMP(7, cfg.n_basis, n_force=6, margin=0.1, cov_reg=2e-9, dtype=torch.float64).fit(Q, QD, U, F, dt=dt_s)
+    no_f = tp.ModelFreeProMP(7, cfg.n_basis, margin=0.1, cov_reg=2e-9, dtype=torch.float64).fit(Q, QD, U, dt=dt_s)
     duration = float(with_f.duration)
     zg = tp.phase_grid(n_s, dtype=torch.float64)
     ctrl_f, ctrl_n = with_f.controller(z_grid=zg), no_f.controller(z_grid=zg)

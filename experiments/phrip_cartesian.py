@@ -190,7 +190,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     dt = 1.0 / rcfg.robot_rate
     kw = dict(alpha=cfg.alpha, beta=cfg.beta, alpha_s=cfg.alpha_s, cov_reg=cfg.cov_reg, dtype=D64)
     ph = tp.PHRIP(3, 3, cfg.n_basis, cfg.force_samples, **kw).fit([torch.as_tensor(m.x) for m in demos],
-                                                                  [torch.as_tensor(m.f) for m in demos], dt)
+                                                                  [torch.as_tensor(m.f) for m in demos], dt=dt)
     models = Models(None, ph, None)
     eq16 = TauModel()
     gam = np.array([len(m.x) for m in demos], float)
@@ -236,11 +236,11 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
                       model="MonotoneTau", gamma_unit="samples at the robot rate", tau_unit="s")
 
     def tau_for(cond: str, ref, test, v: int) -> Tuple[float, float]:
-        """``(tau, gamma used)`` of a trial for a tau condition."""
+        """``(tau, gamma used)`` of a trial for a tau condition (gamma ``None``: the fixed tau uses none)."""
         if cond == "eq16":
             return tau_eq16(len(ref.x)), float(len(ref.x))
         if cond == "fixed":
-            return float(ph.tau), float("nan")
+            return float(ph.tau), None
         if cond == "observed":  # the test movement's own duration, from the DTW phase at the release
             vf = force_samples_until(rcfg, v)
             rho = float(tp.dtw(torch.as_tensor(ref.f), torch.as_tensor(test.f[:vf]), open_end=True,

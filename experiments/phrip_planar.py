@@ -131,8 +131,8 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     dt = 0.01  # the resampled movements' period (400 samples at 100 Hz)
     kw = dict(alpha=cfg.alpha, beta=cfg.beta, alpha_s=cfg.alpha_s, cov_reg=cfg.cov_reg, dtype=D64)
     tr = slice(0, cfg.n_train)
-    ip = tp.InteractionPrimitive(2, cfg.n_basis, **kw).fit(X[tr], dt)
-    ph = tp.PHRIP(2, 2, cfg.n_basis, cfg.force_samples, **kw).fit(X[tr], F[tr], dt)
+    ip = tp.InteractionPrimitive(2, cfg.n_basis, **kw).fit(X[tr], dt=dt)
+    ph = tp.PHRIP(2, 2, cfg.n_basis, cfg.force_samples, **kw).fit(X[tr], F[tr], dt=dt)
     tau = torch.tensor((R - 1) * dt, dtype=D64)
 
     noise_rng = np.random.default_rng(cfg.seed + 1)
@@ -149,13 +149,13 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         n_gen = R - v + 1 + int(round(cfg.settle / dt))
         v0 = (x[v - 1] - x[v - 2]) / dt
         if method == "IP":
-            post = ip.condition(x[:v], dt, rho=rho, tau=tau, noise=cfg.ip_noise_var if var is None else var)
-            y, *_ = post.generate(n_gen, dt, x0=x[0], tau=tau, rho_last=rho[-1], current=x[v - 1], v0=v0)
+            post = ip.condition(x[:v], dt=dt, rho=rho, tau=tau, noise=cfg.ip_noise_var if var is None else var)
+            y, *_ = post.generate(x[0], None, tau, n_gen, dt, start=x[v - 1], v0=v0, rho_last=rho[-1])
         else:
             vf = max(1, int(round(frac * Nf)))
             rho_f = torch.arange(vf, dtype=D64) / (Nf - 1)
-            post, _ = ph.condition(F[k, :vf], rho=rho_f, noise=cfg.force_noise_var if var is None else var)
-            y, *_ = post.generate(x[v - 1], rho[-1], ph.goal, n_gen, dt, x0=x[0], v0=v0, tau=tau)
+            post = ph.condition(F[k, :vf], rho=rho_f, noise=cfg.force_noise_var if var is None else var)
+            y, *_ = post.generate(x[0], ph.goal, tau, n_gen, dt, start=x[v - 1], v0=v0, rho_last=rho[-1])
         return torch.cat([clean[: v - 1], y[: R - v + 1]]).numpy()  # observed part + continuation, R samples
 
     methods = ("IP", "pHRIP")

@@ -276,9 +276,9 @@ def fit_models(cfg: Config, demos: List[Movement], kin, n_basis: Optional[int] =
     X = [torch.as_tensor(m.x) for m in demos]
     F = [torch.as_tensor(m.f) for m in demos]
     Q = [torch.as_tensor(m.q) for m in demos]
-    ip = tp.InteractionPrimitive(3, nb, **kw).fit(X, dt)
-    ph = tp.PHRIP(3, 3, nb, cfg.force_samples, **kw).fit(X, F, dt)
-    phq = tp.PHRIPq(kin, 3, nb, cfg.force_samples, **kw).fit(Q, F, dt)
+    ip = tp.InteractionPrimitive(3, nb, **kw).fit(X, dt=dt)
+    ph = tp.PHRIP(3, 3, nb, cfg.force_samples, **kw).fit(X, F, dt=dt)
+    phq = tp.PHRIPq(kin, 3, nb, cfg.force_samples, **kw).fit(Q, F, dt=dt)
     return Models(ip, ph, phq)
 
 
@@ -313,28 +313,28 @@ def continue_movement(cfg: Config, models: Models, method: str, ref: Movement, t
     if method in ("IP", ABLATION):
         obs = torch.as_tensor(test.x[:v])
         tau_ = models.ip.tau if tau is None else torch.tensor(tau, dtype=D64)
-        post = models.ip.condition(obs, dt, reference=torch.as_tensor(ref.x), tau=tau_, noise=cfg.ip_noise_var)
-        rho = float(tp.dtw(torch.as_tensor(ref.x), obs, open_end=True, return_path=False).phase[-1])
+        post = models.ip.condition(obs, dt=dt, reference=torch.as_tensor(ref.x), tau=tau_, noise=cfg.ip_noise_var)
+        rho = float(post.phase[-1])  # the open-end DTW phase of the last observed sample
         n = int(round((1 - rho) * float(tau_) / dt)) + int(round(cfg.settle / dt)) + 1
         goal = torch.as_tensor(ref.x[-1]) if method == ABLATION else None  # None: IP's posterior goal
-        x, xd, _ = post.generate(n, dt, x0=obs[0], tau=tau_, rho_last=rho, current=obs[-1],
-                                 v0=torch.as_tensor(test.x[v - 1] - test.x[v - 2]) / dt, goal=goal)
-        return Continuation(x.numpy(), xd.numpy(), None, None, rho, post.weights())
+        x, xd, _ = post.generate(obs[0], goal, tau_, n, dt, start=obs[-1],
+                                 v0=torch.as_tensor(test.x[v - 1] - test.x[v - 2]) / dt, rho_last=rho)
+        return Continuation(x.numpy(), xd.numpy(), None, None, rho, post.dmp_weights())
     model = models.phripq if joint else models.phrip
     tau_ = model.tau if tau is None else torch.tensor(tau, dtype=D64)
     with_traj = method.endswith("F+T")
     traj_f = torch.as_tensor((test.qf if joint else test.xf)[:vf])
     goal = torch.as_tensor(ref.q[-1] if joint else ref.x[-1])
     kw = dict(trajectory=traj_f, dt=1.0 / cfg.force_rate, goal=goal, tau=tau_) if with_traj else {}
-    post, rho = model.condition(fobs, reference=fref, noise=cfg.force_noise_var, **kw)
-    rl = float(rho[-1])
+    post = model.condition(fobs, reference=fref, noise=cfg.force_noise_var, **kw)
+    rl = float(post.phase[-1])
     y = test.q if joint else test.x
     n = int(round((1 - rl) * float(tau_) / dt)) + int(round(cfg.settle / dt)) + 1
-    x, xd, _ = post.generate(torch.as_tensor(y[v - 1]), rl, goal, n, dt, x0=torch.as_tensor(y[0]),
-                             v0=torch.as_tensor(y[v - 1] - y[v - 2]) / dt, tau=tau_)
+    x, xd, _ = post.generate(torch.as_tensor(y[0]), goal, tau_, n, dt, start=torch.as_tensor(y[v - 1]),
+                             v0=torch.as_tensor(y[v - 1] - y[v - 2]) / dt, rho_last=rl)
     if joint:
-        return Continuation(models.phripq.cartesian(x).numpy(), None, x.numpy(), xd.numpy(), rl, post.weights())
-    return Continuation(x.numpy(), xd.numpy(), None, None, rl, post.weights())
+        return Continuation(models.phripq.cartesian(x).numpy(), None, x.numpy(), xd.numpy(), rl, post.dmp_weights())
+    return Continuation(x.numpy(), xd.numpy(), None, None, rl, post.dmp_weights())
 
 
 def distances(cfg: Config, path: np.ndarray, ref: np.ndarray) -> Tuple[float, float]:

@@ -70,7 +70,7 @@ class Config:
     human_stiffness: float = 150.0
     human_damping: float = 15.0
     samples_per_demo: int = 80
-    reg_covar: float = 1e-4
+    reg_covar: float = 5e-6  # relative to the frame data's mean variance (~17 here: N^2 dominate), i.e. ~1e-4 absolute
     stiffness_ridge: float = 1e-2  # see tp.estimate_stiffness
     gmr_period: int = 5  # control steps per GMR update (100 Hz at dt = 2 ms)
     hold_tol: float = 0.01  # m: success -- held within this while screwing

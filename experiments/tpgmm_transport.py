@@ -101,7 +101,7 @@ class Config:
     time_jitter: float = 0.1  # std of the log of each phase's duration factor per demonstration (~10 %)
     push_force: float = 15.0  # N: external pushes on the robot (perturbation runs)
     push_duration: float = 0.3
-    reg_covar: float = 1e-5
+    reg_covar: float = 1.9e-5  # relative to the frame data's mean variance (~0.52 here), i.e. ~1e-5 absolute
     timing_repeats: int = 2000
 
     def __post_init__(self):

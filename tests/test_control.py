@@ -163,7 +163,7 @@ def test_bad_inputs():
         PD(torch.ones(2), 1.0)(torch.zeros(3), torch.zeros(3), torch.zeros(3))
     with pytest.raises(ValueError, match="x contains NaN"):
         CartesianImpedance(1.0, 1.0).wrench(torch.tensor([float("nan"), 0, 0]), torch.zeros(3), torch.zeros(3))
-    with pytest.raises(ValueError, match="max_offset"):
+    with pytest.raises(TypeError, match="max_offset"):  # a tensor of 3 where a number is required
         HybridForceMotion(torch.eye(3), 0.1, 0.1, dt=0.01, max_offset=torch.ones(3))
     with pytest.raises(ValueError, match="kp"):
         PD(float("nan"), 1.0)
@@ -171,3 +171,96 @@ def test_bad_inputs():
         HybridForceMotion.tuned(torch.eye(3), stiffness=0.0, bandwidth=10.0, dt=0.001)
     h = HybridForceMotion.tuned(torch.eye(3), stiffness=1000.0, bandwidth=10.0, dt=0.001)
     assert (float(h.kp), float(h.ki), h.damping) == pytest.approx((0.3, 1.0, 30.0))
+
+
+def test_batch_mismatches_and_overflow_are_value_errors():
+    with pytest.raises(ValueError, match="do not broadcast"):  # q / qd batch mismatch
+        PD(1.0, 1.0)(torch.zeros(2, 3), torch.zeros(4, 3), torch.zeros(3))
+    with pytest.raises(ValueError, match="batch dims of kp"):  # per-member gains vs the state's batch (RuntimeError before)
+        PD(torch.eye(3).expand(4, 3, 3), 1.0)(torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(3))
+    imp = CartesianImpedance(1.0, 1.0)
+    x = torch.zeros(2, 3, dtype=D64)
+    with pytest.raises(ValueError, match="batch dims of stiffness"):
+        imp.wrench(x, x, x, stiffness=torch.eye(3, dtype=D64).expand(4, 3, 3))
+    with pytest.raises(ValueError, match="batch dims of jacobian"):
+        imp.torque(torch.zeros(4, 3, 7, dtype=D64), x, x, x)
+    with pytest.raises(ValueError, match="gravity"):
+        imp.torque(torch.zeros(3, 7, dtype=D64), x, x, x, gravity=torch.zeros(4, 7, dtype=D64))
+    h = HybridForceMotion(torch.eye(3, dtype=D64), 1e300, 1e300, 0.01)
+    with pytest.raises(ValueError, match="overflowed"):  # was a silent inf reference
+        h.step(torch.zeros(3, dtype=D64), torch.tensor([1e10, 0.0, 0.0], dtype=D64), torch.zeros(3, dtype=D64))
+    assert float(h.offset.abs().max()) == 0.0  # the state is left as it was
+    # a direction of 1e300 entries: its 2-norm overflowed and S came back 0
+    torch.testing.assert_close(selection_matrix(torch.tensor([1e300, 1e300, 0.0], dtype=D64)),
+                               selection_matrix(torch.tensor([1.0, 1.0, 0.0], dtype=D64)))
+
+
+Z = torch.zeros(3, dtype=D64)
+
+
+def _hstep(**kw):
+    return HybridForceMotion(torch.eye(3, dtype=D64), 0.1, 0.1, 0.01).step(**kw)
+
+
+BAD_CONTROL = [
+    (lambda: PD("a", 1.0), TypeError, "kp"),
+    (lambda: PD(None, 1.0), TypeError, "kp"),
+    (lambda: PD(1 + 1j, 1.0), TypeError, "complex"),
+    (lambda: PD(torch.ones(3, dtype=torch.float16), 1.0), TypeError, "float16"),
+    (lambda: PD(1.0, float("inf")), ValueError, "kd"),
+    (lambda: PD(1.0, -1.0), ValueError, "kd"),
+    (lambda: PD(1.0, 1.0)(torch.tensor(1.0), torch.tensor(1.0), torch.tensor(1.0)), ValueError, "q must be"),
+    (lambda: PD(1.0, 1.0)("a", Z, Z), TypeError, "q must be"),
+    (lambda: PD(1.0, 1.0)(None, Z, Z), TypeError, "q must be"),
+    (lambda: PD(1.0, 1.0)(torch.zeros(3, dtype=torch.complex64), Z, Z), TypeError, "complex"),
+    (lambda: PD(1.0, 1.0)(Z, torch.zeros(3, dtype=torch.complex64), Z), TypeError, "qd is complex"),
+    (lambda: PD(1.0, 1.0)(torch.zeros(3, dtype=torch.bfloat16), Z, Z), TypeError, "bfloat16"),
+    (lambda: PD(1.0, 1.0)(torch.zeros(0), torch.zeros(0), torch.zeros(0)), ValueError, "n >= 1"),
+    (lambda: PD(1.0, 1.0)(Z, Z, Z, qd_des=torch.full((3,), float("nan"))), ValueError, "qd_des"),
+    (lambda: CartesianImpedance("a", 1.0), TypeError, "stiffness"),
+    (lambda: CartesianImpedance(1.0, 1.0).wrench(Z, Z, Z, stiffness="a"), TypeError, "stiffness"),
+    (lambda: CartesianImpedance(1.0, 1.0).wrench(Z, Z, Z, stiffness=torch.full((3,), float("nan"))), ValueError, "stiffness"),
+    (lambda: CartesianImpedance(1.0, 1.0).wrench(torch.tensor(0.0), Z, Z), ValueError, "x must be"),
+    (lambda: CartesianImpedance(1.0, 1.0).torque("a", Z, Z, Z), TypeError, "jacobian"),
+    (lambda: CartesianImpedance(1.0, 1.0).torque(torch.zeros(3, 7, dtype=torch.complex64), Z, Z, Z), TypeError, "complex"),
+    (lambda: CartesianImpedance(1.0, 1.0).torque(torch.zeros(3, 0), Z, Z, Z), ValueError, "jacobian"),
+    (lambda: selection_matrix(None), TypeError, "direction"),
+    (lambda: selection_matrix("abc"), TypeError, "direction"),
+    (lambda: selection_matrix(torch.ones(3, dtype=torch.complex64)), TypeError, "complex"),
+    (lambda: selection_matrix([1.0, 0.0, 0.0], dim="3"), TypeError, "dim"),
+    (lambda: selection_matrix([], dim=0), ValueError, "dim"),
+    (lambda: selection_matrix([float("nan"), 0.0, 0.0]), ValueError, "direction"),
+    (lambda: HybridForceMotion("a", 0.1, 0.1, 0.01), TypeError, "selection"),
+    (lambda: HybridForceMotion(torch.eye(3, dtype=torch.complex64), 0.1, 0.1, 0.01), TypeError, "complex"),
+    (lambda: HybridForceMotion(torch.zeros(0, 0), 0.1, 0.1, 0.01), ValueError, "selection"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, "a"), TypeError, "dt"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, None), TypeError, "dt"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, 0.01, damping="a"), TypeError, "damping"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, 0.01, damping=-1.0), ValueError, "damping"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, 0.01, max_offset=0.0), ValueError, "max_offset"),
+    (lambda: HybridForceMotion(torch.eye(3), "a", 0.1, 0.01), TypeError, "kp"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, torch.ones(2), 0.01), ValueError, "ki"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, 0.01).reset(5), TypeError, "batch_shape"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, 0.01).reset((-1,)), ValueError, "batch_shape"),
+    (lambda: HybridForceMotion(torch.eye(3), 0.1, 0.1, 0.01).reset("ab"), TypeError, "batch_shape"),
+    (lambda: _hstep(x_ref="a", f_des=Z, f_meas=Z), TypeError, "x_ref"),
+    (lambda: _hstep(x_ref=torch.zeros(3, dtype=torch.complex64), f_des=Z, f_meas=Z), TypeError, "complex"),
+    (lambda: _hstep(x_ref=torch.zeros(3, dtype=torch.float16), f_des=Z, f_meas=Z), TypeError, "float16"),
+    (lambda: _hstep(x_ref=Z, f_des=torch.zeros(3, dtype=torch.complex64), f_meas=Z), TypeError, "f_des"),
+    (lambda: HybridForceMotion.tuned(torch.eye(3), "a", 10.0, 0.01), TypeError, "stiffness"),
+    (lambda: HybridForceMotion.tuned(torch.eye(3), float("nan"), 10.0, 0.01), ValueError, "stiffness"),
+    (lambda: HybridForceMotion.tuned(torch.eye(3), 100.0, float("inf"), 0.01), ValueError, "bandwidth"),
+]
+
+
+@pytest.mark.parametrize("call,exc,word", BAD_CONTROL)
+def test_bad_inputs_raise_named_errors(call, exc, word):
+    with pytest.raises(exc, match=word):
+        call()
+
+
+def test_numbers_lists_and_integers_are_converted():
+    h = HybridForceMotion(torch.eye(3, dtype=D64), 0.1, 0.1, 0.01, max_offset=torch.tensor(0.5))  # a 0-d tensor is a number
+    out = h.step(torch.zeros(3, dtype=torch.int64), [0.0, 0.0, 1.0], Z)  # int reference: the controller's dtype
+    assert out.dtype == D64
+    torch.testing.assert_close(PD(2, 1)([1, 2], [0, 0], [0, 0]), torch.tensor([-2.0, -4.0]))

@@ -51,13 +51,13 @@ def test_dtw_phrip_and_dmp_follow_the_device():
     torch.testing.assert_close(rg.distance.cpu(), rc.distance)
     torch.testing.assert_close(rg.phase.cpu(), rc.phase)
     X, F = _demos(), _demos(seed=3)
-    cpu = tp.PHRIP(3, 3, 8, 20, dtype=D64).fit(X, F, 0.01)
-    gpu = tp.PHRIP(3, 3, 8, 20, dtype=D64).to(CUDA).fit(X.to(CUDA), F.to(CUDA), 0.01)
-    pc, _ = cpu.condition(F[0, :20], reference=cpu.forces())
-    pg, _ = gpu.condition(F[0, :20].to(CUDA), reference=gpu.forces())
+    cpu = tp.PHRIP(3, 3, 8, 20, dtype=D64).fit(X, F, dt=0.01)
+    gpu = tp.PHRIP(3, 3, 8, 20, dtype=D64).to(CUDA).fit(X.to(CUDA), F.to(CUDA), dt=0.01)
+    pc = cpu.condition(F[0, :20], reference=cpu.forces())
+    pg = gpu.condition(F[0, :20].to(CUDA), reference=gpu.forces())
     torch.testing.assert_close(pg.mean.cpu(), pc.mean)
-    d = tp.DMP(3, 10, dtype=D64).fit(X[0], 0.01)
-    dg = tp.DMP(3, 10, dtype=D64).to(CUDA).fit(X[0].to(CUDA), 0.01)
+    d = tp.DMP(3, 10, dtype=D64).fit(X[0], dt=0.01)
+    dg = tp.DMP(3, 10, dtype=D64).to(CUDA).fit(X[0].to(CUDA), dt=0.01)
     torch.testing.assert_close(dg.rollout(steps=60, dt=0.01)[0].cpu(), d.rollout(steps=60, dt=0.01)[0])
 
 
@@ -76,8 +76,8 @@ def test_cached_conditioner_batched_dtw_and_rk4_follow_the_device():
     rc, rg = tp.dtw(a, b, open_end=True), tp.dtw(a.to(CUDA), b.to(CUDA), open_end=True)
     assert torch.equal(rg.distance.cpu(), rc.distance)
     assert all(torch.equal(p, q) for p, q in zip(rg.path, rc.path))
-    d = tp.DMP(3, 10, dtype=D64).fit(Y[0], 0.01)
-    dg = tp.DMP(3, 10, dtype=D64).to(CUDA).fit(Y[0].to(CUDA), 0.01)
+    d = tp.DMP(3, 10, dtype=D64).fit(Y[0], dt=0.01)
+    dg = tp.DMP(3, 10, dtype=D64).to(CUDA).fit(Y[0].to(CUDA), dt=0.01)
     goals = Y[:, -1]
     torch.testing.assert_close(dg.rollout(goal=goals.to(CUDA), steps=60, dt=0.01, integrator="rk4")[0].cpu(),
                                d.rollout(goal=goals, steps=60, dt=0.01, integrator="rk4")[0])

@@ -40,19 +40,19 @@ def numpy_rollout(form, w, centers, widths, alpha, beta, alpha_s, x0, g, tau, st
 @pytest.mark.parametrize("form", ["pastor", "ijspeert"])
 def test_fit_then_rollout_reproduces_the_demo(form):
     y = demo()
-    d = DMP(2, 30, form, dtype=D64).fit(y, DT)
+    d = DMP(2, 30, form, dtype=D64).fit(y, dt=DT)
     x, xd, xdd = d.rollout(steps=T, dt=DT)
     assert float((x - y).pow(2).mean().sqrt()) < 5e-3
     x4, *_ = d.rollout(steps=T, dt=DT, integrator="rk4")
     assert float((x4 - y).pow(2).mean().sqrt()) < 1e-3
     torch.testing.assert_close(xd, torch.gradient(x, spacing=DT, dim=-2)[0], atol=0.05, rtol=0)
-    assert d.fit_weights.shape == (1, 2, 30)
+    assert d.demo_weights(y, dt=DT).shape == (1, 2, 30)
     torch.testing.assert_close(float(d.tau), (T - 1) * DT)
 
 
 @pytest.mark.parametrize("form", ["pastor", "ijspeert"])
 def test_rollout_matches_independent_numpy_integration(form):
-    d = DMP(2, 15, form, dtype=D64, alpha=torch.tensor([90.0, 110.0]), beta=torch.tensor([19.0, 21.0])).fit(demo(), DT)
+    d = DMP(2, 15, form, dtype=D64, alpha=torch.tensor([90.0, 110.0]), beta=torch.tensor([19.0, 21.0])).fit(demo(), dt=DT)
     x, *_ = d.rollout(goal=torch.tensor([1.2, -0.4], dtype=D64), tau=1.7, steps=150, dt=DT)
     ref = numpy_rollout(form, d.weights.numpy(), d.basis.centers.numpy(), d.basis.width.numpy(),
                         d.alpha.numpy(), d.beta.numpy(), float(d.alpha_s), d.x0.numpy(),
@@ -62,7 +62,7 @@ def test_rollout_matches_independent_numpy_integration(form):
 
 @pytest.mark.parametrize("form", ["pastor", "ijspeert"])
 def test_new_goal_and_temporal_scaling(form):
-    d = DMP(2, 30, form, dtype=D64).fit(demo(), DT)
+    d = DMP(2, 30, form, dtype=D64).fit(demo(), dt=DT)
     goal = torch.tensor([2.0, 1.0], dtype=D64)
     x, *_ = d.rollout(goal=goal, steps=3 * T, dt=DT)
     torch.testing.assert_close(x[-1], goal, atol=5e-3, rtol=0)
@@ -81,15 +81,16 @@ def test_amplitude_scaling_of_the_forcing_term():
     d = DMP(1, 20, "pastor", dtype=D64)
     z = torch.linspace(0, 1, T, dtype=D64)
     bump = (torch.sin(math.pi * z) ** 2)[:, None]  # a force profile from 0 back to 0
-    d.fit(bump, DT)
+    d.fit(bump, dt=DT)
     x1, *_ = d.rollout(steps=T, dt=DT, integrator="rk4")
     x2, *_ = d.rollout(steps=T, dt=DT, scale=2.0, integrator="rk4")
     torch.testing.assert_close(x2, 2 * x1)  # linear in the forcing term when x0 = g = 0
 
 
 def test_batched_rollout_equals_loop():
-    d = DMP(2, 20, dtype=D64).fit(torch.stack([demo(), demo(scale=1.3)]), DT)
-    W = d.fit_weights  # (2, D, N)
+    Y = torch.stack([demo(), demo(scale=1.3)])
+    d = DMP(2, 20, dtype=D64).fit(Y, dt=DT)
+    W = d.demo_weights(Y, dt=DT)  # (2, D, N)
     goals = torch.tensor([[1.0, 0.0], [0.5, -1.0], [2.0, 2.0]], dtype=D64)
     taus = torch.tensor([1.0, 2.0, 0.5], dtype=D64)
     Wb = torch.stack([W[0], W[1], W[0]])
@@ -104,7 +105,7 @@ def test_batched_rollout_equals_loop():
 @pytest.mark.parametrize("form", ["pastor", "ijspeert"])
 @pytest.mark.parametrize("integrator", ["euler", "rk4"])
 def test_gradcheck_weights_goal_tau_gains(form, integrator):
-    d = DMP(1, 4, form, dtype=D64, learnable=("weights", "alpha", "beta", "width")).fit(demo(T=30)[:, :1], 0.03)
+    d = DMP(1, 4, form, dtype=D64, learnable=("weights", "alpha", "beta", "width")).fit(demo(T=30)[:, :1], dt=0.03)
     w = d.weights.detach().clone().requires_grad_(True)
     goal = torch.tensor([0.8], dtype=D64, requires_grad=True)
     tau = torch.tensor(0.9, dtype=D64, requires_grad=True)
@@ -135,7 +136,7 @@ def test_coupled_motion_and_force_share_the_phase():
     force = DMP(1, 40, alpha=150.0, beta=25.0, dtype=D64)
     z = torch.linspace(0, 1, T, dtype=D64)
     F = (10 * torch.sin(math.pi * z) ** 2)[:, None]
-    c = CoupledDMP(motion, force).fit(demo(), F, DT)
+    c = CoupledDMP(motion, force).fit(demo(), F, dt=DT)
     (x, _, _), (f, _, _) = c.rollout(tau=2 * c.motion.tau, steps=2 * T - 1, dt=DT, force_scale=1.5)
     assert x.shape[-2] == f.shape[-2] == 2 * T - 1
     peak = int(f[:, 0].argmax())
@@ -156,12 +157,12 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="formulation"):
         DMP(2, 10, "hoffmann")
     with pytest.raises(ValueError, match=r"demo must be"):
-        d.fit(torch.zeros(50, 3), DT)
+        d.fit(torch.zeros(50, 3), dt=DT)
     with pytest.raises(ValueError, match="dt"):
-        d.fit(demo(), 0.0)
+        d.fit(demo(), dt=0.0)
     with pytest.raises(ValueError, match="NaN"):
-        d.fit(torch.full((50, 2), float("nan")), DT)
-    d.fit(demo(), DT)
+        d.fit(torch.full((50, 2), float("nan")), dt=DT)
+    d.fit(demo(), dt=DT)
     with pytest.raises(ValueError, match="tau"):
         d.rollout(tau=0.0, steps=10, dt=DT)
     with pytest.raises(ValueError, match="tau"):
@@ -207,10 +208,10 @@ def numpy_rk4(form, w, centers, widths, alpha, beta, alpha_s, x0, g, tau, steps,
 
 @pytest.mark.parametrize("form", ["pastor", "ijspeert"])
 def test_rk4_and_initial_velocity_match_numpy(form):
-    d = DMP(2, 12, form, dtype=D64).fit(demo(), DT)
+    d = DMP(2, 12, form, dtype=D64).fit(demo(), dt=DT)
     v0 = np.array([0.3, -0.2])
     x, xd, xdd = d.rollout(goal=torch.tensor([1.1, -0.3], dtype=D64), tau=1.3, steps=90, dt=DT, integrator="rk4",
-                           v0=torch.as_tensor(v0))
+                           v0=torch.as_tensor(v0) / 1.3)  # v0 of rollout is the real x'(0); the oracle's is tau x'(0)
     ref = numpy_rk4(form, d.weights.numpy(), d.basis.centers.numpy(), d.basis.width.numpy(), float(d.alpha),
                     float(d.beta), float(d.alpha_s), d.x0.numpy(), np.array([1.1, -0.3]), 1.3, 90, DT, v0)
     np.testing.assert_allclose(x.numpy(), ref, rtol=1e-10, atol=1e-12)
@@ -226,8 +227,8 @@ def test_given_derivatives_and_batched_fit_defaults():
     yd = torch.stack([torch.sin(2 * t), 2 * t], -1)
     ydd = torch.stack([2 * torch.cos(2 * t), 2 * torch.ones_like(t)], -1)
     d = DMP(2, 20, dtype=D64)
-    f_fd, _ = d.target_forcing(y, dt)
-    f_an, _ = d.target_forcing(y, dt, yd, ydd)
+    f_fd, _ = d.target_forcing(y, dt=dt)
+    f_an, _ = d.target_forcing(y, dt=dt, velocities=yd, accelerations=ydd)
     tau = (T_ - 1) * dt
     a, b = float(d.alpha), float(d.beta)
     s = torch.exp(-float(d.alpha_s) * t / tau)
@@ -236,8 +237,8 @@ def test_given_derivatives_and_batched_fit_defaults():
     assert float((f_fd[0] - ref).abs().max()) > 1e-4  # finite differences differ: the given ones are used
     # a batch: weights, x0 and goal are the means over demos
     Y = torch.stack([demo(), demo(scale=1.4), demo(scale=0.7)])
-    d.fit(Y, DT)
-    torch.testing.assert_close(d.weights, d.fit_weights.mean(0))
+    d.fit(Y, dt=DT)
+    torch.testing.assert_close(d.weights, d.demo_weights(Y, dt=DT).mean(0))
     torch.testing.assert_close(d.x0, Y[:, 0].mean(0))
     torch.testing.assert_close(d.goal, Y[:, -1].mean(0))
 
@@ -246,13 +247,13 @@ def test_zero_amplitude_force_profile_in_both_formulations():
     z = torch.linspace(0, 1, T, dtype=D64)
     bump = (torch.sin(math.pi * z) ** 2)[:, None]  # starts and ends at 0 (paper 002's contact force)
     for form in ("pastor", "ijspeert"):
-        d = DMP(1, 30, form, dtype=D64).fit(bump, DT)
+        d = DMP(1, 30, form, dtype=D64).fit(bump, dt=DT)
         x, *_ = d.rollout(steps=T, dt=DT, integrator="rk4")
         assert float((x - bump).pow(2).mean().sqrt()) < 5e-3, form
 
 
 def test_batched_amplitude_scale():
-    d = DMP(2, 10, dtype=D64).fit(demo(), DT)
+    d = DMP(2, 10, dtype=D64).fit(demo(), dt=DT)
     goals = torch.tensor([[1.0, 0.0], [0.5, -1.0], [2.0, 2.0]], dtype=D64)
     sc = torch.tensor([[1.0, 2.0], [0.5, 1.0], [3.0, 0.0]], dtype=D64)
     x, *_ = d.rollout(goal=goals, scale=sc, steps=50, dt=DT)
@@ -265,13 +266,13 @@ def test_batched_amplitude_scale():
     with pytest.raises(ValueError, match="v0"):
         d.rollout(goal=goals, v0=torch.zeros(4, 2), steps=10, dt=DT)
     with pytest.raises(ValueError, match="empty"):
-        DMP(2, 10).fit(torch.zeros(0, 10, 2), DT)
+        DMP(2, 10).fit(torch.zeros(0, 10, 2), dt=DT)
 
 
 def test_spatial_scale_stretches_the_pastor_forcing_term_to_a_new_goal():
     """A goal moved along one DoF: with the scale the rollout is the demonstration stretched
     affinely along that DoF (exact for the Pastor form, whose forcing term is then ``c f``)."""
-    d = DMP(2, 40, alpha=120.0, beta=20.0, dtype=D64).fit(demo(), DT)
+    d = DMP(2, 40, alpha=120.0, beta=20.0, dtype=D64).fit(demo(), dt=DT)
     x_demo, *_ = d.rollout(dt=DT)
     new_goal = d.goal.clone()
     new_goal[1] = d.x0[1] + 0.3 * (d.goal[1] - d.x0[1])
@@ -283,7 +284,7 @@ def test_spatial_scale_stretches_the_pastor_forcing_term_to_a_new_goal():
     torch.testing.assert_close(x[:, 0], x_demo[:, 0])
     unscaled, *_ = d.rollout(d.x0, new_goal, dt=DT)
     assert float((unscaled[:, 1] - stretched).abs().max()) > 1e-2  # the absolute forcing term overshoots
-    flat = DMP(1, 5, dtype=D64).fit(torch.zeros(T, 1, dtype=D64) + 0.5, DT)
+    flat = DMP(1, 5, dtype=D64).fit(torch.zeros(T, 1, dtype=D64) + 0.5, dt=DT)
     assert float(spatial_scale(flat, torch.zeros(1), torch.ones(1))) == 1.0  # no demonstrated amplitude
     with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
         spatial_scale(d, torch.zeros(3), torch.zeros(3))
@@ -293,7 +294,7 @@ def test_spatial_scale_stretches_the_pastor_forcing_term_to_a_new_goal():
 
 def test_coupled_rollout_from_the_robots_position_with_motion_scale():
     motion = DMP(2, 30, dtype=D64)
-    c = CoupledDMP(motion, DMP(1, 20, dtype=D64)).fit(demo(), torch.ones(T, 1, dtype=D64), DT)
+    c = CoupledDMP(motion, DMP(1, 20, dtype=D64)).fit(demo(), torch.ones(T, 1, dtype=D64), dt=DT)
     start = c.motion.x0 + torch.tensor([0.01, -0.02], dtype=D64)
     scale = torch.tensor([1.0, 0.5], dtype=D64)
     (x, _, _), _ = c.rollout(dt=DT, start=start, motion_scale=scale)

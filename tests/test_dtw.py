@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchprim.dtw import _soft_dtw_autograd, dtw, pairwise_cost, soft_dtw, soft_phase
+from torchprim.dtw import _soft_dtw_autograd, dtw, pairwise_cost, phase_from_path, soft_dtw, soft_phase
 
 D64 = torch.float64
 
@@ -128,9 +128,8 @@ def test_float32_and_distance_gradient_along_the_path(gen, dtw_path):
     res32 = dtw(a.float(), b.float())
     assert res32.distance.dtype == torch.float32
     assert float(res32.distance) == pytest.approx(numpy_dtw(a.numpy(), b.numpy())[0], rel=1e-5)
-    res16 = dtw(a.to(torch.bfloat16), b.to(torch.bfloat16))  # no NumPy dtype: the torch path on any batch size
-    assert res16.distance.dtype == torch.bfloat16
-    assert float(res16.distance) == pytest.approx(numpy_dtw(a.numpy(), b.numpy())[0], rel=5e-2)
+    with pytest.raises(TypeError, match="bfloat16"):  # half precision is refused (the _checks rule)
+        dtw(a.to(torch.bfloat16), b.to(torch.bfloat16))
     # the distance is the cost summed along the optimal path: gradcheck (the path is locally constant)
     ag, bg = a.clone().requires_grad_(True), b.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda x, y: dtw(x, y).distance, (ag, bg))
@@ -236,3 +235,135 @@ def test_soft_phase_is_a_differentiable_phase_estimate(gen):
     a = obs[:6].clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda x: soft_phase(ref[:10], x, gamma=0.5), (a,))
     assert hard.shape == (15,)
+
+
+@pytest.mark.parametrize("scale", [1e30, 1e-30])
+def test_float32_extreme_scales_do_not_overflow(gen, scale, dtw_path):
+    """Reproducer: float32 data at 1e30 gave an inf distance (the squared cost 1e60 overflows although
+    the distance 1e31 is representable); now both scales match float64 NumPy."""
+    a = torch.randn(9, 2, generator=gen, dtype=D64).cumsum(0)
+    b = torch.randn(7, 2, generator=gen, dtype=D64).cumsum(0)
+    res = dtw((a * scale).float(), (b * scale).float())
+    dist, path = numpy_dtw(a.numpy() * scale, b.numpy() * scale)
+    assert res.distance.dtype == torch.float32 and math.isfinite(float(res.distance))
+    assert float(res.distance) == pytest.approx(dist, rel=1e-5)
+    np.testing.assert_array_equal(res.path[0].numpy(), path)
+    C = pairwise_cost((a * scale).float(), (b * scale).float())
+    assert bool(torch.isfinite(C).all())
+    np.testing.assert_allclose(C.double().numpy() / scale, pairwise_cost(a, b).numpy(), rtol=1e-5)
+
+
+def test_rescaling_is_exact_and_true_overflow_is_refused(gen, dtw_path):
+    a = torch.randn(8, 3, generator=gen, dtype=D64)
+    b = torch.randn(6, 3, generator=gen, dtype=D64)
+    big = 2.0**600  # squared costs ~2^1200 overflow float64: the rescaled path, bitwise the unscaled one
+    assert float(dtw(a * big, b * big).distance) == float(dtw(a, b).distance) * big
+    ag = (a * big).requires_grad_(True)
+    (g,) = torch.autograd.grad(dtw(ag, b * big).distance, ag)
+    ref = a.clone().requires_grad_(True)
+    (g_ref,) = torch.autograd.grad(dtw(ref, b).distance, ref)
+    torch.testing.assert_close(g, g_ref)  # the gradient of |a - b| is scale free
+    with pytest.raises(ValueError, match="overflows"):  # squared: 2^1200 is not a float64
+        dtw(a * big, b * big, squared=True)
+    with pytest.raises(ValueError, match="overflows"):
+        dtw(torch.full((3, 2), 3e38), torch.full((3, 2), -3e38))  # |a - b| = 6e38 > float32 max
+    with pytest.raises(ValueError, match="overflows"):
+        pairwise_cost(a.float() * 1e30, b.float() * 1e30, squared=True)
+
+
+def test_soft_dtw_tiny_gamma_is_hard_dtw_with_its_gradient(gen):
+    """Reproducer: soft_dtw(a, b, gamma=1e-30) had a NaN gradient (exp((R' - R - C) / gamma) of a
+    rounded difference overflowed); the limit is hard DTW on squared costs and its path gradient."""
+    a = torch.randn(12, 2, generator=gen, dtype=D64)
+    b = torch.randn(9, 2, generator=gen, dtype=D64)
+    ag = a.clone().requires_grad_(True)
+    val = soft_dtw(ag, b, gamma=1e-30)
+    (g,) = torch.autograd.grad(val, ag)
+    hard = dtw(ag, b, squared=True)
+    (g_hard,) = torch.autograd.grad(hard.distance, ag)
+    assert bool(torch.isfinite(g).all())
+    assert float(val.detach()) == pytest.approx(float(hard.distance.detach()), rel=1e-12)
+    torch.testing.assert_close(g, g_hard, rtol=1e-9, atol=1e-9)
+    for gamma in (1e-300, 5e-324, 1e-8):  # down to the smallest subnormal
+        (gg,) = torch.autograd.grad(soft_dtw(ag, b, gamma), ag)
+        torch.testing.assert_close(gg, g_hard, rtol=1e-6, atol=1e-6)
+    # batched, float32, and the double-backward path of soft_phase
+    ab = torch.randn(3, 7, 2, generator=gen, requires_grad=True)
+    bb = torch.randn(3, 5, 2, generator=gen)
+    (gb,) = torch.autograd.grad(soft_dtw(ab, bb, 1e-30).sum(), ab)
+    (gh,) = torch.autograd.grad(dtw(ab, bb, squared=True).distance.sum(), ab)
+    torch.testing.assert_close(gb, gh, rtol=1e-4, atol=1e-4)
+    ph = soft_phase(a, b, gamma=1e-30)
+    assert bool(torch.isfinite(ph).all())
+    # soft_phase is the alignment's mean reference time, the hard phase its last: on a unique path with
+    # one reference sample per observed one they agree
+    x = torch.linspace(0, 1, 9, dtype=D64)[:, None]
+    torch.testing.assert_close(soft_phase(x, x, 1e-30), dtw(x, x).phase)
+
+
+def test_soft_dtw_scaled_data_and_gamma_checks(gen):
+    a = torch.randn(6, 2, generator=gen, dtype=D64)
+    b = torch.randn(5, 2, generator=gen, dtype=D64)
+    ref = soft_dtw(a, b, 0.1)
+    s = 2.0**60  # max |x| beyond sqrt(float32 max / (4 D (r + v))): rescaled; sdtw(s a, s b, s^2 g) = s^2 sdtw
+    got = soft_dtw((a * s).float(), (b * s).float(), 0.1 * s * s)
+    assert float(got) == pytest.approx(float(ref) * s * s, rel=1e-5)
+    with pytest.raises(ValueError, match="overflows"):
+        soft_dtw(a * 1e200, b * 1e200, 0.1)  # squared costs of 1e400: not a float64
+    with pytest.raises(TypeError, match="gamma"):
+        soft_dtw(a, b, "0.1")
+    with pytest.raises(TypeError, match="gamma"):
+        soft_dtw(a, b, True)
+    with pytest.raises(ValueError, match="gamma"):
+        soft_dtw(a, b, -1.0)
+    with pytest.raises(ValueError, match="gamma"):
+        soft_phase(a, b, float("inf"))
+    assert float(soft_dtw(a, b, torch.tensor(0.1, dtype=D64))) == float(ref)  # a 0-d tensor is a number
+
+
+BAD_DTW = [
+    (lambda a, b: dtw("a", b), TypeError, "reference"),
+    (lambda a, b: dtw(a, None), TypeError, "observed"),
+    (lambda a, b: dtw(a.to(torch.complex128), b), TypeError, "complex"),
+    (lambda a, b: dtw(a.half(), b.half()), TypeError, "float16"),
+    (lambda a, b: dtw([[1.0, 2.0], [3.0]], b), TypeError, "reference"),
+    (lambda a, b: dtw(torch.zeros(5, 0), torch.zeros(4, 0)), ValueError, "D >= 1"),
+    (lambda a, b: dtw(torch.zeros(5), torch.zeros(4)), ValueError, "same D"),
+    (lambda a, b: dtw(torch.zeros(0, 5, 2), torch.zeros(0, 4, 2)), ValueError, "empty"),
+    (lambda a, b: dtw(torch.zeros(2, 5, 2), torch.zeros(3, 4, 2)), ValueError, "broadcast"),
+    (lambda a, b: dtw(a, b, open_end="yes"), TypeError, "open_end"),
+    (lambda a, b: dtw(a, b, squared=1), TypeError, "squared"),
+    (lambda a, b: dtw(a, torch.full((4, 2), float("inf"), dtype=D64)), ValueError, "NaN or inf"),
+    (lambda a, b: pairwise_cost("a", b), TypeError, "reference"),
+    (lambda a, b: pairwise_cost(a, torch.zeros(4, 3, dtype=D64)), ValueError, "same D"),
+    (lambda a, b: pairwise_cost(a, torch.full((4, 2), float("nan"), dtype=D64)), ValueError, "NaN"),
+    (lambda a, b: soft_dtw(a, b, None), TypeError, "gamma"),
+    (lambda a, b: soft_dtw(a.to(torch.complex128), b, 0.1), TypeError, "complex"),
+    (lambda a, b: soft_dtw(a, torch.zeros(0, 2), 0.1), ValueError, "empty"),
+    (lambda a, b: soft_phase(a, b, "a"), TypeError, "gamma"),
+    (lambda a, b: soft_phase(a.to(torch.bfloat16), b, 0.1), TypeError, "bfloat16"),
+    (lambda a, b: phase_from_path(torch.zeros(3, 2, dtype=torch.long), "a", 3), TypeError, "v must be"),
+    (lambda a, b: phase_from_path(torch.zeros(3, 2, dtype=torch.long), 0, 3), ValueError, "v must be"),
+    (lambda a, b: phase_from_path(torch.tensor([[0, 5]]), 3, 3), ValueError, "0 <= j < v"),
+    (lambda a, b: phase_from_path(torch.tensor([[0, -1]]), 3, 3), ValueError, "path indices"),
+    (lambda a, b: phase_from_path(torch.zeros(3, dtype=torch.long), 3, 3), ValueError, r"\(L, 2\)"),
+    (lambda a, b: phase_from_path(torch.full((1, 2), 0.5), 3, 3), TypeError, "integer"),
+    (lambda a, b: phase_from_path("a", 3, 3), TypeError, "path"),
+]
+
+
+@pytest.mark.parametrize("call,exc,word", BAD_DTW)
+def test_bad_inputs_raise_named_errors(gen, call, exc, word):
+    a = torch.randn(5, 2, generator=gen, dtype=D64)
+    b = torch.randn(4, 2, generator=gen, dtype=D64)
+    with pytest.raises(exc, match=word):
+        call(a, b)
+
+
+def test_phase_from_path_matches_dtw():
+    a = torch.linspace(0, 1, 6, dtype=D64)[:, None]
+    b = torch.linspace(0, 1, 4, dtype=D64)[:, None] ** 2
+    res = dtw(a, b)
+    from torchprim.dtw import phase_from_path
+
+    torch.testing.assert_close(phase_from_path(res.path[0], 4, 6), res.rho.to(torch.get_default_dtype()))

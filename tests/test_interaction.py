@@ -143,7 +143,7 @@ def test_three_unlabeled_patterns_are_recovered(gen):
     pred = mix.gmm.responsibilities(W).argmax(-1).numpy()
     assert adjusted_rand_index(labels, pred) > 0.95
     # K chosen by leave-one-out cross-validation (paper 001) finds the three patterns
-    sel = MixtureInteractionProMP(3, 2, 3, 6, dtype=D64).fit(torch.stack(H), torch.stack(R), n_components=[1, 2, 3, 4],
+    sel = MixtureInteractionProMP(3, 2, 3, 6, dtype=D64).fit(torch.stack(H), torch.stack(R), candidates=[1, 2, 3, 4],
                                                             criterion="loo", generator=torch.Generator().manual_seed(0))
     assert sel.n_components == 3 and sel.selection.scores.shape == (4,)
 

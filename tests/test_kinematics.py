@@ -197,3 +197,82 @@ def test_pose_ik_on_the_7dof_arm_reaches_position_and_orientation():
         kin.ik(targets, q0, rotation=R_down, rot_weight=0.0)
     with pytest.raises(ValueError, match="T = 2 steps"):
         kin.ik_trajectory(torch.stack([targets[0], targets[0]]), q0, rotation=R_down.expand(3, 3, 3))
+
+
+def test_ik_damping_is_validated_and_singular_systems_are_value_errors():
+    """damping = 0 used to reach torch.linalg.cholesky with a singular J J^T (planar arm: the 3 x 3
+    position system has rank 2) and fail with a raw _LinAlgError."""
+    kin = Kinematics.from_mjcf(TWO_LINK, end="tip")
+    q0 = torch.tensor([0.3, 0.4], dtype=D64)
+    target = kin.position(torch.tensor([0.5, -0.7], dtype=D64))
+    res = kin.ik(target, q0, tol=1e-9)  # rank-deficient J J^T, damped: finite and converged
+    assert bool(res.converged) and bool(torch.isfinite(res.q).all())
+    torch.testing.assert_close(kin.position(res.q), target, atol=1e-8, rtol=0)
+    with pytest.raises(ValueError, match="damping must be > 0"):
+        kin.ik(target, q0, damping=0.0)
+    with pytest.raises(ValueError, match="increase damping"):  # damping^2 underflows: singular again
+        kin.ik(target, q0, damping=1e-200)
+    with pytest.raises(ValueError, match="damping must be finite"):
+        kin.ik(target, q0, damping=float("inf"))
+    assert kin.jacobian(torch.zeros(0, 2, dtype=D64)).shape == (0, 6, 2)  # an empty batch (pytorch-kinematics cannot)
+
+
+KIN = Kinematics.from_mjcf(THREE_DOF, end="ee")
+Z3 = torch.zeros(3, dtype=D64)
+T3 = torch.tensor([0.3, 0.1, 0.3], dtype=D64)
+BAD_KINEMATICS = [
+    (lambda: KIN.fk("abc"), TypeError, "q must be"),
+    (lambda: KIN.fk(None), TypeError, "q must be"),
+    (lambda: KIN.fk(torch.zeros(3, dtype=torch.complex64)), TypeError, "complex"),
+    (lambda: KIN.fk(torch.zeros(3, dtype=torch.float16)), TypeError, "float16"),
+    (lambda: KIN.fk(torch.tensor(1.0)), ValueError, r"q must be \(\.\.\., 3\)"),
+    (lambda: KIN.jacobian(torch.tensor([float("nan"), 0.0, 0.0])), ValueError, "q contains"),
+    (lambda: KIN.position([0.1, 0.2]), ValueError, r"q must be \(\.\.\., 3\)"),
+    (lambda: KIN.ik(T3, Z3, damping="a"), TypeError, "damping"),
+    (lambda: KIN.ik(T3, Z3, damping=float("nan")), ValueError, "damping"),
+    (lambda: KIN.ik(T3, Z3, max_iter=0), ValueError, "max_iter"),
+    (lambda: KIN.ik(T3, Z3, max_iter=1.5), TypeError, "max_iter"),
+    (lambda: KIN.ik(T3, Z3, tol=-1.0), ValueError, "tol"),
+    (lambda: KIN.ik(T3, Z3, tol=float("nan")), ValueError, "tol"),
+    (lambda: KIN.ik(T3, Z3, step=0.0), ValueError, "step"),
+    (lambda: KIN.ik(T3, Z3, step=float("nan")), ValueError, "step"),
+    (lambda: KIN.ik(T3, Z3, respect_limits="yes"), TypeError, "respect_limits"),
+    (lambda: KIN.ik("abc", Z3), TypeError, "target"),
+    (lambda: KIN.ik(torch.tensor([float("nan"), 0.0, 0.0]), Z3), ValueError, "target"),
+    (lambda: KIN.ik(T3, torch.zeros(4)), ValueError, "q0"),
+    (lambda: KIN.ik(T3, torch.tensor([float("nan"), 0.0, 0.0])), ValueError, "q0"),
+    (lambda: KIN.ik(T3, Z3, rot_weight="x"), TypeError, "rot_weight"),
+    (lambda: KIN.ik(T3, Z3, rotation=torch.eye(3, dtype=torch.complex128)), TypeError, "complex"),
+    (lambda: KIN.ik(T3, Z3, rotation=torch.full((3, 3), float("nan"))), ValueError, "rotation"),
+    (lambda: KIN.ik_trajectory(torch.zeros(0, 3), Z3), ValueError, "T >= 1"),
+    (lambda: KIN.ik_trajectory(torch.zeros(2, 3), None), TypeError, "q0"),
+    (lambda: KIN.ik_trajectory(torch.full((2, 3), float("nan")), Z3), ValueError, "targets"),
+    (lambda: KIN.ik_trajectory("a", Z3), TypeError, "targets"),
+    (lambda: rotation_error(torch.eye(3), torch.eye(2)), ValueError, r"R must be \(\.\.\., 3, 3\)"),
+    (lambda: rotation_error("a", torch.eye(3)), TypeError, "R_target"),
+    (lambda: rotation_error(torch.full((3, 3), float("nan")), torch.eye(3)), ValueError, "R_target"),
+    (lambda: rotation_error(torch.eye(3).expand(2, 3, 3), torch.eye(3).expand(3, 3, 3)), ValueError, "broadcast"),
+    (lambda: rotation_error(torch.eye(3, dtype=torch.float16), torch.eye(3)), TypeError, "float16"),
+    (lambda: Kinematics.from_mjcf(THREE_DOF, end=3), TypeError, "end"),
+    (lambda: Kinematics.from_mjcf(THREE_DOF, end=None), TypeError, "end"),  # used to crash the interpreter
+    (lambda: Kinematics.from_mjcf(None, end="ee"), TypeError, "source"),
+    (lambda: Kinematics.from_mjcf(THREE_DOF, end="nope"), ValueError, "unknown end"),
+    (lambda: Kinematics.from_mjcf(THREE_DOF, end="ee", root=3), TypeError, "root"),
+    (lambda: Kinematics.from_mjcf(THREE_DOF, end="ee", dtype=torch.float16), TypeError, "dtype"),
+    (lambda: Kinematics.from_mjcf(THREE_DOF, end="ee", dtype="float64"), TypeError, "dtype"),
+    (lambda: Kinematics.from_urdf(None, end="x"), TypeError, "source"),
+    (lambda: Kinematics.from_urdf("<robot/>", end=1), TypeError, "end"),
+]
+
+
+@pytest.mark.parametrize("call,exc,word", BAD_KINEMATICS)
+def test_bad_inputs_raise_named_errors(call, exc, word):
+    with pytest.raises(exc, match=word):
+        call()
+
+
+def test_integer_and_list_inputs_are_converted():
+    q = torch.tensor([0, 1, 0])
+    torch.testing.assert_close(KIN.fk(q), KIN.fk(q.to(D64)))
+    torch.testing.assert_close(KIN.fk([0.1, 0.2, 0.3]), KIN.fk(torch.tensor([0.1, 0.2, 0.3], dtype=D64)))  # rounded once
+    torch.testing.assert_close(rotation_error(torch.eye(3, dtype=torch.int64), torch.eye(3)), torch.zeros(3))

@@ -10,7 +10,7 @@ from scipy.stats import multivariate_normal
 
 import torchprim as tp
 from torchprim.gaussian import NumericalWarning
-from torchprim.mixture import GaussianMixture, m_step, select_n_components
+from torchprim.mixture import GaussianMixture, m_step, select_n_components, time_bins
 
 D64 = torch.float64
 
@@ -45,12 +45,14 @@ def numpy_em(x, init_means, reg, n_iter):
 def test_em_matches_numpy_em_from_same_init(gen):
     x, *_ = three_clusters(gen)
     init = x[:3].clone()
-    g = GaussianMixture(3, 2, dtype=D64, kmeans_iter=0, tol=0.0, max_iter=25, reg_covar=1e-6)
+    g = GaussianMixture(3, 2, dtype=D64, kmeans_iter=0, tol=0.0, max_iter=25, reg_covar=1e-3)
     g.fit(x, init_means=init, warn_not_converged=False)
     # our first E step evaluates the parameters of the initial M step; after 25 M steps the
-    # parameters match the oracle's 25th update
-    w, mu, S, lls = numpy_em(x.numpy(), init.numpy(), 1e-6, 25)
-    np.testing.assert_allclose(g.weights.numpy(), w, rtol=1e-8)
+    # parameters match the oracle's 25th update.  reg_covar is relative to the mean (biased)
+    # per-dimension variance of the data
+    reg = 1e-3 * float(x.var(0, correction=0).mean())
+    w, mu, S, lls = numpy_em(x.numpy(), init.numpy(), reg, 25)
+    np.testing.assert_allclose(g.mixing_weights.numpy(), w, rtol=1e-8)
     np.testing.assert_allclose(g.means.numpy(), mu, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(g.covariances.numpy(), S, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(g.fit_result.history.numpy(), lls[:25], rtol=1e-10)
@@ -67,7 +69,7 @@ def test_em_is_monotone_and_recovers_well_separated_clusters(gen):
     assert sorted(order) == [0, 1, 2]
     torch.testing.assert_close(g.means[order], mus, atol=0.15, rtol=0)
     torch.testing.assert_close(g.covariances[order], covs, atol=0.2, rtol=0)
-    torch.testing.assert_close(g.weights[order], w, atol=0.02, rtol=0)
+    torch.testing.assert_close(g.mixing_weights[order], w, atol=0.02, rtol=0)
 
 
 def test_batched_fit_equals_loop_of_single_fits(gen):
@@ -82,7 +84,7 @@ def test_batched_fit_equals_loop_of_single_fits(gen):
         gi = GaussianMixture(3, 2, **kw).fit(x[i], init_means=init[i])
         torch.testing.assert_close(gb.means[i], gi.means)
         torch.testing.assert_close(gb.covariances[i], gi.covariances)
-        torch.testing.assert_close(gb.weights[i], gi.weights)
+        torch.testing.assert_close(gb.mixing_weights[i], gi.mixing_weights)
         assert int(gb.fit_result.n_iter[i]) == int(gi.fit_result.n_iter)
         torch.testing.assert_close(gb.fit_result.log_likelihood[i], gi.fit_result.log_likelihood)
 
@@ -93,11 +95,11 @@ def test_sample_weights_equal_duplicated_samples(gen):
     dup = x.repeat_interleave(reps, 0)
     init = x[:3].clone()
     kw = dict(dtype=D64, kmeans_iter=0, tol=0.0, max_iter=20)
-    gw = GaussianMixture(3, 2, **kw).fit(x, weights=reps.to(D64), init_means=init, warn_not_converged=False)
+    gw = GaussianMixture(3, 2, **kw).fit(x, sample_weight=reps.to(D64), init_means=init, warn_not_converged=False)
     gd = GaussianMixture(3, 2, **kw).fit(dup, init_means=init, warn_not_converged=False)
     torch.testing.assert_close(gw.means, gd.means)
     torch.testing.assert_close(gw.covariances, gd.covariances)
-    torch.testing.assert_close(gw.weights, gd.weights)
+    torch.testing.assert_close(gw.mixing_weights, gd.mixing_weights)
 
 
 def test_diag_em_matches_numpy_diag_em(gen):
@@ -106,11 +108,12 @@ def test_diag_em_matches_numpy_diag_em(gen):
     g = GaussianMixture(3, 2, dtype=D64, covariance_type="diag", kmeans_iter=0, tol=0.0, max_iter=15)
     g.fit(x, init_means=init, warn_not_converged=False)
     xn, k = x.numpy(), 3
+    reg = 1e-6 * xn.var(0).mean()  # relative reg_covar
     R = np.eye(k)[np.argmin(((xn[:, None] - init.numpy()[None]) ** 2).sum(-1), 1)]
     for _ in range(16):
         nk = R.sum(0)
         mu = (R.T @ xn) / nk[:, None]
-        var = np.stack([(R[:, j, None] * (xn - mu[j]) ** 2).sum(0) / nk[j] + 1e-6 for j in range(k)])
+        var = np.stack([(R[:, j, None] * (xn - mu[j]) ** 2).sum(0) / nk[j] + reg for j in range(k)])
         logp = np.stack([np.log(nk[j] / len(xn)) - 0.5 * (((xn - mu[j]) ** 2 / var[j]).sum(1) + np.log(2 * np.pi * var[j]).sum())
                          for j in range(k)], 1)
         R = np.exp(logp - logsumexp(logp, 1, keepdims=True))
@@ -167,7 +170,7 @@ def test_empty_component_is_reseeded_not_nan(gen):
     init = torch.tensor([[0.0, 0.0], [6.0, 1.0], [1e4, 1e4]], dtype=D64)  # third init far from all data
     g = GaussianMixture(3, 2, dtype=D64, kmeans_iter=0).fit(x, init_means=init)
     assert bool(torch.isfinite(g.means).all()) and bool(torch.isfinite(g.covariances).all())
-    assert float(g.weights.min()) > 0.05  # the re-seeded component took part of the data
+    assert float(g.mixing_weights.min()) > 0.05  # the re-seeded component took part of the data
     # m_step directly: an all-zero responsibility row is moved to the worst-explained sample
     resp = torch.stack([torch.ones(5, dtype=D64), torch.zeros(5, dtype=D64)])
     pts = torch.arange(10, dtype=D64).reshape(5, 2)
@@ -185,7 +188,7 @@ def test_gradients_flow_through_unrolled_em(gen):
     def f(x):
         g = GaussianMixture(2, 2, dtype=D64, kmeans_iter=0, tol=0.0, max_iter=3)
         g.fit(x, init_means=init, differentiable=True, warn_not_converged=False)
-        return g.means, g.covariances, g.weights
+        return g.means, g.covariances, g.mixing_weights
 
     assert torch.autograd.gradcheck(f, (x.clone().requires_grad_(True),))
 
@@ -198,7 +201,7 @@ def test_log_prob_responsibilities_and_distribution_match_scipy(gen, diag):
         C = g.covariances
         torch.testing.assert_close(C, torch.diag_embed(C.diagonal(dim1=-2, dim2=-1)))
     q = x[:20]
-    comp = np.stack([np.log(float(g.weights[k])) + multivariate_normal(g.means[k].numpy(), g.covariances[k].numpy()).logpdf(q.numpy())
+    comp = np.stack([np.log(float(g.mixing_weights[k])) + multivariate_normal(g.means[k].numpy(), g.covariances[k].numpy()).logpdf(q.numpy())
                      for k in range(3)], 1)
     np.testing.assert_allclose(g.log_prob(q).numpy(), logsumexp(comp, 1), rtol=1e-10)
     np.testing.assert_allclose(g.responsibilities(q).numpy(), np.exp(comp - logsumexp(comp, 1, keepdims=True)), rtol=1e-9, atol=1e-12)
@@ -208,11 +211,14 @@ def test_log_prob_responsibilities_and_distribution_match_scipy(gen, diag):
 def test_sample_matches_mixture_moments(gen):
     x, *_ = three_clusters(gen)
     g = GaussianMixture(3, 2, dtype=D64).fit(x, generator=gen)
-    s, comp = g.sample(100_000, generator=gen)
-    mean, cov = tp.moment_match(g.weights, g.means, g.covariances)
+    s, comp = g.sample_with_components(100_000, generator=gen)
+    assert s.shape == (100_000, 2) and comp.shape == (100_000,)
+    torch.testing.assert_close(g.sample(7, generator=torch.Generator().manual_seed(3)),
+                               g.sample_with_components(7, generator=torch.Generator().manual_seed(3))[0])
+    mean, cov = tp.moment_match(g.mixing_weights, g.means, g.covariances)
     torch.testing.assert_close(s.mean(0), mean, atol=0.03, rtol=0)
     torch.testing.assert_close(torch.cov(s.T), cov, atol=0.1, rtol=0)
-    torch.testing.assert_close(comp.bincount(minlength=3).to(D64) / 1e5, g.weights, atol=0.01, rtol=0)
+    torch.testing.assert_close(comp.bincount(minlength=3).to(D64) / 1e5, g.mixing_weights, atol=0.01, rtol=0)
 
 
 def test_gmr_single_component_is_exact_conditioning(gen):
@@ -307,7 +313,8 @@ def test_constant_dimension_is_regularised(gen):
     with pytest.warns(RuntimeWarning, match=r"dimension\(s\) \[2\].*constant"):
         g = GaussianMixture(3, 3, dtype=D64).fit(x, generator=gen)  # regularised, with a warning
     assert bool(torch.isfinite(g.log_prob(x)).all())
-    torch.testing.assert_close(g.covariances[:, 2, 2], torch.full((3,), 1e-6, dtype=D64))
+    scale = float(x.var(0, correction=0).mean())  # reg_covar is relative to the mean variance
+    torch.testing.assert_close(g.covariances[:, 2, 2], torch.full((3,), 1e-6 * scale, dtype=D64))
     with pytest.warns(NumericalWarning), pytest.warns(RuntimeWarning, match="constant"):  # no regulariser: jitter
         GaussianMixture(3, 3, dtype=D64, reg_covar=0.0, max_iter=3).fit(x, generator=gen, warn_not_converged=False)
 
@@ -323,7 +330,7 @@ def test_bad_inputs(gen):
     with pytest.raises(ValueError, match="NaN"):
         GaussianMixture(2, 2).fit(bad)
     with pytest.raises(ValueError, match="sample weights"):
-        GaussianMixture(2, 2).fit(x, weights=-torch.ones(x.shape[0]))
+        GaussianMixture(2, 2).fit(x, sample_weight=-torch.ones(x.shape[0]))
     with pytest.raises(ValueError, match="covariance_type"):
         GaussianMixture(2, 2, covariance_type="spherical")
     g = GaussianMixture(2, 2, dtype=D64).fit(x, generator=gen)
@@ -349,3 +356,339 @@ def test_bad_inputs(gen):
     assert g2.fit_result.n_iter.numel() == 1
     sel = select_n_components(torch.randint(0, 5, (40, 2)), [1, 2])  # integer data is converted
     assert sel.scores.dtype == torch.get_default_dtype()
+
+
+# ----------------------------------------------------------------------------------------------
+# Reproducers: far points, scale invariance, relative regularisation, argument checks
+# ----------------------------------------------------------------------------------------------
+
+
+def two_blobs(gen, dtype=D64, n=40):
+    """Two well-separated clusters, the second one broader (the one that wins far away)."""
+    a = 0.3 * torch.randn(n, 2, generator=gen, dtype=D64)
+    b = torch.tensor([4.0, 1.0], dtype=D64) + 1.5 * torch.randn(n, 2, generator=gen, dtype=D64)
+    return torch.cat([a, b]).to(dtype)
+
+
+@pytest.mark.parametrize("dtype, far", [(torch.float64, 1e200), (torch.float32, 1e30)])
+def test_far_points_get_finite_one_hot_responsibilities(gen, dtype, far):
+    x = two_blobs(gen, dtype)
+    g = GaussianMixture(2, 2, dtype=dtype).fit(x, init_means=x[[0, -1]])
+    broad = int(g.covariances.diagonal(dim1=-2, dim2=-1).sum(-1).argmax())
+    q = torch.tensor([[far, 0.0], [-far, far], [0.0, -far], [far / 3, 2.0]], dtype=dtype)
+    r = g.responsibilities(q)
+    assert bool(torch.isfinite(r).all())
+    torch.testing.assert_close(r, nn_one_hot(torch.full((4,), broad), 2, dtype))
+    lp = g.log_prob(q)
+    assert not bool(lp.isnan().any()) and bool((lp < -1e3).all())
+    # still far but representable: the overflow-safe path agrees with the plain formula
+    mid = torch.tensor([[30.0, -20.0], [-25.0, 40.0]], dtype=dtype)
+    ref = g.distribution().component_distribution.log_prob(mid.unsqueeze(-2)) + g.mixing_weights.log()
+    torch.testing.assert_close(g.responsibilities(mid), torch.softmax(ref, -1))
+    # GMR: input responsibilities and the regression stay finite for a far query
+    h, means, _ = g.conditional_mixture(torch.tensor([[far]], dtype=dtype), [0])
+    assert bool(torch.isfinite(h).all()) and float(h.sum()) == pytest.approx(1.0)
+    assert int(h.argmax()) == int(g.covariances[:, 0, 0].argmax())
+    m, C = g.regress(torch.tensor([[far / 1e10]], dtype=dtype), [0])
+    assert bool(torch.isfinite(m).all()) and bool(torch.isfinite(C).all())
+
+
+def nn_one_hot(idx, k, dtype):
+    return torch.nn.functional.one_hot(idx, k).to(dtype)
+
+
+def test_far_point_with_tied_components_is_well_defined():
+    """Identical covariances: at 1e200 the means are indistinguishable in float64; the posterior
+    falls back to the mixing weights instead of NaN."""
+    g = GaussianMixture.from_parameters(torch.tensor([0.25, 0.75], dtype=D64), torch.tensor([[0.0, 0.0], [1.0, 0.0]], dtype=D64),
+                                        torch.eye(2, dtype=D64).expand(2, 2, 2))
+    r = g.responsibilities(torch.tensor([[1e200, 1e200]], dtype=D64))
+    torch.testing.assert_close(r, torch.tensor([[0.25, 0.75]], dtype=D64))
+
+
+def overlapping(gen, dtype=D64):
+    """Three overlapping clusters (EM needs tens of iterations), offset from the origin."""
+    c = torch.tensor([[0.0, 0.0], [2.5, 0.5], [0.5, 3.0]], dtype=D64) + torch.tensor([10.0, -7.0], dtype=D64)
+    x = torch.cat([c[k] + (0.6 + 0.3 * k) * torch.randn(50, 2, generator=gen, dtype=D64) for k in range(3)])
+    return x.to(dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fit_is_scale_invariant(gen, dtype):
+    """The same clustering and parameters scaled accordingly at 1e-30, 1 and 1e30 (float32: the
+    factors and means are representable there, the covariances 1e+-60 are not)."""
+    x = overlapping(gen)
+    fits = {}
+    for s in (1e-30, 1.0, 1e30):
+        xs = (x * s).to(dtype)
+        # a fixed number of EM steps: float32 rounding then cannot decide when each fit stops
+        g = GaussianMixture(3, 2, dtype=dtype, tol=0.0, max_iter=30).fit(xs, generator=torch.Generator().manual_seed(3),
+                                                                        warn_not_converged=False)
+        fits[s] = (g, g.responsibilities(xs).argmax(-1), xs)
+    g1, lab1, _ = fits[1.0]
+    assert float(g1.fit_result.history[-1] - g1.fit_result.history[0]) > 0.01  # EM moved from its initialisation
+    # float32: EM amplifies the rounding of the standardised data (as a float32 fit against float64 does)
+    tol = dict(rtol=1e-9, atol=1e-9) if dtype == torch.float64 else dict(rtol=2e-3, atol=2e-3)
+    for s in (1e-30, 1e30):
+        g, lab, xs = fits[s]
+        assert bool((lab == lab1).all())
+        torch.testing.assert_close(g.means / s, g1.means, **tol)
+        torch.testing.assert_close(g.scale_tril / s, g1.scale_tril, **tol)
+        torch.testing.assert_close(g.mixing_weights, g1.mixing_weights, **tol)
+        if dtype == torch.float64:
+            torch.testing.assert_close(g.covariances / s**2, g1.covariances, rtol=1e-9, atol=0)
+        # likelihoods are densities of the data in its units: log p shifts by -D log s per sample
+        shift = x.shape[0] * 2 * math.log(s)
+        assert float(g.fit_result.log_likelihood) == pytest.approx(float(g1.fit_result.log_likelihood) - shift, rel=1e-5)
+        assert float(g.log_prob(xs).sum()) == pytest.approx(float(g1.fit_result.log_likelihood) - shift, rel=1e-4)
+
+
+def test_reg_covar_is_relative_to_the_data_variance(gen):
+    """A single component: covariance = biased sample covariance + reg_covar * mean variance * I,
+    so a covariance at scale s is s^2 times the one at scale 1 (the old absolute reg_covar gave a
+    std of 1e-3 on data at 1e-30); reg_scale=1.0 restores the absolute meaning."""
+    x = torch.randn(30, 3, generator=gen, dtype=D64) * torch.tensor([1.0, 3.0, 0.1], dtype=D64)
+    S = torch.cov(x.T, correction=0)
+    for s in (1e-30, 1.0, 1e30):
+        g = GaussianMixture(1, 3, dtype=D64, reg_covar=0.1).fit(x * s)
+        torch.testing.assert_close(g.covariances[0], s**2 * (S + 0.1 * S.diagonal().mean() * torch.eye(3, dtype=D64)),
+                                   rtol=1e-10, atol=0)
+    g = GaussianMixture(1, 3, dtype=D64, reg_covar=0.1).fit(x, reg_scale=1.0)
+    torch.testing.assert_close(g.covariances[0], S + 0.1 * torch.eye(3, dtype=D64))
+    # per batch member: each dataset is regularised relative to its own spread
+    xb = torch.stack([x, 1e3 * x])
+    gb = GaussianMixture(1, 3, dtype=D64, reg_covar=0.1).fit(xb)
+    torch.testing.assert_close(gb.covariances[1], 1e6 * gb.covariances[0])
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    (dict(n_components=0), ValueError, "n_components"),
+    (dict(n_components=2.0), TypeError, "n_components"),
+    (dict(dim=True), TypeError, "dim"),
+    (dict(tol=float("nan")), ValueError, "tol"),
+    (dict(tol=-1.0), ValueError, "tol"),
+    (dict(tol="1e-3"), TypeError, "tol"),
+    (dict(reg_covar=float("nan")), ValueError, "reg_covar"),
+    (dict(reg_covar=float("inf")), ValueError, "reg_covar"),
+    (dict(reg_covar=-1e-6), ValueError, "reg_covar"),
+    (dict(max_iter=0), ValueError, "max_iter"),
+    (dict(max_iter=10.0), TypeError, "max_iter"),
+    (dict(n_init=0), ValueError, "n_init"),
+    (dict(kmeans_iter=-1), ValueError, "kmeans_iter"),
+    (dict(covariance_type="spherical"), ValueError, "covariance_type"),
+    (dict(covariance_type=None), TypeError, "covariance_type"),
+    (dict(dtype=torch.float16), TypeError, "dtype"),
+    (dict(dtype=torch.int64), TypeError, "dtype"),
+])
+def test_constructor_arguments_are_validated(kwargs, exc, match):
+    args = dict(n_components=2, dim=2) | kwargs
+    k, d = args.pop("n_components"), args.pop("dim")
+    with pytest.raises(exc, match=match):
+        GaussianMixture(k, d, **args)
+    if "dim" not in kwargs:
+        from torchprim.tpgmm import TPGMM
+
+        with pytest.raises(exc, match=match):
+            TPGMM(k, 2, d, **args)
+
+
+@pytest.mark.parametrize("candidates, criterion, exc, match", [
+    (None, "bic", TypeError, "candidates"),
+    ([1.5, 2], "bic", TypeError, "candidates"),
+    ([True, 2], "bic", TypeError, "candidates"),
+    ("12", "bic", TypeError, "candidates"),
+    ([], "bic", ValueError, "empty"),
+    ([0, 1], "bic", ValueError, ">= 1"),
+    ([1, 9], "bic", ValueError, "exceeds"),
+    ([8], "loo", ValueError, "leave-one-out"),
+    ([1], "xic", ValueError, r"\('bic', 'aic', 'loo'\)"),
+    ([1], None, ValueError, "criterion"),
+])
+def test_select_n_components_refuses_bad_candidates(gen, candidates, criterion, exc, match):
+    x = torch.randn(8, 2, generator=gen, dtype=D64)
+    with pytest.raises(exc, match=match):
+        select_n_components(x, candidates, criterion)
+
+
+def test_select_n_components_takes_integer_tensors_and_arrays(gen):
+    x = torch.randn(12, 2, generator=gen, dtype=D64)
+    for cands in (torch.tensor([1, 2]), np.array([1, 2]), range(1, 3)):
+        assert select_n_components(x, cands, generator=torch.Generator().manual_seed(0)).candidates == (1, 2)
+
+
+@pytest.mark.parametrize("t, n_bins, exc, match", [
+    (torch.arange(5.0), 0, ValueError, "n_bins"),
+    (torch.arange(5.0), 2.0, TypeError, "n_bins"),
+    (torch.tensor([0.0, float("nan"), 1.0]), 3, ValueError, "NaN"),
+    (torch.tensor([0.0, float("inf")]), 3, ValueError, "NaN or inf"),
+    (torch.zeros(0), 2, ValueError, "n >= 1"),
+    (torch.tensor(1.0), 2, ValueError, "n >= 1"),
+    ("abc", 2, TypeError, "t must be"),
+])
+def test_time_bins_refuses_bad_input(t, n_bins, exc, match):
+    with pytest.raises(exc, match=match):
+        time_bins(t, n_bins)
+
+
+def test_time_bins_of_integer_times():
+    torch.testing.assert_close(time_bins(torch.arange(6), 3), torch.tensor([0, 0, 1, 1, 2, 2]))
+
+
+@pytest.mark.parametrize("bad, exc, match", [
+    (lambda x: x.half(), TypeError, "float16"),
+    (lambda x: x.bfloat16(), TypeError, "bfloat16"),
+    (lambda x: x.to(torch.complex128), TypeError, "complex"),
+    (lambda x: "abc", TypeError, "x must be a tensor"),
+    (lambda x: None, TypeError, "x must be a tensor"),
+])
+def test_fit_refuses_half_complex_and_non_numeric_data(gen, bad, exc, match):
+    x = two_blobs(gen)
+    with pytest.raises(exc, match=match):
+        GaussianMixture(2, 2).fit(bad(x))
+    g = GaussianMixture(2, 2, dtype=D64).fit(x, init_means=x[[0, -1]])
+    with pytest.raises(exc, match=match):
+        g.log_prob(bad(x))
+
+
+def test_integer_data_are_converted_and_generators_checked(gen):
+    xi = (two_blobs(gen) * 10).round().long()
+    g = GaussianMixture(2, 2, dtype=D64).fit(xi, generator=torch.Generator().manual_seed(0))
+    assert g.means.dtype == D64 and g.responsibilities(xi).dtype == D64
+    for call in (lambda: g.sample(3, generator=123), lambda: g.sample_with_components(3, generator="seed"),
+                 lambda: GaussianMixture(2, 2).fit(xi, generator=0)):
+        with pytest.raises(TypeError, match="generator"):
+            call()
+    assert torch.is_tensor(g.sample(5, generator=torch.Generator().manual_seed(0)))  # a Tensor, not a tuple
+    with pytest.raises(TypeError, match="positional"):
+        g.fit(xi, torch.ones(xi.shape[0]))  # options are keyword-only
+
+
+def test_failing_fit_or_set_parameters_leaves_the_model_unchanged(gen):
+    x = two_blobs(gen)
+    g = GaussianMixture(2, 2, dtype=D64, max_iter=2).fit(x, init_means=x[[0, -1]], warn_not_converged=False)
+    before = {k: v.clone() for k, v in g.state_dict().items()}
+    result = g.fit_result
+    bad_x = x.clone()
+    bad_x[0, 0] = float("nan")
+    failing = [
+        lambda: g.fit(bad_x),
+        lambda: g.fit(x[:1]),
+        lambda: g.fit(x, init_labels=torch.full((x.shape[0],), 5)),
+        lambda: g.fit(x, sample_weight=-torch.ones(x.shape[0])),
+        lambda: g.fit(x * 7, generator=42),
+        lambda: g.fit(x * 7, generator=torch.Generator().manual_seed(0)),  # 2 iterations: the not-converged warning is an error here
+        lambda: g.set_parameters(torch.ones(2), torch.ones(2, 2), torch.tensor([[1.0, 2.0], [2.0, 1.0]]).expand(2, 2, 2)),
+        lambda: g.set_parameters(torch.ones(2), torch.ones(2, 2), -torch.eye(2).expand(2, 2, 2)),
+    ]
+    for call in failing:
+        with pytest.raises((ValueError, TypeError, RuntimeWarning)):
+            call()
+        for k, v in g.state_dict().items():
+            torch.testing.assert_close(v, before[k])
+        assert g.fit_result is result
+
+
+def test_diag_mixture_refuses_full_covariances():
+    g = GaussianMixture(1, 2, covariance_type="diag", dtype=D64)
+    with pytest.raises(ValueError, match="diagonal"):
+        g.set_parameters(torch.ones(1), torch.zeros(1, 2), torch.tensor([[[1.0, 0.5], [0.5, 1.0]]]))
+
+
+def _fitted_gmm():
+    g = torch.Generator().manual_seed(0)
+    x = two_blobs(g)
+    return GaussianMixture(2, 2, dtype=D64).fit(x, init_means=x[[0, -1]]), x
+
+
+def _nan(x):
+    x = x.clone()
+    x[1, 0] = float("nan")
+    return x
+
+
+BAD_CALLS = {
+    # fit
+    "fit 1-d data": (lambda g, x: GaussianMixture(2, 2).fit(x[:, 0]), ValueError, r"\(\.\.\., n, 2\)"),
+    "fit no samples": (lambda g, x: GaussianMixture(2, 2).fit(x[:0]), ValueError, "exceeds the number of samples"),
+    "fit inf": (lambda g, x: GaussianMixture(2, 2).fit(x / 0), ValueError, "NaN or inf"),
+    "fit sample_weight str": (lambda g, x: GaussianMixture(2, 2).fit(x, sample_weight="a"), TypeError, "sample_weight"),
+    "fit sample_weight shape": (lambda g, x: GaussianMixture(2, 2).fit(x, sample_weight=torch.ones(3)), ValueError, "sample_weight must be"),
+    "fit init_means str": (lambda g, x: GaussianMixture(2, 2).fit(x, init_means="a"), TypeError, "init_means"),
+    "fit init_means shape": (lambda g, x: GaussianMixture(2, 2).fit(x, init_means=torch.zeros(3, 2)), ValueError, "init_means"),
+    "fit init_labels float": (lambda g, x: GaussianMixture(2, 2).fit(x, init_labels=torch.zeros(80)), ValueError, "init_labels"),
+    "fit init_labels str": (lambda g, x: GaussianMixture(2, 2).fit(x, init_labels="ab"), TypeError, "init_labels"),
+    "fit differentiable str": (lambda g, x: GaussianMixture(2, 2).fit(x, differentiable="yes"), TypeError, "differentiable"),
+    "fit reg_scale": (lambda g, x: GaussianMixture(2, 2).fit(x, reg_scale=0.0), ValueError, "reg_scale"),
+    "fit reg_scale shape": (lambda g, x: GaussianMixture(2, 2).fit(x, reg_scale=torch.ones(3)), ValueError, "reg_scale"),
+    # read-outs
+    "log_prob wrong D": (lambda g, x: g.log_prob(torch.zeros(3, 3)), ValueError, r"\(\.\.\., n, 2\)"),
+    "log_prob NaN": (lambda g, x: g.log_prob(_nan(x)), ValueError, "NaN"),
+    "responsibilities batch": (lambda g, x: GaussianMixture(1, 2).fit(x.reshape(2, 40, 2)).responsibilities(torch.zeros(3, 5, 2)),
+                               ValueError, "do not broadcast"),
+    "score empty": (lambda g, x: g.score(x[:0]), ValueError, "at least one sample"),
+    "bic empty": (lambda g, x: g.bic(x[:0]), ValueError, "at least one sample"),
+    "aic empty": (lambda g, x: g.aic(x[:0]), ValueError, "at least one sample"),
+    "sample 0": (lambda g, x: g.sample(0), ValueError, "n must be"),
+    "sample float": (lambda g, x: g.sample(2.0), TypeError, "n must be"),
+    # parameters
+    "set_parameters str": (lambda g, x: g.set_parameters("a", g.means, g.covariances), TypeError, "mixing_weights"),
+    "set_parameters complex": (lambda g, x: g.set_parameters(g.mixing_weights, g.means.to(torch.complex128), g.covariances),
+                               TypeError, "complex"),
+    "set_parameters NaN": (lambda g, x: g.set_parameters(g.mixing_weights, g.means * float("nan"), g.covariances),
+                           ValueError, "means contains"),
+    "set_parameters zero weights": (lambda g, x: g.set_parameters(g.mixing_weights * 0, g.means, g.covariances),
+                                    ValueError, "positive sum"),
+    "set_parameters not PSD": (lambda g, x: g.set_parameters(g.mixing_weights, g.means, torch.tensor(
+        [[1.0, 2.0], [2.0, 1.0]], dtype=D64).expand(2, 2, 2)), ValueError, "not positive definite"),
+    "from_parameters 1-d means": (lambda g, x: GaussianMixture.from_parameters(torch.ones(1), torch.zeros(2), torch.eye(2)[None]),
+                                  ValueError, "means must be"),
+    # GMR
+    "regress in_dims None": (lambda g, x: g.regress(x[:, :1], None), TypeError, "in_dims"),
+    "regress in_dims str": (lambda g, x: g.regress(x[:, :1], ["a"]), TypeError, "in_dims"),
+    "regress in_dims float": (lambda g, x: g.regress(x[:, :1], [0.5]), TypeError, "in_dims"),
+    "regress in_dims negative": (lambda g, x: g.regress(x[:, :1], [-1]), ValueError, "in_dims"),
+    "regress in_dims all": (lambda g, x: g.regress(x, [0, 1]), ValueError, "out_dims is empty"),
+    "regress out_dims bool": (lambda g, x: g.regress(x[:, :1], [0], out_dims=[True]), TypeError, "out_dims"),
+    "regress x_in NaN": (lambda g, x: g.regress(_nan(x)[:, :1], [0]), ValueError, "x_in"),
+    "regress x_in str": (lambda g, x: g.regress("a", [0]), TypeError, "x_in"),
+    "regress x_in 1-d": (lambda g, x: g.regress(x[:, 0], [0]), ValueError, "x_in must be"),
+    "regress x_in batch": (lambda g, x: GaussianMixture(1, 2).fit(x.reshape(2, 40, 2)).regress(torch.zeros(3, 4, 1), [0]),
+                           ValueError, "do not broadcast"),
+    # model selection
+    "select str data": (lambda g, x: select_n_components("x", [1]), TypeError, "x must be"),
+    "select NaN data": (lambda g, x: select_n_components(_nan(x), [1]), ValueError, "NaN"),
+    "select init_labels": (lambda g, x: select_n_components(x, [1], init_labels=3), TypeError, "init_labels"),
+    "select unknown option": (lambda g, x: select_n_components(x, [1], foo=1), TypeError, "foo"),
+    # building blocks
+    "kmeans_plusplus K > n": (lambda g, x: tp.mixture.kmeans_plusplus(x[:2], 3), ValueError, "n_clusters"),
+    "kmeans_plusplus ints": (lambda g, x: tp.mixture.kmeans_plusplus(x.long(), 2), TypeError, "floating"),
+    "kmeans centres": (lambda g, x: tp.mixture.kmeans(x, torch.zeros(2, 3, dtype=D64)), ValueError, "centres"),
+    "kmeans n_iter": (lambda g, x: tp.mixture.kmeans(x, x[:2], -1), ValueError, "n_iter"),
+    "m_step covariance_type": (lambda g, x: m_step(x, torch.full((2, 80), 0.5, dtype=D64), torch.ones(80, dtype=D64), 0.0,
+                                                   "spherical"), ValueError, "covariance_type"),
+    "m_step shapes": (lambda g, x: m_step(x, torch.ones(2, 5, dtype=D64), torch.ones(80, dtype=D64), 0.0), ValueError, "resp"),
+    "component_log_prob shapes": (lambda g, x: tp.mixture.component_log_prob(x, torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3)),
+                                  ValueError, "component_log_prob"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_CALLS))
+def test_bad_calls_raise_clear_errors(name):
+    call, exc, match = BAD_CALLS[name]
+    g, x = _fitted_gmm()
+    with pytest.raises(exc, match=match):
+        call(g, x)
+
+
+def test_building_blocks_are_scale_invariant():
+    """k-means++ at 1e30 in float32 used to fail in multinomial (squared distances overflow)."""
+    from torchprim.mixture import kmeans, kmeans_plusplus
+
+    x = two_blobs(torch.Generator().manual_seed(0), torch.float64)
+    c1 = kmeans_plusplus(x, 2, generator=torch.Generator().manual_seed(1))
+    for s, dtype in ((1e30, torch.float32), (1e-30, torch.float32), (1e200, torch.float64)):
+        xs = (x * s).to(dtype)
+        c = kmeans_plusplus(xs, 2, generator=torch.Generator().manual_seed(1))
+        torch.testing.assert_close(c.double() / s, c1, rtol=1e-6, atol=0)
+        _, lab = kmeans(xs, c, 5)
+        assert bool((lab == kmeans(x, c1, 5)[1]).all())

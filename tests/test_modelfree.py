@@ -41,7 +41,9 @@ def learned():
     gen = torch.Generator().manual_seed(0)
     demo_law = lambda k, q, qd: KP[k] * (TARGET[k] - q) - KD[k] * qd + 0.3 * torch.randn(q.shape, generator=gen, dtype=D64)
     Q, QD, U = simulate(demo_law, 300, gen)
-    mf = ModelFreeProMP(1, 25, margin=0.1, dtype=D64).fit(Q, QD, U, dt=DT)
+    # cov_reg is relative to the mean weight variance (~1e3 here, dominated by the control weights):
+    # 1e-11 is the absolute 1e-8 this test was written for
+    mf = ModelFreeProMP(1, 25, margin=0.1, cov_reg=1e-11, dtype=D64).fit(Q, QD, U, dt=DT)
     return mf, (Q, QD, U)
 
 

@@ -231,7 +231,8 @@ def test_kalman_smoother_equals_the_brute_force_posterior():
 def tp_condition(mean, cov, y, r):
     import torchprim.gaussian as G
 
-    return G.condition(mean, cov, y, index=torch.arange(mean.shape[0]), noise=r)
+    # the noise as a float64 tensor: a Python float may be rounded through float32 on its way in
+    return G.condition(mean, cov, y, index=torch.arange(mean.shape[0]), noise=torch.tensor(r, dtype=mean.dtype))
 
 
 def test_bad_inputs():
@@ -293,3 +294,193 @@ def test_mujoco_observer_full_wrench_recovers_an_off_site_load_on_the_7dof_arm()
     np.testing.assert_allclose(w[:3], F, atol=1e-3 * np.linalg.norm(F))
     np.testing.assert_allclose(w[3:], M_site, atol=1e-3 * np.linalg.norm(F))
     assert np.linalg.norm(obs.force("ee") - F) > 0.1 * np.linalg.norm(F)
+
+
+def _posterior_constant(z, r, x0, p0):
+    """q = 0: theta is one constant; its posterior mean given z_1..z_k (NumPy, float64) for every k."""
+    z = np.asarray(z, dtype=np.float64)
+    k = np.arange(1, z.shape[0] + 1)[:, None]
+    return (x0 / p0 + np.cumsum(z, 0) / r) / (1.0 / p0 + k / r)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kalman_is_finite_and_right_for_tiny_r_and_q_zero(dtype):
+    """Reproducer: kalman_smooth(1 + 0.1 randn(100, 2), q=0, r=1e-12) gave 198 / 200 NaN (the
+    variance (1 - K) P cancelled to 0 and the smoother divided 0 / 0)."""
+    gen = torch.Generator().manual_seed(0)
+    z = (1 + 0.1 * torch.randn(100, 2, generator=gen)).to(dtype)
+    xs, Ps = kalman_smooth(z, 0.0, 1e-12)
+    xf, Pf = kalman_filter(z, 0.0, 1e-12)
+    for t in (xs, Ps, xf, Pf):
+        assert bool(torch.isfinite(t).all())
+    assert bool((Ps > 0).all()) and bool((Pf > 0).all())
+    ref = _posterior_constant(z.double().numpy(), 1e-12, 0.0, 1e6)  # (T, C) running posterior means
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    np.testing.assert_allclose(xf.double().numpy(), ref, rtol=tol)
+    # q = 0: the smoothed estimate is the same constant everywhere, the global posterior mean
+    np.testing.assert_allclose(xs.double().numpy(), np.broadcast_to(ref[-1], ref.shape), rtol=tol)
+    np.testing.assert_allclose(Pf[:, 0].double().numpy(), 1.0 / (1.0 / 1e6 + np.arange(1, 101) / 1e-12), rtol=tol)
+    # q > 0 and tiny r: the measurements themselves
+    xs2, Ps2 = kalman_smooth(z, 0.01, 1e-12)
+    assert bool(torch.isfinite(xs2).all()) and bool((Ps2 > 0).all())
+    torch.testing.assert_close(xs2, z, rtol=1e-5, atol=1e-6)
+
+
+def test_kalman_wrong_shaped_variances_are_value_errors():
+    z = torch.zeros(10, 2)
+    with pytest.raises(ValueError, match="process variance q"):  # was a RuntimeError
+        kalman_filter(z, torch.ones(3), 1.0)
+    with pytest.raises(ValueError, match="measurement variance r"):
+        kalman_smooth(z, 0.0, torch.ones(2, 2, 1))
+    xs, _ = kalman_smooth(torch.zeros(3, 10, 2), torch.tensor([0.0, 0.1]), torch.ones(3, 2))  # (C,) and per-batch
+    assert xs.shape == (3, 10, 2)
+
+
+def test_observer_gain_times_dt_must_be_below_two():
+    """r_k = r_k-1 + k dt (tau_e - r_k-1) has the pole 1 - k dt: MomentumObserver(3000, 1e-3) used to
+    diverge (|r| ~ 8e59 after a second)."""
+    from torchprim.gaussian import NumericalWarning
+
+    with pytest.raises(ValueError, match=r"gain \* dt must be < 2"):
+        MomentumObserver(3000.0, 0.001)
+    with pytest.raises(ValueError, match=r"gain \* dt"):
+        MomentumObserver(torch.tensor([10.0, 2000.0]), 0.001)  # the largest gain decides
+    with pytest.warns(NumericalWarning, match="oscillates"):
+        obs = MomentumObserver(1500.0, 0.001)
+    # p constant while tau_c = 1 pushes: tau_e = -1; stable, oscillating about it
+    r = obs.run(torch.zeros(200, 1), torch.zeros(200, 1), torch.ones(200, 1))
+    assert float((r[-1] + 1.0).abs()) < 1e-5 and float(r[1, 0]) == pytest.approx(-1.5)
+    r = MomentumObserver(1000.0, 0.001).run(torch.zeros(5, 1, dtype=D64), torch.zeros(5, 1, dtype=D64), torch.ones(5, 1, dtype=D64))
+    assert float(r[1, 0]) == pytest.approx(-1.0)  # k dt = 1: deadbeat, no warning
+    with pytest.raises(ValueError, match=r"gain \* dt"):
+        ModelMomentumObserver(TwoLinkCallables(TwoLink(), True), 5000.0, 1e-3)
+    m = mujoco.MjModel.from_xml_string(TWO_LINK)
+    with pytest.raises(ValueError, match=r"gain \* dt"):
+        MujocoMomentumObserver(m, mujoco.MjData(m), 2.0 / m.opt.timestep)
+    with pytest.warns(NumericalWarning):
+        MujocoMomentumObserver(m, mujoco.MjData(m), 1.5 / m.opt.timestep)
+
+
+def test_contact_force_degenerate_and_extreme_jacobians():
+    # a zero Jacobian: no wrench explains r in the least-squares sense better than F = 0 (was _LinAlgError)
+    torch.testing.assert_close(contact_force(torch.ones(7), torch.zeros(3, 7)), torch.zeros(3))
+    # 1e200 entries: J J^T overflowed to inf (NaN / _LinAlgError); rescaled by powers of two, exact
+    J = torch.tensor([[1.0, 0.5, 0.0], [0.0, 1.0, 0.3], [0.2, 0.0, 1.0]], dtype=D64)
+    F = torch.tensor([1.0, -2.0, 0.5], dtype=D64)
+    torch.testing.assert_close(contact_force(J.T @ F, J * 1e200), F * 1e-200)
+    torch.testing.assert_close(contact_force((J.T @ F) * 1e-300, J * 1e-200), F * 1e-100)
+    assert torch.equal(contact_force(J.T @ F, J * 2.0**600), contact_force(J.T @ F, J) * 2.0**-600)  # exact rescaling
+    # rank-deficient: the minimum-norm answer, finite (to the damped system's conditioning: the null
+    # space sees rounding amplified by 1 / damping = 1e12)
+    rank1 = torch.ones(3, 7, dtype=D64)
+    torch.testing.assert_close(contact_force(torch.full((7,), 3.0, dtype=D64), rank1), torch.ones(3, dtype=D64), rtol=1e-4, atol=0)
+    with pytest.raises(ValueError, match="overflows"):  # |r| / |J| beyond float64
+        contact_force(torch.full((3,), 1e300, dtype=D64), torch.full((3, 3), 1e-200, dtype=D64))
+
+
+class _Eye:
+    def mass_matrix(self, q):
+        return torch.eye(2, dtype=D64)
+
+    def bias(self, q, qd):
+        return torch.zeros(2, dtype=D64)
+
+
+class _WrongM(_Eye):
+    def mass_matrix(self, q):
+        return torch.eye(3, dtype=D64)
+
+
+def _mmo(model, q, qd):
+    obs = ModelMomentumObserver(model, 10.0, 1e-3)
+    obs.reset(q, qd)
+    return obs.update(q, qd, torch.zeros(2, dtype=D64))
+
+
+def _step(*args):
+    obs = MomentumObserver(1.0, 1e-3)
+    obs.reset(torch.zeros(2))
+    return obs.step(*args)
+
+
+def _mj(gain=10.0, reset=True):
+    m = mujoco.MjModel.from_xml_string(TWO_LINK)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    obs = MujocoMomentumObserver(m, d, gain)
+    if reset:
+        obs.reset()
+    return obs
+
+
+z2 = torch.zeros(2, dtype=D64)
+BAD_OBSERVER = [
+    (lambda: MomentumObserver("a", 1e-3), TypeError, "gain"),
+    (lambda: MomentumObserver(None, 1e-3), TypeError, "gain"),
+    (lambda: MomentumObserver(torch.ones(2, dtype=torch.complex64), 1e-3), TypeError, "complex"),
+    (lambda: MomentumObserver(torch.ones(2, dtype=torch.float16), 1e-3), TypeError, "float16"),
+    (lambda: MomentumObserver(torch.ones(0), 1e-3), ValueError, "gain"),
+    (lambda: MomentumObserver(float("nan"), 1e-3), ValueError, "gain"),
+    (lambda: MomentumObserver(1.0, "a"), TypeError, "dt"),
+    (lambda: MomentumObserver(1.0, None), TypeError, "dt"),
+    (lambda: MomentumObserver(1.0, [1e-3]), TypeError, "dt"),
+    (lambda: MomentumObserver(1.0, float("inf")), ValueError, "dt"),
+    (lambda: MomentumObserver(torch.ones(2), 1e-3).reset(torch.tensor(1.0)), ValueError, "p0"),
+    (lambda: MomentumObserver(1.0, 1e-3).reset("a"), TypeError, "p0"),
+    (lambda: MomentumObserver(1.0, 1e-3).reset(torch.zeros(2, dtype=torch.complex64)), TypeError, "complex"),
+    (lambda: MomentumObserver(1.0, 1e-3).reset(torch.zeros(0)), ValueError, "p0"),
+    (lambda: _step("a", torch.zeros(2), torch.zeros(2)), TypeError, "p must be"),
+    (lambda: _step(None, torch.zeros(2), torch.zeros(2)), TypeError, "p must be"),
+    (lambda: _step(torch.zeros(2, dtype=torch.complex64), torch.zeros(2), torch.zeros(2)), TypeError, "complex"),
+    (lambda: _step(torch.zeros(2), torch.zeros(2), torch.tensor([0.0, float("inf")])), ValueError, "tau_c"),
+    (lambda: MomentumObserver(1.0, 1e-3).run(torch.zeros(5), torch.zeros(5), torch.zeros(5)), ValueError, "T >= 1"),
+    (lambda: MomentumObserver(1.0, 1e-3).run("a", torch.zeros(5, 2), torch.zeros(5, 2)), TypeError, "p must be"),
+    (lambda: MomentumObserver(1.0, 1e-3).run(torch.zeros(3, 5, 2), torch.zeros(4, 5, 2), torch.zeros(3, 5, 2)), ValueError, "gamma"),
+    (lambda: ModelMomentumObserver(None, 1.0, 1e-3), ValueError, "mass_matrix"),
+    (lambda: ModelMomentumObserver(_Eye(), 1.0, "a"), TypeError, "dt"),
+    (lambda: _mmo(_Eye(), z2, torch.zeros(3, dtype=D64)), ValueError, "qd"),
+    (lambda: _mmo(_Eye(), "a", z2), TypeError, "q must be"),
+    (lambda: _mmo(_Eye(), torch.tensor([float("nan"), 0.0], dtype=D64), z2), ValueError, "q contains"),
+    (lambda: _mmo(_WrongM(), z2, z2), ValueError, "mass_matrix"),
+    (lambda: _mj("a"), TypeError, "gain"),
+    (lambda: _mj(torch.ones(5)), ValueError, "nv"),
+    (lambda: _mj(reset=False).force("tip"), ValueError, "reset"),
+    (lambda: _mj().force(99), ValueError, "unknown site"),
+    (lambda: _mj().force(None), TypeError, "site"),
+    (lambda: _mj().force("tip", np.zeros(5)), ValueError, "r must be"),
+    (lambda: _mj().force("tip", wrench="yes"), TypeError, "wrench"),
+    (lambda: contact_force("a", torch.zeros(3, 2)), TypeError, "r must be"),
+    (lambda: contact_force(torch.zeros(2, dtype=torch.complex64), torch.zeros(3, 2)), TypeError, "complex"),
+    (lambda: contact_force(torch.zeros(2, dtype=torch.float16), torch.zeros(3, 2)), TypeError, "float16"),
+    (lambda: contact_force(torch.zeros(2), "a"), TypeError, "jacobian"),
+    (lambda: contact_force(torch.zeros(2), torch.zeros(0, 2)), ValueError, "jacobian"),
+    (lambda: contact_force(torch.zeros(2), torch.ones(3, 2), damping="a"), TypeError, "damping"),
+    (lambda: contact_force(torch.zeros(2), torch.ones(3, 2), damping=None), TypeError, "damping"),
+    (lambda: contact_force(torch.zeros(2), torch.ones(3, 2), damping=0.0), ValueError, "damping"),
+    (lambda: contact_force(torch.zeros(2), torch.full((3, 2), float("nan"))), ValueError, "jacobian"),
+    (lambda: kalman_filter("a", 0.0, 1.0), TypeError, "z must be"),
+    (lambda: kalman_filter(torch.zeros(5, 2, dtype=torch.complex64), 0.0, 1.0), TypeError, "complex"),
+    (lambda: kalman_filter(torch.zeros(5, 2, dtype=torch.bfloat16), 0.0, 1.0), TypeError, "bfloat16"),
+    (lambda: kalman_filter(torch.zeros(5, 2), "a", 1.0), TypeError, "process variance"),
+    (lambda: kalman_filter(torch.zeros(5, 2), 0.0, None), TypeError, "measurement variance"),
+    (lambda: kalman_filter(torch.zeros(5, 2), 0.0, float("nan")), ValueError, "measurement variance"),
+    (lambda: kalman_filter(torch.zeros(5, 2), 0.0, 1.0, p0="a"), TypeError, "p0"),
+    (lambda: kalman_filter(torch.zeros(5, 2), 0.0, 1.0, p0=float("inf")), ValueError, "p0"),
+    (lambda: kalman_filter(torch.zeros(5, 2), 0.0, 1.0, x0="a"), TypeError, "x0"),
+    (lambda: kalman_filter(torch.full((5, 2), float("nan")), 0.0, 1.0), ValueError, "z contains"),
+    (lambda: kalman_smooth(torch.zeros(5), 0.0, 1.0), ValueError, "T, C"),
+]
+
+
+@pytest.mark.parametrize("call,exc,word", BAD_OBSERVER)
+def test_bad_inputs_raise_named_errors(call, exc, word):
+    with pytest.raises(exc, match=word):
+        call()
+
+
+def test_extreme_but_valid_kalman_inputs_stay_finite():
+    gen = torch.Generator().manual_seed(3)
+    z = torch.randn(50, 2, generator=gen, dtype=D64)
+    for q, r in ((1e308, 1.0), (0.0, 1e-300), (0.0, 1e300)):
+        xs, Ps = kalman_smooth(z, q, r)
+        assert bool(torch.isfinite(xs).all()) and bool(torch.isfinite(Ps).all()) and bool((Ps >= 0).all())

@@ -59,3 +59,69 @@ def test_bad_arguments():
     with pytest.raises(ValueError):
         phase.canonical_phase(torch.zeros(3), tau=float("nan"))
     assert float(phase.time_grid(1.0, 0.6)[-1]) == pytest.approx(0.6)  # never past the duration
+
+
+def test_integer_times_are_converted_before_the_rates():
+    """torch.arange(5) is int64: alpha = 0.3 used to be cast to int64 (0) and refused."""
+    t = torch.arange(5)
+    z = phase.linear_phase(t, 0.3)
+    assert z.dtype == torch.get_default_dtype()
+    torch.testing.assert_close(z, torch.tensor([0.0, 0.3, 0.6, 0.9, 1.0]))
+    s = phase.canonical_phase(t, 0.3)  # tau = 0.3
+    torch.testing.assert_close(s, torch.exp(-torch.arange(5.0) / 0.3))
+    torch.testing.assert_close(phase.canonical_phase(t, tau=2, alpha_s=torch.tensor(3)), torch.exp(-1.5 * torch.arange(5.0)))
+    # a Python alpha against float64 times is rounded once, to float64 (not through float32)
+    t64 = torch.linspace(0, 1, 7, dtype=D64)
+    assert torch.equal(phase.linear_phase(t64, 0.3, clamp=False), 0.3 * t64)
+
+
+def test_nan_times_and_huge_grids_are_refused():
+    with pytest.raises(ValueError, match="t contains"):
+        phase.linear_phase(torch.tensor([0.0, float("nan")]), 0.3)
+    with pytest.raises(ValueError, match="t contains"):
+        phase.canonical_phase(torch.tensor([float("nan")], dtype=D64))
+    with pytest.raises(ValueError, match=r"1e\+30 samples"):  # was an OverflowError in int(inf)
+        phase.time_grid(1.0, 1e-30)
+    with pytest.raises(ValueError, match="MAX_GRID_SAMPLES"):
+        phase.time_grid(1.0, 1e-320)  # duration / dt overflows to inf
+    assert phase.time_grid(1.0, 1.0 / (phase.MAX_GRID_SAMPLES // 10)).shape == (phase.MAX_GRID_SAMPLES // 10 + 1,)
+
+
+BAD_PHASE = [
+    (lambda: phase.phase_grid("5"), TypeError, "n_steps"),
+    (lambda: phase.phase_grid(5.0), TypeError, "n_steps"),
+    (lambda: phase.phase_grid(5, dtype=torch.int64), TypeError, "float32"),
+    (lambda: phase.phase_grid(5, dtype=torch.float16), TypeError, "float32"),
+    (lambda: phase.time_grid("1", 0.1), TypeError, "duration"),
+    (lambda: phase.time_grid(1.0, None), TypeError, "dt"),
+    (lambda: phase.time_grid([1.0], 0.1), TypeError, "duration"),
+    (lambda: phase.time_grid(1.0, -0.1), ValueError, "dt"),
+    (lambda: phase.time_grid(float("inf"), 0.1), ValueError, "duration"),
+    (lambda: phase.time_grid(1.0, 0.3, dtype=torch.int64), TypeError, "dtype"),
+    (lambda: phase.phase_speed("a"), TypeError, "duration"),
+    (lambda: phase.phase_speed(torch.ones(2, dtype=torch.complex64)), TypeError, "complex"),
+    (lambda: phase.phase_speed(torch.ones(2, dtype=torch.float16)), TypeError, "float16"),
+    (lambda: phase.phase_speed(torch.tensor([1.0, float("nan")])), ValueError, "duration"),
+    (lambda: phase.phase_speed(2.0, "a"), TypeError, "total_phase"),
+    (lambda: phase.phase_speed(2.0, 0.0), ValueError, "total_phase"),
+    (lambda: phase.linear_phase("a", 0.3), TypeError, "t must be"),
+    (lambda: phase.linear_phase(torch.tensor([float("inf")]), 0.3), ValueError, "t contains"),
+    (lambda: phase.linear_phase(torch.zeros(3, dtype=torch.complex64), 0.3), TypeError, "complex"),
+    (lambda: phase.linear_phase(torch.zeros(3, dtype=torch.bfloat16), 0.3), TypeError, "bfloat16"),
+    (lambda: phase.linear_phase(torch.zeros(3), "a"), TypeError, "alpha"),
+    (lambda: phase.linear_phase(torch.zeros(3), None), TypeError, "alpha"),
+    (lambda: phase.linear_phase(torch.zeros(3), 0.3 + 1j), TypeError, "complex"),
+    (lambda: phase.linear_phase(torch.zeros(3), -1.0), ValueError, "alpha"),
+    (lambda: phase.linear_phase(torch.zeros(2, 3), torch.ones(4)), ValueError, "broadcast"),
+    (lambda: phase.linear_phase(torch.zeros(3), 0.3, clamp="no"), TypeError, "clamp"),
+    (lambda: phase.canonical_phase(torch.zeros(3), "a"), TypeError, "tau"),
+    (lambda: phase.canonical_phase(torch.zeros(3), 1.0, 0.0), ValueError, "alpha_s"),
+    (lambda: phase.canonical_phase(torch.zeros(3, dtype=D64), 1e-320), ValueError, "overflows"),
+    (lambda: phase.canonical_phase(torch.zeros(2, 3), torch.ones(4)), ValueError, "broadcast"),
+]
+
+
+@pytest.mark.parametrize("call,exc,word", BAD_PHASE)
+def test_bad_inputs_raise_named_errors(call, exc, word):
+    with pytest.raises(exc, match=word):
+        call()

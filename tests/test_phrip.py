@@ -33,10 +33,10 @@ def two_target(gen, B=40, T=150):
 
 def test_phrip_conditioning_equals_brute_force_joint_gaussian(gen):
     traj, forces, _ = two_target(gen, B=30)
-    ph = PHRIP(2, 2, n_basis=10, force_samples=20, cov_reg=1e-4, dtype=D64).fit(traj, forces, DT)
+    ph = PHRIP(2, 2, n_basis=10, force_samples=20, cov_reg=1e-4, dtype=D64).fit(traj, forces, dt=DT)
     rho = torch.tensor([0.05, 0.12, 0.164, 0.222], dtype=D64)  # (z - 1) rho not whole numbers: round != floor
     Fobs = forces[0, [7, 15, 24, 33]]
-    post, _ = ph.condition(Fobs, rho=rho, noise=1e-2)
+    post = ph.condition(Fobs, rho=rho, noise=1e-2)
     # Omega from eq. 12 by hand: row (k, x) picks the force sample of channel k at the phase rho_x,
     # sample j of the z resampled forces sitting at time fraction j / (z - 1)
     z, d = 20, 2
@@ -54,25 +54,25 @@ def test_phrip_conditioning_equals_brute_force_joint_gaussian(gen):
 
 def test_force_only_picks_the_target_while_position_only_ip_averages(gen):
     traj, forces, side = two_target(gen)
-    ph = PHRIP(2, 2, n_basis=20, force_samples=50, dtype=D64, cov_reg=1e-6).fit(traj[2:], forces[2:], DT)
-    ip = InteractionPrimitive(2, n_basis=20, dtype=D64, cov_reg=1e-6).fit(traj[2:], DT)
+    ph = PHRIP(2, 2, n_basis=20, force_samples=50, dtype=D64, cov_reg=1e-6).fit(traj[2:], forces[2:], dt=DT)
+    ip = InteractionPrimitive(2, n_basis=20, dtype=D64, cov_reg=1e-6).fit(traj[2:], dt=DT)
     T = traj.shape[1]
     for i in (0, 1):  # held-out demos, one per target
         for frac in (0.1, 0.2, 0.3):
             k = int(frac * T)
             rho = torch.arange(1, k + 1, dtype=D64) / T  # phase of the observed samples
-            post, _ = ph.condition(forces[i, :k], rho=rho, noise=1e-2)
-            x, *_ = post.generate(traj[i, k - 1], rho[-1], goal=traj[i, -1], steps=T - k + 1, dt=DT)
+            post = ph.condition(forces[i, :k], rho=rho, noise=1e-2)
+            x, *_ = post.generate(goal=traj[i, -1], steps=T - k + 1, dt=DT, start=traj[i, k - 1], rho_last=rho[-1])
             # the generated path bends towards the right side before the goal is reached
             mid = x[(T - k) // 2 + 10, 0]
             assert float(torch.sign(mid)) == float(side[i]), (i, frac)
             # IP with the same partial trajectory (identical for both targets up to 40 %): averages
-            post_ip = ip.condition(traj[i, :k], DT, rho=rho, noise=1e-4)
+            post_ip = ip.condition(traj[i, :k], dt=DT, rho=rho, noise=1e-4)
             g = post_ip.goal_mean()
             assert abs(float(g[0])) < 0.15  # the goal estimate sits between the two targets
     # the conditioned force profile follows the observed one where observed
     k = int(0.3 * T)
-    post, _ = ph.condition(forces[0, :k], rho=torch.arange(1, k + 1, dtype=D64) / T, noise=1e-2)
+    post = ph.condition(forces[0, :k], rho=torch.arange(1, k + 1, dtype=D64) / T, noise=1e-2)
     Fr = post.forces()  # (z, d)
     ref = resample(forces[0], 50)
     assert float((Fr[3:14] - ref[3:14]).abs().max()) < 0.3
@@ -80,22 +80,23 @@ def test_force_only_picks_the_target_while_position_only_ip_averages(gen):
 
 def test_dtw_phase_and_force_plus_trajectory(gen):
     traj, forces, side = two_target(gen)
-    ph = PHRIP(2, 2, n_basis=20, force_samples=50, dtype=D64).fit(traj[2:], forces[2:], DT)
+    ph = PHRIP(2, 2, n_basis=20, force_samples=50, dtype=D64).fit(traj[2:], forces[2:], dt=DT)
     T = traj.shape[1]
     k = int(0.3 * T)
     reference = forces[2]  # a recorded reference trial (same target as demo 0)
-    post, rho = ph.condition(forces[0, :k], reference=reference, noise=1e-2)
+    post = ph.condition(forces[0, :k], reference=reference, noise=1e-2)
+    rho = post.phase
     assert float(rho[-1]) == pytest.approx(k / T, abs=0.05)  # DTW recovers the phase
-    post2, _ = ph.condition(forces[0, :k], rho=torch.arange(1, k + 1, dtype=D64) / T, trajectory=traj[0, :k], dt=DT,
+    post2 = ph.condition(forces[0, :k], rho=torch.arange(1, k + 1, dtype=D64) / T, trajectory=traj[0, :k], dt=DT,
                             goal=traj[2, -1], noise=1e-2)
-    x, *_ = post2.generate(traj[0, k - 1], torch.tensor(k / T), goal=traj[2, -1], steps=T - k + 1, dt=DT)
+    x, *_ = post2.generate(goal=traj[2, -1], steps=T - k + 1, dt=DT, start=traj[0, k - 1], rho_last=torch.tensor(k / T))
     assert float((x[-1] - traj[0, -1]).norm()) < 0.1
     # batched observation sets in one call equal single calls
     Fb = torch.stack([forces[0, :k], forces[1, :k]])
     rb = (torch.arange(1, k + 1, dtype=D64) / T).expand(2, k)
-    pb, _ = ph.condition(Fb, rho=rb, noise=1e-2)
+    pb = ph.condition(Fb, rho=rb, noise=1e-2)
     for j in range(2):
-        pj, _ = ph.condition(Fb[j], rho=rb[j], noise=1e-2)
+        pj = ph.condition(Fb[j], rho=rb[j], noise=1e-2)
         torch.testing.assert_close(pb.mean[j], pj.mean)
 
 
@@ -107,14 +108,14 @@ def test_phrip_q_matches_cartesian_phrip_through_fk(gen):
     ik = kin.ik_trajectory(cart, q0=torch.tensor([0.6, -1.2], dtype=D64), tol=1e-8, damping=1e-3)  # Cartesian -> joint demos
     assert bool(ik.converged.all())
     q = ik.q
-    phq = PHRIPq(kin, 2, n_basis=20, force_samples=40, dtype=D64).fit(q[1:], forces[1:], DT)
-    phc = PHRIP(2, 2, n_basis=20, force_samples=40, dtype=D64).fit(cart[1:, :, [0, 2]], forces[1:], DT)
+    phq = PHRIPq(kin, 2, n_basis=20, force_samples=40, dtype=D64).fit(q[1:], forces[1:], dt=DT)
+    phc = PHRIP(2, 2, n_basis=20, force_samples=40, dtype=D64).fit(cart[1:, :, [0, 2]], forces[1:], dt=DT)
     k = 30
     rho = torch.arange(1, k + 1, dtype=D64) / 100
-    pq, _ = phq.condition(forces[0, :k], rho=rho, noise=1e-2)
-    pc, _ = phc.condition(forces[0, :k], rho=rho, noise=1e-2)
-    xq, *_ = pq.generate(q[0, k - 1], rho[-1], goal=q[0, -1], steps=71, dt=DT)
-    xc, *_ = pc.generate(cart[0, k - 1, [0, 2]], rho[-1], goal=cart[0, -1, [0, 2]], steps=71, dt=DT)
+    pq = phq.condition(forces[0, :k], rho=rho, noise=1e-2)
+    pc = phc.condition(forces[0, :k], rho=rho, noise=1e-2)
+    xq, *_ = pq.generate(goal=q[0, -1], steps=71, dt=DT, start=q[0, k - 1], rho_last=rho[-1])
+    xc, *_ = pc.generate(goal=cart[0, -1, [0, 2]], steps=71, dt=DT, start=cart[0, k - 1, [0, 2]], rho_last=rho[-1])
     fk = phq.cartesian(xq)[..., [0, 2]]
     assert float((fk - xc).norm(dim=-1).mean()) < 0.03
     assert float((fk[-1] - cart[0, -1, [0, 2]]).norm()) < 0.03
@@ -129,7 +130,7 @@ def test_tau_model_and_bad_inputs(gen):
     out.sum().backward()
     assert all(p.grad is not None for p in tm.parameters())
     traj, forces, _ = two_target(gen, B=6, T=40)
-    ph = PHRIP(2, 2, n_basis=5, force_samples=10, dtype=D64).fit(traj, forces, DT)
+    ph = PHRIP(2, 2, n_basis=5, force_samples=10, dtype=D64).fit(traj, forces, dt=DT)
     with pytest.raises(ValueError, match=r"forces must be \(\.\.\., v, 2\)"):
         ph.condition(forces[0, :5, :1], rho=torch.linspace(0.1, 0.2, 5))
     with pytest.raises(ValueError, match="empty observation"):
@@ -139,7 +140,7 @@ def test_tau_model_and_bad_inputs(gen):
     with pytest.raises(ValueError, match="rho .* or a reference"):
         ph.condition(forces[0, :3])
     with pytest.raises(ValueError, match="one force record per trajectory"):
-        PHRIP(2, 2).fit(traj, forces[:4], DT)
+        PHRIP(2, 2).fit(traj, forces[:4], dt=DT)
     with pytest.raises(ValueError, match="gamma"):
         tm(torch.tensor([-1.0]))
 
@@ -180,66 +181,67 @@ def test_resample_interpolates_and_rollout_starts_at_start():
 
 def test_generate_is_batched_over_observation_sets(gen):
     traj, forces, side = two_target(gen)
-    ph = PHRIP(2, 2, n_basis=20, force_samples=50, dtype=D64).fit(traj[2:], forces[2:], DT)
+    ph = PHRIP(2, 2, n_basis=20, force_samples=50, dtype=D64).fit(traj[2:], forces[2:], dt=DT)
     T = traj.shape[1]
     ks = (20, 30)
     posts, outs = [], []
     k = 30
     Fb = torch.stack([forces[0, :k], forces[1, :k]])
     rb = (torch.arange(1, k + 1, dtype=D64) / T).expand(2, k)
-    pb, _ = ph.condition(Fb, rho=rb, noise=1e-2)
+    pb = ph.condition(Fb, rho=rb, noise=1e-2)
     cur = traj[:2, k - 1]
-    xb, *_ = pb.generate(cur, rb[:, -1], goal=traj[:2, -1], steps=50, dt=DT, x0=traj[:2, 0])
+    xb, *_ = pb.generate(traj[:2, 0], traj[:2, -1], steps=50, dt=DT, start=cur, rho_last=rb[:, -1])
     for j in range(2):
-        pj, _ = ph.condition(Fb[j], rho=rb[j], noise=1e-2)
-        xj, *_ = pj.generate(cur[j], rb[j, -1], goal=traj[j, -1], steps=50, dt=DT, x0=traj[j, 0])
+        pj = ph.condition(Fb[j], rho=rb[j], noise=1e-2)
+        xj, *_ = pj.generate(traj[j, 0], traj[j, -1], steps=50, dt=DT, start=cur[j], rho_last=rb[j, -1])
         torch.testing.assert_close(xb[j], xj)
     with pytest.raises(ValueError, match="rho_last"):
-        pb.generate(cur, torch.tensor([2.0, 0.1]), goal=traj[:2, -1], steps=5, dt=DT)
+        pb.generate(goal=traj[:2, -1], steps=5, dt=DT, start=cur, rho_last=torch.tensor([2.0, 0.1]))
     with pytest.raises(ValueError, match="dt"):
-        pb.generate(cur, rb[:, -1], goal=traj[:2, -1], steps=5, dt=-1.0)
+        pb.generate(goal=traj[:2, -1], steps=5, dt=-1.0, start=cur, rho_last=rb[:, -1])
 
 
 def test_ip_generate_continues_its_own_rollout_from_a_phase(gen):
     """Continuing IP's mean DMP from its own state at step k (position, velocity, phase k / (T - 1))
     gives the tail of the full rollout: the same integration, started later."""
     traj, _, _ = two_target(gen)
-    ip = InteractionPrimitive(2, 12, dtype=D64).fit(traj, DT)
+    ip = InteractionPrimitive(2, 12, dtype=D64).fit(traj, dt=DT)
     T = traj.shape[1]
     tau = torch.tensor((T - 1) * DT, dtype=D64)
-    x, xd, _ = ip.generate(T, DT, x0=traj[0, 0], tau=tau)
+    x, xd, _ = ip.generate(traj[0, 0], tau=tau, steps=T, dt=DT)
     k = 60
-    tail, *_ = ip.generate(T - k, DT, x0=traj[0, 0], tau=tau, rho_last=torch.tensor(k / (T - 1), dtype=D64),
-                           current=x[k], v0=xd[k])
+    tail, *_ = ip.generate(traj[0, 0], tau=tau, steps=T - k, dt=DT, start=x[k], v0=xd[k],
+                           rho_last=torch.tensor(k / (T - 1), dtype=D64))
     torch.testing.assert_close(tail, x[k:], atol=1e-9, rtol=0)
+    # a start without rho_last begins at phase 0, from that start
+    head, *_ = ip.generate(steps=10, dt=DT, start=x[k])
+    torch.testing.assert_close(head[0], x[k], atol=0, rtol=0)
     with pytest.raises(ValueError, match="rho_last"):
-        ip.generate(10, DT, current=x[k])
-    with pytest.raises(ValueError, match="rho_last"):
-        ip.generate(10, DT, rho_last=1.5)
+        ip.generate(steps=10, dt=DT, rho_last=1.5)
 
 
 def test_batched_tau_with_v0_matches_single_calls(gen):
     """One tau per batch member with a current velocity (B = n = 2, where a misaligned broadcast
     would pass silently): batched continuations equal the per-member calls, for pHRIP and IP."""
     traj, forces, _ = two_target(gen)
-    ph = PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64).fit(traj[2:], forces[2:], DT)
-    ip = InteractionPrimitive(2, 12, dtype=D64).fit(traj[2:], DT)
+    ph = PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64).fit(traj[2:], forces[2:], dt=DT)
+    ip = InteractionPrimitive(2, 12, dtype=D64).fit(traj[2:], dt=DT)
     k, T = 40, traj.shape[1]
     rho = (torch.arange(k, dtype=D64) / (T - 1)).expand(2, k)
-    post, _ = ph.condition(forces[:2, :k], rho=rho, noise=1e-2)
-    ip_post = ip.condition(traj[:2, :k], DT, rho=rho)
+    post = ph.condition(forces[:2, :k], rho=rho, noise=1e-2)
+    ip_post = ip.condition(traj[:2, :k], dt=DT, rho=rho)
     tau = torch.tensor([1.2, 1.7], dtype=D64)
     cur, v0, x0 = traj[:2, k - 1], (traj[:2, k - 1] - traj[:2, k - 2]) / DT, traj[:2, 0]
     goal = traj[:2, -1]
-    xb, *_ = post.generate(cur, rho[:, -1], goal, 30, DT, x0=x0, v0=v0, tau=tau)
-    ib, *_ = ip_post.generate(30, DT, x0=x0, tau=tau, rho_last=rho[:, -1], current=cur, v0=v0, goal=goal)
+    xb, *_ = post.generate(x0, goal, tau, 30, DT, start=cur, v0=v0, rho_last=rho[:, -1])
+    ib, *_ = ip_post.generate(x0, goal, tau, 30, DT, start=cur, v0=v0, rho_last=rho[:, -1])
     for j in range(2):
-        pj, _ = ph.condition(forces[j, :k], rho=rho[j], noise=1e-2)
-        xj, *_ = pj.generate(cur[j], rho[j, -1], goal[j], 30, DT, x0=x0[j], v0=v0[j], tau=tau[j])
+        pj = ph.condition(forces[j, :k], rho=rho[j], noise=1e-2)
+        xj, *_ = pj.generate(x0[j], goal[j], tau[j], 30, DT, start=cur[j], v0=v0[j], rho_last=rho[j, -1])
         torch.testing.assert_close(xb[j], xj)
-        ij, *_ = ip.condition(traj[j, :k], DT, rho=rho[j]).generate(30, DT, x0=x0[j], tau=tau[j], rho_last=rho[j, -1],
-                                                                   current=cur[j], v0=v0[j], goal=goal[j])
+        ij, *_ = ip.condition(traj[j, :k], dt=DT, rho=rho[j]).generate(x0[j], goal[j], tau[j], 30, DT, start=cur[j], v0=v0[j],
+                                                                   rho_last=rho[j, -1])
         torch.testing.assert_close(ib[j], ij)
     # the goal override is where the continuation settles
-    far, *_ = ip_post.generate(2000, DT, x0=x0, tau=tau, rho_last=rho[:, -1], current=cur, v0=v0, goal=goal)
+    far, *_ = ip_post.generate(x0, goal, tau, 2000, DT, start=cur, v0=v0, rho_last=rho[:, -1])
     torch.testing.assert_close(far[:, -1], goal, atol=2e-3, rtol=0)

@@ -36,7 +36,8 @@ def test_fit_matches_numpy_ridge_least_squares(fitted):
     Wref = np.stack([np.linalg.solve(P.T @ P + p.ridge * np.eye(8), P.T @ y).T.reshape(-1) for y in Y.numpy()])
     np.testing.assert_allclose(p.demo_weights(Y).numpy(), Wref, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(p.mean.numpy(), Wref.mean(0), rtol=1e-8, atol=1e-10)
-    cov_ref = np.cov(Wref.T) + p.cov_reg * np.eye(16)
+    S = np.cov(Wref.T)
+    cov_ref = S + p.cov_reg * np.diag(S).mean() * np.eye(16)  # cov_reg is relative to the weights' variance
     np.testing.assert_allclose(p.covariance.numpy(), cov_ref, rtol=1e-7, atol=1e-10)
     resid = Y.numpy() - np.einsum("tn,bdn->btd", P, Wref.reshape(-1, 2, 8))
     np.testing.assert_allclose(p.noise_var.numpy(), (resid**2).mean((0, 1)), rtol=1e-6)

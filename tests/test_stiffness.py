@@ -218,3 +218,124 @@ def test_bad_inputs(gen):
         estimate_stiffness(x, xd[:5], xdd, f, att, resp, Kv)
     with pytest.raises(ValueError, match="tol"):
         estimate_stiffness(x, xd, xdd, f, att, resp, Kv, tol=float("nan"))
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1.0, 1e30])
+def test_both_solvers_agree_at_any_scale(gen, scale):
+    """Reproducer: cvxpy on data in units of 1e-30 returned 1.056 I for [[40, 5], [5, 20]] (the SDP's
+    absolute tolerances decided it); the statistics are normalised by exact powers of two now."""
+    K_true = torch.tensor([[40.0, 5.0], [5.0, 20.0]], dtype=D64)
+    x, xd, xdd, f, y, Kv = spring_data(K_true, gen, noise=0.0)
+    g = torch.ones(1, x.shape[0], dtype=D64)
+    args = [t * scale for t in (x, xd, xdd, f)] + [(y * scale)[None], g, Kv]
+    for solver in ("cvxpy", "torch"):
+        torch.testing.assert_close(estimate_stiffness(*args, solver=solver)[0], K_true, rtol=1e-9, atol=0)
+    # a binding constraint (the conic solver really runs): the same answer at every scale
+    K_ind = torch.tensor([[100.0, 10.0], [10.0, -40.0]], dtype=D64)
+    gen2 = torch.Generator().manual_seed(5)
+    e = torch.randn(200, 2, generator=gen2, dtype=D64)
+    c = e @ K_ind.T + 0.1 * torch.randn(200, 2, generator=gen2, dtype=D64)
+    z = torch.zeros(200, 2, dtype=D64)
+    kw = dict(attractors=e[None] * scale, responsibilities=torch.ones(1, 200, dtype=D64), damping=torch.zeros(2, 2, dtype=D64))
+    base = estimate_stiffness(z, z, c, z, e[None], kw["responsibilities"], kw["damping"], solver="torch")
+    for solver in ("cvxpy", "torch"):
+        K = estimate_stiffness(z, z, c * scale, z, solver=solver, **kw)
+        torch.testing.assert_close(K, base, rtol=1e-5, atol=1e-5 * float(base.abs().max()))
+        assert float(torch.linalg.eigvalsh(K).min()) >= -1e-9 * float(base.abs().max())
+
+
+def test_float32_and_extreme_responsibilities(gen):
+    K_true = torch.tensor([[40.0, 5.0], [5.0, 20.0]], dtype=D64)
+    x, xd, xdd, f, y, Kv = spring_data(K_true, gen, noise=0.0)
+    g = torch.ones(1, x.shape[0], dtype=D64)
+    # float32 data near 1e30: M = sum e e^T (~1e60) overflowed float32 before the normalisation
+    a32 = [(t * 1e30).float() for t in (x, xd, xdd, f)] + [(y * 1e30).float()[None], g.float(), Kv.float()]
+    for solver in ("cvxpy", "torch"):
+        torch.testing.assert_close(estimate_stiffness(*a32, solver=solver)[0].double(), K_true, rtol=1e-4, atol=0)
+    # responsibilities of 1e-200: their squares underflowed to 0 and K came back 0
+    torch.testing.assert_close(estimate_stiffness(x, xd, xdd, f, y[None], g * 1e-200, Kv, solver="torch")[0], K_true,
+                               rtol=1e-9, atol=0)
+
+
+def test_rank_deficient_binding_problem_is_a_value_error_not_linalg():
+    """Motion along one constant offset only (M of rank 1) where the constraint binds: the barrier
+    method's Newton system can be singular in float64 (a raw _LinAlgError before); now a result or a
+    ValueError that names the remedy, and with a ridge both solvers agree."""
+    raised = 0
+    for seed in range(4):
+        x = torch.randn(20, 2, generator=torch.Generator().manual_seed(seed), dtype=D64)
+        args = (x, x, x, x, (x + 0.1)[None], torch.ones(1, 20, dtype=D64), torch.eye(2, dtype=D64))
+        try:
+            K = estimate_stiffness(*args, solver="torch")
+            assert bool(torch.isfinite(K).all())
+        except ValueError as e:
+            assert "ridge" in str(e)
+            raised += 1
+        a = estimate_stiffness(*args, solver="torch", ridge=1e-3)
+        b = estimate_stiffness(*args, solver="cvxpy", ridge=1e-3)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * float(b.abs().max()))
+    assert raised > 0  # (seed 0 is such a case)
+
+
+def test_project_psd_gradient_is_scale_free():
+    """The repeated-eigenvalue test of the backward was absolute (clamp_min(1.0)): for a 1e-30-scaled
+    matrix every pair of eigenvalues counted as repeated and the gradient was wrong."""
+    S = torch.tensor([[2.0, 0.3], [0.3, -1.0]], dtype=D64)
+    G1 = torch.tensor([[1.0, 2.0], [0.5, -1.0]], dtype=D64)
+    ref = S.clone().requires_grad_(True)
+    (g_ref,) = torch.autograd.grad((project_psd(ref) * G1).sum(), ref)
+    tiny = (S * 1e-30).requires_grad_(True)
+    (g_tiny,) = torch.autograd.grad((project_psd(tiny) * G1).sum(), tiny)
+    torch.testing.assert_close(g_tiny, g_ref)  # P is 1-homogeneous: its derivative does not depend on the scale
+
+
+_G = torch.Generator().manual_seed(7)
+X = torch.randn(20, 2, generator=_G, dtype=D64)
+ATT = (X + 0.1 * torch.randn(20, 2, generator=_G, dtype=D64))[None]
+G1 = torch.ones(1, 20, dtype=D64)
+KV = torch.eye(2, dtype=D64)
+BAD_STIFFNESS = [
+    (lambda: estimate_stiffness(X, X, X, X, ATT, G1, KV, solver=["torch"]), ValueError, "solver"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT, G1, KV, solver="torch", ridge="a"), TypeError, "ridge"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT, G1, KV, solver="torch", ridge=None), TypeError, "ridge"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT, G1, KV, solver="torch", ridge=-1.0), ValueError, "ridge"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT, G1, KV, solver="torch", tol="a"), TypeError, "tol"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT, G1, KV, solver="torch", max_iter=True), TypeError, "max_iter"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT, G1, KV, solver="torch", max_iter=0), ValueError, "max_iter"),
+    (lambda: estimate_stiffness("a", X, X, X, ATT, G1, KV), TypeError, "x must be"),
+    (lambda: estimate_stiffness(X.to(torch.complex128), X, X, X, ATT, G1, KV), TypeError, "complex"),
+    (lambda: estimate_stiffness(X.half(), X, X, X, ATT, G1, KV), TypeError, "float16"),
+    (lambda: estimate_stiffness(torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0, 2),
+                                torch.zeros(1, 0, 2), torch.ones(1, 0), KV.float()), ValueError, "at least one sample"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT[:0], G1[:0], KV), ValueError, "K >= 1"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT.to(torch.complex128), G1, KV), TypeError, "complex"),
+    (lambda: estimate_stiffness(X, X, X, X, ATT, "a", KV), TypeError, "responsibilities"),
+    (lambda: estimate_stiffness(X / X.abs().max() * 1.5e308, X, X, X, -(X / X.abs().max() * 1.5e308)[None], G1, KV),
+     ValueError, "overflows"),  # mu - x beyond float64
+    (lambda: stiffness_statistics("a", X, X, X, ATT, G1, KV), TypeError, "x must be"),
+    (lambda: attractor("a", X, X, X, torch.eye(2, dtype=D64), KV), TypeError, "x must be"),
+    (lambda: attractor(torch.tensor(1.0), 1.0, 1.0, 1.0, torch.eye(1), torch.eye(1)), ValueError, "D >= 1"),
+    (lambda: attractor(X, X, X, X, torch.ones(2, dtype=D64), KV), ValueError, "stiffness and damping"),
+    (lambda: attractor(X, X, X, X, torch.eye(2, dtype=torch.complex128), KV), TypeError, "complex"),
+    (lambda: attractor(X, X, X, X, torch.eye(2, dtype=D64).expand(3, 2, 2), KV), ValueError, "broadcast"),
+    (lambda: attractor(X, X, X, X, "a", KV), TypeError, "stiffness"),
+    (lambda: attractor(X, X, X, X, torch.eye(2, dtype=D64) * 1e-310, KV), ValueError, "overflows"),
+    (lambda: blend_stiffness("a", torch.ones(2, 2, 2)), TypeError, "h must be"),
+    (lambda: blend_stiffness(torch.tensor([float("nan"), 1.0]), torch.ones(2, 2, 2)), ValueError, "h contains"),
+    (lambda: blend_stiffness(torch.tensor([-1.0, 0.0]), torch.eye(2).expand(2, 2, 2)), ValueError, ">= 0"),
+    (lambda: blend_stiffness(torch.ones(2, dtype=torch.complex64), torch.ones(2, 2, 2)), TypeError, "complex"),
+    (lambda: blend_stiffness(torch.ones(2), torch.full((2, 2, 2), float("nan"))), ValueError, "stiffness contains"),
+    (lambda: blend_stiffness(torch.ones(3, 2), torch.ones(4, 2, 2, 2)), ValueError, "broadcast"),
+    (lambda: blend_stiffness(torch.ones(3), torch.ones(2, 2, 2)), ValueError, "K = 2"),
+    (lambda: blend_stiffness(torch.ones(2), torch.ones(2, 2)), ValueError, r"\(K, D, D\)"),
+    (lambda: project_psd("a"), TypeError, "S must be"),
+    (lambda: project_psd(torch.full((2, 2), float("nan"))), ValueError, "S contains"),
+    (lambda: project_psd(torch.ones(2, 3)), ValueError, "square"),
+    (lambda: project_psd(torch.eye(2, dtype=torch.complex64)), TypeError, "complex"),
+]
+
+
+@pytest.mark.parametrize("call,exc,word", BAD_STIFFNESS)
+def test_bad_inputs_raise_named_errors(call, exc, word):
+    with pytest.raises(exc, match=word):
+        call()

@@ -9,7 +9,7 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 from torchprim.mixture import time_bins
-from torchprim.tpgmm import TPGMM, check_frames, frames_from_poses, to_frames
+from torchprim.tpgmm import TPGMM, check_frames, frame_data_covariance, frames_from_poses, to_frames
 
 D64 = torch.float64
 
@@ -101,7 +101,7 @@ def test_in_frames_equals_brute_force_product(gen):
         cov = np.linalg.inv(lam)
         np.testing.assert_allclose(g.covariances[k].numpy(), cov, rtol=1e-8, atol=1e-12)
         np.testing.assert_allclose(g.means[k].numpy(), cov @ eta, rtol=1e-8, atol=1e-12)
-    torch.testing.assert_close(g.weights, m.mixing)
+    torch.testing.assert_close(g.mixing_weights, m.mixing)
 
 
 def test_time_varying_frames_equal_loop(gen):
@@ -132,7 +132,7 @@ def test_em_monotone_batch_equals_loop_and_log_prob(gen):
     torch.testing.assert_close(mb.covariances[1], m1.covariances)
     # log_prob: log sum_k pi_k prod_j N(X^(j); mu_kj, S_kj) by SciPy
     q = Xf[:10].numpy()
-    comp = np.stack([np.log(float(m.weights[k])) + sum(
+    comp = np.stack([np.log(float(m.mixing_weights[k])) + sum(
         multivariate_normal(m.means[j, k].numpy(), m.covariances[j, k].numpy()).logpdf(q[:, j]) for j in range(3))
         for k in range(3)], 1)
     np.testing.assert_allclose(m.log_prob(Xf[:10]).numpy(), logsumexp(comp, 1), rtol=1e-10)
@@ -195,3 +195,117 @@ def test_tpgmm_reseeds_each_frame_at_the_same_sample(gen):
     torch.testing.assert_close(mu[:, 1], Xf[-1])  # the same sample in all three frames
     torch.testing.assert_close(L[:, 1] @ L[:, 1].transpose(-1, -2), dc + 1e-6 * torch.eye(3, dtype=D64))
     torch.testing.assert_close(w[0], w[2])
+
+
+# ----------------------------------------------------------------------------------------------
+# Reproducers: scale invariance, relative regularisation, far points, argument checks
+# ----------------------------------------------------------------------------------------------
+
+
+def test_fit_is_scale_invariant_and_reg_covar_relative():
+    """Covariances at scale s are s^2 times those at scale 1 (float64, 1e-30 and 1e30): reg_covar
+    is relative to the mean per-coordinate variance over all frames."""
+    _, X, *_ = demos(B=3, T=20)
+    Xf = X.reshape(-1, 3, 3)
+    labels = time_bins(Xf[:, 0, 0], 3)
+    kw = dict(dtype=D64, reg_covar=1e-2, tol=0.0, max_iter=20)
+    ref = TPGMM(3, 3, 3, **kw).fit(Xf, init_labels=labels, warn_not_converged=False)
+    for s in (1e-30, 1e30):
+        m = TPGMM(3, 3, 3, **kw).fit(Xf * s, init_labels=labels, warn_not_converged=False)
+        torch.testing.assert_close(m.means / s, ref.means, rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(m.covariances / s**2, ref.covariances, rtol=1e-9, atol=1e-14)
+        torch.testing.assert_close(m.responsibilities(Xf * s), ref.responsibilities(Xf), rtol=1e-7, atol=1e-9)
+        assert float(m.fit_result.log_likelihood) == pytest.approx(
+            float(ref.fit_result.log_likelihood) - Xf.shape[0] * 9 * math.log(s), rel=1e-9)
+    # one component: each frame's covariance is its sample covariance + reg_covar * s * I
+    one = TPGMM(1, 3, 3, dtype=D64, reg_covar=0.5).fit(Xf)
+    scale = float(Xf.reshape(-1, 9).var(0, correction=0).mean())
+    for j in range(3):
+        S = torch.cov(Xf[:, j].T, correction=0)
+        torch.testing.assert_close(one.covariances[j, 0], S + 0.5 * scale * torch.eye(3, dtype=D64))
+    # the absolute meaning on request
+    absolute = TPGMM(1, 3, 3, dtype=D64, reg_covar=0.5).fit(Xf, reg_scale=1.0)
+    torch.testing.assert_close(absolute.covariances[0, 0], torch.cov(Xf[:, 0].T, correction=0) + 0.5 * torch.eye(3, dtype=D64))
+
+
+def test_far_points_get_finite_responsibilities():
+    _, X, *_ = demos(B=3, T=20)
+    Xf = X.reshape(-1, 3, 3)
+    m = TPGMM(3, 3, 3, dtype=D64).fit(Xf, init_labels=time_bins(Xf[:, 0, 0], 3))
+    r = m.responsibilities(Xf[:4] * 1e200)
+    assert bool(torch.isfinite(r).all())
+    torch.testing.assert_close(r.sum(-1), torch.ones(4, dtype=D64))
+    assert bool((r.amax(-1) == 1).all())  # one-hot: the broadest component along the query wins
+    assert not bool(m.log_prob(Xf[:4] * 1e200).isnan().any())
+    m32 = TPGMM(3, 3, 3).fit(Xf.float(), init_labels=time_bins(Xf[:, 0, 0], 3))
+    assert bool(torch.isfinite(m32.responsibilities(Xf[:4].float() * 1e30)).all())
+
+
+def test_mixing_weights_and_failing_fit_keeps_the_model():
+    _, X, *_ = demos(B=2, T=20)
+    Xf = X.reshape(-1, 3, 3)
+    m = TPGMM(2, 3, 3, dtype=D64).fit(Xf, init_labels=time_bins(Xf[:, 0, 0], 2))
+    torch.testing.assert_close(m.mixing_weights.sum(), torch.tensor(1.0, dtype=D64))
+    assert not hasattr(m, "weights")
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    bad = Xf.clone()
+    bad[0, 1, 2] = float("inf")
+    for call in (lambda: m.fit(bad), lambda: m.fit(Xf, init_labels=torch.zeros(3, dtype=torch.long)),
+                 lambda: m.fit(Xf, generator=7), lambda: m.fit(Xf.half())):
+        with pytest.raises((ValueError, TypeError)):
+            call()
+        for k, v in m.state_dict().items():
+            torch.testing.assert_close(v, before[k])
+
+
+def _model():
+    _, X, *_ = demos(B=2, T=10)
+    Xf = X.reshape(-1, 3, 3)
+    return TPGMM(2, 3, 3, dtype=D64).fit(Xf, init_labels=time_bins(Xf[:, 0, 0], 2)), Xf
+
+
+EYE3 = torch.eye(3, dtype=D64)
+BAD_CALLS = {
+    "fit NaN": (lambda m, x: m.fit(x * float("nan")), ValueError, "NaN"),
+    "fit half": (lambda m, x: m.fit(x.half()), TypeError, "float16"),
+    "fit complex": (lambda m, x: m.fit(x.to(torch.complex128)), TypeError, "complex"),
+    "fit str": (lambda m, x: m.fit("x"), TypeError, "x must be"),
+    "fit generator": (lambda m, x: m.fit(x, generator=1), TypeError, "generator"),
+    "fit init_means shape": (lambda m, x: m.fit(x, init_means=torch.zeros(2, 3)), ValueError, "init_means"),
+    "fit_demos str": (lambda m, x: m.fit_demos("x"), TypeError, "x must be"),
+    "log_prob shape": (lambda m, x: m.log_prob(torch.zeros(4, 3)), ValueError, r"\(\.\.\., n, 3, 3\)"),
+    "log_prob NaN": (lambda m, x: m.log_prob(x * float("nan")), ValueError, "NaN"),
+    "responsibilities batch": (lambda m, x: TPGMM(1, 3, 3).fit(x.reshape(2, 10, 3, 3)).responsibilities(x.reshape(4, 5, 3, 3)),
+                               ValueError, "do not broadcast"),
+    "bic empty": (lambda m, x: m.bic(x[:0]), ValueError, "at least one sample"),
+    "aic empty": (lambda m, x: m.aic(x[:0]), ValueError, "at least one sample"),
+    "frame_mixture out of range": (lambda m, x: m.frame_mixture(3), ValueError, "frame index"),
+    "frame_mixture float": (lambda m, x: m.frame_mixture(1.0), TypeError, "j must be"),
+    "frame_mixture negative": (lambda m, x: m.frame_mixture(-1), ValueError, "j must be"),
+    "in_frames str": (lambda m, x: m.in_frames("A", torch.zeros(3, 3)), TypeError, "A must be"),
+    "in_frames NaN": (lambda m, x: m.in_frames(EYE3.expand(3, 3, 3) * float("nan"), torch.zeros(3, 3)), ValueError, "NaN"),
+    "in_frames wrong D": (lambda m, x: m.in_frames(torch.eye(2).expand(3, 2, 2), torch.zeros(3, 2)), ValueError, "frames must be"),
+    "in_frames singular": (lambda m, x: m.in_frames(EYE3.expand(3, 3, 3) * 0, torch.zeros(3, 3)), ValueError, "invertible"),
+    "select None": (lambda m, x: TPGMM.select_n_components(x, None), TypeError, "candidates"),
+    "select 1.5": (lambda m, x: TPGMM.select_n_components(x, [1.5]), TypeError, "candidates"),
+    "select too many": (lambda m, x: TPGMM.select_n_components(x, [21]), ValueError, "exceeds"),
+    "select 2-d data": (lambda m, x: TPGMM.select_n_components(x[0], [1]), ValueError, "x must be"),
+    "check_frames batch": (lambda m, x: check_frames(EYE3.expand(4, 2, 3, 3), torch.zeros(3, 2, 3)), ValueError, "do not broadcast"),
+    "check_frames half": (lambda m, x: check_frames(EYE3.expand(2, 3, 3).half(), torch.zeros(2, 3)), TypeError, "float16"),
+    "frames_from_poses shapes": (lambda m, x: frames_from_poses(torch.eye(2).expand(2, 2, 2), torch.zeros(3, 2)), ValueError, "poses"),
+    "frames_from_poses with_time": (lambda m, x: frames_from_poses(torch.eye(2).expand(2, 2, 2), torch.zeros(2, 2), with_time="no"),
+                                    TypeError, "with_time"),
+    "to_frames NaN": (lambda m, x: to_frames(torch.full((5, 3), float("nan")), EYE3.expand(2, 3, 3), torch.zeros(2, 3)),
+                      ValueError, "NaN"),
+    "to_frames batch": (lambda m, x: to_frames(torch.zeros(5, 3), EYE3.expand(4, 2, 3, 3), torch.zeros(4, 2, 3)),
+                        ValueError, "do not broadcast"),
+    "frame_data_covariance shapes": (lambda m, x: frame_data_covariance(torch.zeros(5, 3), torch.ones(5)), ValueError, "expected"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_CALLS))
+def test_bad_calls_raise_clear_errors(name):
+    call, exc, match = BAD_CALLS[name]
+    m, x = _model()
+    with pytest.raises(exc, match=match):
+        call(m, x)

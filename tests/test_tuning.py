@@ -191,7 +191,7 @@ def test_phrip_task_loss_learns_the_continuation_tau(tmp_path):
                         0.5 * s[None].expand(B, T)], -1)
     forces = torch.stack([side[:, None] * 2.0 * torch.sin(m.pi * t)[None].expand(B, T),
                           3.0 * torch.sin(m.pi * t)[None].expand(B, T) + 0.05 * torch.randn(B, T, generator=gen, dtype=D64)], -1)
-    ph = tp.PHRIP(2, 2, n_basis=15, force_samples=40, dtype=D64, cov_reg=1e-6).fit(traj[:12], forces[:12], DT)
+    ph = tp.PHRIP(2, 2, n_basis=15, force_samples=40, dtype=D64, cov_reg=1e-6).fit(traj[:12], forces[:12], dt=DT)
     with torch.no_grad():
         ph.tau.fill_(0.8)
     tuner = tuning.PHRIPTauTuner(ph, DT, observe=(0.3,), lr=0.15)
@@ -256,7 +256,7 @@ def test_pairs_of_different_lengths_tune_a_length_dependent_tau(tmp_path):
     train = [i for i in range(len(trajs)) if i % 4 != 1]
     held = [i for i in range(len(trajs)) if i % 4 == 1]
     ph = tp.PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64, cov_reg=1e-6).fit(
-        [trajs[i] for i in train], [forces[i] for i in train], DT)
+        [trajs[i] for i in train], [forces[i] for i in train], dt=DT)
     dm = tuning.PairsDataModule([trajs[i] for i in train], [forces[i] for i in train], val_fraction=0.25, seed=0)
     assert sorted(dm.train_idx.tolist() + dm.val_idx.tolist()) == list(range(len(train)))
     a, b = next(iter(dm.train_dataloader()))
@@ -284,7 +284,7 @@ def test_reference_protocol_takes_goal_phase_and_length_from_the_demonstration()
     trajs, forces = _varied_length_pairs(n=8)
     trajs = [t * torch.tensor([(-1.0) ** i, 1.0], dtype=D64) for i, t in enumerate(trajs)]  # mirror every other demo
     forces = [f * torch.tensor([(-1.0) ** i, 1.0], dtype=D64) for i, f in enumerate(forces)]
-    ph = tp.PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64, cov_reg=1e-6).fit(trajs, forces, DT)
+    ph = tp.PHRIP(2, 2, n_basis=12, force_samples=30, dtype=D64, cov_reg=1e-6).fit(trajs, forces, dt=DT)
     traj, frc = trajs[2], forces[2]
     ref = tuning.PHRIPTauTuner(ph, DT, protocol="reference", tau_model=tuning.MonotoneTau(scale=150.0))
     prior = tuning.PHRIPTauTuner(ph, DT, protocol="prior", tau_model=tuning.MonotoneTau(scale=150.0))

@@ -1,9 +1,54 @@
-"""A module mixin whose batched state survives ``state_dict`` round trips (private)."""
+"""The shared base of torchprim's models and the model protocol (private module, public contract).
+
+The protocol
+------------
+Every model (ProMP, InteractionProMP, MixtureInteractionProMP, ModelFreeProMP, DMP, CoupledDMP,
+InteractionPrimitive, PHRIP / PHRIPq, GaussianMixture, TPGMM) follows the same rules:
+
+* ``fit(data..., *, dt=..., differentiable=False, ...) -> self``.  Data come first and
+  positionally; timing (``dt``) and every option are keyword-only.  A closed-form fit runs under
+  ``torch.no_grad()`` unless ``differentiable=True`` keeps it on the autograd tape.  A fit validates
+  everything before it assigns anything: a fit that raises leaves the model as it was.
+* **dtype and device follow the data**: after ``fit`` every buffer, parameter and submodule of the
+  model has the dtype and device of the demonstrations (a default-constructed float32 model fitted
+  on float64 data is a float64 model).  Other calls convert their inputs to the model's dtype.
+  float16 / bfloat16 and complex inputs are refused with a ``TypeError`` (see ``torchprim._checks``).
+* ``condition(...) -> a model of the same class`` (batched over the observations' leading dims).
+  Extras live on the result, never in a changed return type: the DTW phase of pHRIP / IP as
+  ``posterior.phase``, the evidence through ``condition_with_evidence``.
+* Read-outs: ``marginal(...) -> MultivariateNormal``, ``mean_trajectory(...) -> Tensor``,
+  ``sample(n, ...) -> Tensor`` (mixtures add ``sample_with_components``), ``log_prob(...) -> Tensor``
+  wherever the model is a Gaussian; the Gaussian over the parameter vector itself is
+  ``distribution()``.
+* Generating a movement from a DMP-based model: ``rollout`` / ``generate(x0=None, goal=None,
+  tau=None, steps=None, dt=None, *, start=None, v0=None, ...)`` -- the same names and order
+  everywhere (:meth:`torchprim.DMP.rollout`).
+* Per-demonstration parameters: ``demo_weights(data..., *, dt=...)`` on every model that has them.
+* ``state_dict`` / ``load_state_dict`` round trip into a freshly constructed model, including
+  batched (conditioned) state; ``pickle`` and ``copy.deepcopy`` work.
+* Regularisers are **relative** to the data's scale (``cov_reg``, ``reg_covar``): the same model
+  fitted on data in metres and in micrometres is the same model up to units.  Ridges of least
+  squares act on normalised bases and are absolute.
+
+:class:`GaussianState` holds what the Gaussian-over-parameters models share: the ``mean`` /
+``scale_tril`` buffers, ``covariance``, ``batch_shape``, ``distribution`` and one ``_derived`` that
+builds the conditioned copy.
+"""
 
 from __future__ import annotations
 
+from typing import Dict, Optional
+
 import torch
-from torch import nn
+from torch import Tensor, nn
+from torch.distributions import MultivariateNormal
+
+from . import gaussian as G
+
+__all__ = ["BatchedState", "GaussianState"]
+
+# attributes every nn.Module sets in __init__; a derived copy gets fresh ones (hooks are not shared)
+_MODULE_INTERNALS = frozenset(nn.Module().__dict__)
 
 
 class BatchedState(nn.Module):
@@ -22,3 +67,71 @@ class BatchedState(nn.Module):
             if key in state_dict and cur is not None and state_dict[key].shape != cur.shape:
                 setattr(self, name, torch.empty(state_dict[key].shape, dtype=cur.dtype, device=cur.device))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _shallow_copy(self, **buffers: Tensor) -> "BatchedState":
+        """A module of the same class sharing every submodule, parameter and buffer with this one,
+        except the ``buffers`` given (registered anew).  Settings (plain attributes) are copied;
+        hooks are not.  The conditioned model of ``condition`` is built this way."""
+        p = type(self).__new__(type(self))
+        nn.Module.__init__(p)
+        p.__dict__.update({k: v for k, v in self.__dict__.items() if k not in _MODULE_INTERNALS})
+        p._modules = dict(self._modules)
+        p._parameters = dict(self._parameters)
+        p._buffers = dict(self._buffers)
+        p._non_persistent_buffers_set = set(self._non_persistent_buffers_set)
+        for name, value in buffers.items():
+            p._buffers[name] = value
+        return p
+
+
+class GaussianState(BatchedState):
+    """A model whose learned state is one Gaussian ``N(mean, L L^T)`` over a parameter vector.
+
+    Buffers: ``mean (..., n)`` and its Cholesky factor ``scale_tril (..., n, n)`` (batched after a
+    batched ``condition``), plus whatever the subclass adds to ``_batched_buffers`` (with its number
+    of event dims in ``_event_dims``).  Subclasses set ``self.cov_reg`` (relative, see
+    :func:`torchprim.gaussian.from_samples`).
+    """
+
+    _batched_buffers = ("mean", "scale_tril")
+    _event_dims: Dict[str, int] = {"mean": 1, "scale_tril": 2, "noise_var": 1}
+
+    def _init_gaussian(self, n: int, dtype: Optional[torch.dtype]) -> None:
+        dtype = dtype or torch.get_default_dtype()
+        self.register_buffer("mean", torch.zeros(n, dtype=dtype))
+        self.register_buffer("scale_tril", torch.eye(n, dtype=dtype))
+
+    @property
+    def covariance(self) -> Tensor:
+        """``Sigma = L L^T``: ``(..., n, n)``."""
+        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Leading batch dims of the state (``()`` after a fit, the observations' after ``condition``)."""
+        shapes = [getattr(self, b).shape[: getattr(self, b).dim() - self._event_dims.get(b, 1)]
+                  for b in self._batched_buffers if getattr(self, b, None) is not None]
+        return torch.broadcast_shapes(*shapes)
+
+    @property
+    def n_params(self) -> int:
+        """Size ``n`` of the parameter vector."""
+        return self.mean.shape[-1]
+
+    def distribution(self) -> MultivariateNormal:
+        """The Gaussian over the parameter vector: batch ``batch_shape``, event ``(n,)``."""
+        mean, L = G._broadcast_mean_tril(self.mean, self.scale_tril)
+        return MultivariateNormal(mean, scale_tril=L, validate_args=False)
+
+    def _gaussian_of(self, samples: Tensor, name: str = "weight covariance"):
+        """``(mean, scale_tril)`` of per-demo parameter vectors ``(B, n)`` with this model's ``cov_reg``."""
+        return G.from_samples(samples, self.cov_reg, name=name)
+
+    def _derived(self, mean: Tensor, scale_tril: Tensor, **buffers: Tensor) -> "GaussianState":
+        """The same model (settings, bases, submodules shared) with a new Gaussian ``(mean, scale_tril)``
+        and optionally other buffers replaced (e.g. ``phase``)."""
+        return self._shallow_copy(mean=mean, scale_tril=scale_tril, **buffers)
+
+    def _adopt(self, like: Tensor) -> None:
+        """Move every parameter / buffer / submodule to ``like``'s dtype and device (fit: dtype follows the data)."""
+        self.to(dtype=like.dtype, device=like.device)

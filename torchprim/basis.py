@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from . import gaussian as G
+from ._checks import as_real
 
 __all__ = ["GaussianBasis"]
 
@@ -37,9 +38,8 @@ class GaussianBasis(nn.Module):
         dtype: dtype of the stored centres and width (computation follows the input's dtype).
         centers: optional ``(N,)`` centres instead of the even spread (e.g. the DMP basis in
             ``s``, see :func:`torchprim.dmp.canonical_basis`); ``margin`` is then ignored.
-
-    Centres and width are buffers; :meth:`forward` and :meth:`derivative` are differentiable in
-    them, so a subclass or a user may turn them into parameters.
+        learnable: names among ``("centers", "width")`` to hold as ``nn.Parameter`` (declared here,
+            at construction); the others are buffers.  Both are differentiable either way.
     """
 
     def __init__(
@@ -50,6 +50,7 @@ class GaussianBasis(nn.Module):
         normalized: bool = True,
         dtype: Optional[torch.dtype] = None,
         centers: Optional[Tensor] = None,
+        learnable: tuple = (),
     ) -> None:
         super().__init__()
         if not isinstance(n_basis, int) or n_basis < 1:
@@ -73,8 +74,14 @@ class GaussianBasis(nn.Module):
             raise ValueError(f"width must be finite and > 0; given {width.tolist()}")
         self.n_basis = n_basis
         self.normalized = normalized
-        self.register_buffer("centers", centers)
-        self.register_buffer("width", width.clone())
+        bad = sorted(set(learnable) - {"centers", "width"})
+        if bad:
+            raise ValueError(f"unknown learnable basis name(s) {bad}; valid: ['centers', 'width']")
+        for name, value in (("centers", centers), ("width", width.clone())):
+            if name in learnable:
+                setattr(self, name, nn.Parameter(value))
+            else:
+                self.register_buffer(name, value)
 
     def extra_repr(self) -> str:
         w = f"{float(self.width):.3g}" if self.width.dim() == 0 else f"({self.n_basis},)"
@@ -82,9 +89,7 @@ class GaussianBasis(nn.Module):
 
     def _log_terms(self, z: Tensor):
         """``log b (..., T, N)``, ``z - c (..., T, N)`` and the widths ``h``."""
-        z = torch.as_tensor(z)
-        if not z.is_floating_point():
-            z = z.to(self.centers.dtype)
+        z = as_real(z, "phase z") if torch.is_tensor(z) and z.is_floating_point() else as_real(z, "phase z", like=self.centers)
         if not bool(torch.isfinite(z).all()):
             raise ValueError("phase z contains NaN or inf")
         h = self.width.to(z)

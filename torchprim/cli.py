@@ -5,9 +5,24 @@
     torchprim bench [--quick] [--out DIR] [--only NAME ...]   # every configs/bench*.yaml -> bench.json / bench.md
     torchprim list [--configs DIR]
 
-``run`` validates the config, runs its experiment, prints the results table, and writes
-``config.yaml`` (the resolved config), ``metrics.json``, ``results.md`` / ``results.csv`` and the
-runner's plots under ``runs/<name>/<timestamp>/`` (or ``--out``).
+``run`` validates the config, runs its experiment, prints the results table, and writes the
+runner's plots, ``metrics.json``, ``results.md`` / ``results.csv`` and, last, ``config.yaml`` (the
+resolved config) under ``runs/<name>/<timestamp>/`` (or ``--out``).  A folder holding a
+``config.yaml`` therefore holds a finished run.
+
+Outcomes (one line on stderr for each failure, never a traceback unless ``TORCHPRIM_TRACEBACK=1``
+is set in the environment):
+
+* exit 0: the run finished and every metric is finite;
+* exit 1: the run finished but a metric is NaN or inf (the outputs are written, as evidence, and
+  the line names the non-finite metrics), or the runner raised an unexpected error;
+* exit 2: a bad command line or config (YAML syntax, unknown key, wrong type, dtype other than
+  float32 / float64, a non-finite float, an ``--out`` that is a file, non-empty or uncreatable),
+  or a ``ValueError`` from the run;
+* exit 130: interrupted (Ctrl-C).
+
+A run that raises or is interrupted removes what it wrote (only that: files that were in an
+``--out`` folder before the run are kept), so the same ``--out`` can be used again at once.
 """
 
 from __future__ import annotations
@@ -19,12 +34,14 @@ import platform
 import subprocess
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import List, Optional
 
 __all__ = ["main"]
 
 RUN_DIR_ENV = "TORCHPRIM_RUN_DIR"
+TRACEBACK_ENV = "TORCHPRIM_TRACEBACK"  # set (to anything but "" / "0") to see tracebacks of unexpected errors
 
 
 def _ddp_worker() -> bool:
@@ -45,7 +62,7 @@ def _git_commit(path: Path) -> Optional[str]:
 
 def _cmd_run(args) -> int:
     from .config import load_experiment, parse_override
-    from .outputs import make_run_dir
+    from .outputs import prepare_run_dir
 
     overrides = dict(parse_override(s) for s in (args.set or []) + (args.overrides or []))
     if args.seed is not None:
@@ -61,24 +78,51 @@ def _cmd_run(args) -> int:
         # folder of rank 0 (which alone writes the outputs) instead of making its own
         spec.module.run(spec.config, out_dir=Path(os.environ[RUN_DIR_ENV]), quick=args.quick)
         return 0
-    out = make_run_dir(spec.name, root=args.runs_root, out=args.out, overwrite=args.overwrite)
-    os.environ[RUN_DIR_ENV] = str(out.resolve())  # inherited by ddp worker processes (see _ddp_worker)
+    run_dir = prepare_run_dir(spec.name, root=args.runs_root, out=args.out, overwrite=args.overwrite)
+    os.environ[RUN_DIR_ENV] = str(run_dir.path.resolve())  # inherited by ddp worker processes (see _ddp_worker)
     try:
-        return _run_and_write(args, spec, out)
+        return _run_and_write(args, spec, run_dir)
     finally:
         os.environ.pop(RUN_DIR_ENV, None)
 
 
-def _run_and_write(args, spec, out: Path) -> int:
+def _discard_on_failure(run_dir, e: BaseException) -> None:
+    """Undo an unfinished run (see torchprim.outputs.RunDir.discard) and note it on the exception."""
+    run_dir.discard()
+    try:
+        e._torchprim_discarded = str(run_dir.path)  # read by main() for its one-line message
+    except AttributeError:  # pragma: no cover -- exceptions without a __dict__
+        pass
+
+
+def _run_and_write(args, spec, run_dir) -> int:
+    """Run and write the outputs; 0, or 1 (after writing them) when a metric is not finite."""
+    bad = _execute(args, spec, run_dir)
+    if bad:
+        more = f" and {len(bad) - 6} more" if len(bad) > 6 else ""
+        print(f"torchprim: error: {spec.name}: the run produced non-finite metrics: {', '.join(bad[:6])}{more}; "
+              f"it counts as failed (outputs kept in {run_dir.path} as evidence)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _execute(args, spec, run_dir) -> List[str]:
+    """Run ``spec`` into ``run_dir`` and write its outputs (``config.yaml`` last); returns the
+    non-finite metrics.  On any exception (KeyboardInterrupt included) what the run wrote is
+    removed before the exception propagates."""
+    try:
+        return _execute_unguarded(args, spec, run_dir.path)
+    except BaseException as e:
+        _discard_on_failure(run_dir, e)
+        raise
+
+
+def _execute_unguarded(args, spec, out: Path) -> List[str]:
     import yaml
 
     from . import __version__
-    from .outputs import RunResult, atomic_write_json, atomic_write_text, write_table
+    from .outputs import RunResult, atomic_write_json, atomic_write_text, nonfinite_metrics, write_table
 
-    cfg_dict = dataclasses.asdict(spec.config)
-    atomic_write_text(out / "config.yaml", yaml.safe_dump(
-        {"experiment": spec.experiment, "paper": spec.paper, "reproduces": spec.reproduces, **cfg_dict},
-        sort_keys=False))
     print(f"torchprim {args.command} {spec.name} ({spec.experiment}{', quick' if args.quick else ''}) -> {out}")
     if spec.paper or spec.reproduces:
         print(f"  reproduces: {spec.paper} {spec.reproduces}".rstrip())
@@ -99,12 +143,19 @@ def _run_and_write(args, spec, out: Path) -> int:
         "git_commit": _git_commit(Path(args.config).resolve().parent),
         "command": " ".join(sys.argv),
     }
+    bad = nonfinite_metrics(result.metrics)
+    meta["nonfinite_metrics"] = bad
     atomic_write_json(out / "metrics.json", {"metrics": result.metrics, "rows": result.rows, "files": result.files, "run": meta})
     if result.rows:
         md = write_table(result.rows, out, "results", result.columns)
         print(md, end="")
+    cfg_dict = dataclasses.asdict(spec.config)
+    # last: a folder with a config.yaml holds a finished run (see torchprim.outputs)
+    atomic_write_text(out / "config.yaml", yaml.safe_dump(
+        {"experiment": spec.experiment, "paper": spec.paper, "reproduces": spec.reproduces, **cfg_dict},
+        sort_keys=False))
     print(f"  done in {meta['seconds']:.1f} s; results in {out}")
-    return 0
+    return bad
 
 
 def machine_info() -> dict:
@@ -137,9 +188,11 @@ def _cmd_bench(args) -> int:
     import json
 
     from .config import load_experiment
-    from .outputs import atomic_write_json, atomic_write_text, make_run_dir, markdown_table
+    from .outputs import prepare_run_dir
 
     folder = Path(args.configs)
+    if not folder.is_dir():
+        raise ValueError(f"no configs folder at {folder} (run from the repository root, or pass --configs DIR)")
     configs = sorted(folder.glob("bench*.yaml"))
     if args.only:
         unknown = sorted(set(args.only) - {p.stem for p in configs})
@@ -148,15 +201,27 @@ def _cmd_bench(args) -> int:
         configs = [p for p in configs if p.stem in args.only]
     if not configs:
         raise ValueError(f"no bench*.yaml configs in {folder}")
-    out = make_run_dir("bench", root=args.runs_root, out=args.out, overwrite=args.overwrite)
+    specs = [load_experiment(path, quick=args.quick, overrides={},  # every config valid before any runs
+                             experiments_dir=Path(args.experiments) if args.experiments else None) for path in configs]
+    run_dir = prepare_run_dir("bench", root=args.runs_root, out=args.out, overwrite=args.overwrite)
+    try:
+        return _bench_into(args, configs, specs, run_dir.path)
+    except BaseException as e:
+        _discard_on_failure(run_dir, e)
+        raise
+
+
+def _bench_into(args, configs, specs, out: Path) -> int:
+    import json
+
+    from .outputs import atomic_write_json, atomic_write_text, markdown_table, prepare_run_dir
+
     info = machine_info()
     summary = {"machine": info, "quick": bool(args.quick), "benchmarks": {}, "skipped": {}}
     md = ["# torchprim benchmarks", "", f"Machine: {info['processor']}, {info['cpu_count']} CPUs, torch {info['torch']} "
           f"({info['torch_threads']} threads), {'GPU ' + info['cuda']['device'] if info['cuda'] else 'no GPU'}"
           f"{'; quick sizes (smoke run)' if args.quick else ''}.", ""]
-    for path in configs:
-        spec = load_experiment(path, quick=args.quick, overrides={},
-                               experiments_dir=Path(args.experiments) if args.experiments else None)
+    for path, spec in zip(configs, specs):
         reason = _bench_skip_reason(spec)
         if reason:
             summary["skipped"][path.stem] = reason
@@ -166,11 +231,18 @@ def _cmd_bench(args) -> int:
         sub = out / path.stem
         sub_args = argparse.Namespace(command="bench", quick=args.quick, config=str(path))
         try:
-            _run_and_write(sub_args, spec, make_run_dir(path.stem, out=sub, overwrite=args.overwrite))
+            bad = _execute(sub_args, spec, prepare_run_dir(path.stem, out=sub, overwrite=args.overwrite))
         except Exception as e:  # e.g. an agreement check failed: keep the others and say so
-            summary.setdefault("failed", {})[path.stem] = f"{type(e).__name__}: {e}"
-            md += [f"## {path.stem}", "", f"Failed: {type(e).__name__}: {e}", ""]
-            print(f"torchprim bench: {path.stem} failed: {type(e).__name__}: {e}", file=sys.stderr)
+            why = f"{type(e).__name__}: {_one_line(e)}"
+            summary.setdefault("failed", {})[path.stem] = why
+            md += [f"## {path.stem}", "", f"Failed: {why}", ""]
+            print(f"torchprim bench: {path.stem} failed: {why}", file=sys.stderr)
+            continue
+        if bad:  # outputs kept (evidence), but the benchmark counts as failed
+            why = f"non-finite metrics: {', '.join(bad[:6])}"
+            summary.setdefault("failed", {})[path.stem] = why
+            md += [f"## {path.stem}", "", f"Failed: {why}", ""]
+            print(f"torchprim bench: {path.stem} failed: {why}", file=sys.stderr)
             continue
         data = json.loads((sub / "metrics.json").read_text())
         summary["benchmarks"][path.stem] = data
@@ -188,24 +260,53 @@ def _cmd_list(args) -> int:
 
     folder = Path(args.configs)
     if not folder.is_dir():
-        raise ValueError(f"no configs folder at {folder}")
-    for p in sorted(folder.glob("*.yaml")):
-        raw = load_yaml(p)
-        print(f"{str(p):40s} {raw.get('experiment', '?'):20s} {raw.get('paper', '')} {raw.get('reproduces', '')}")
+        raise ValueError(f"no configs folder at {folder} (run from the repository root, or pass --configs DIR)")
+    paths = sorted(folder.glob("*.yaml"))
+    if not paths:
+        raise ValueError(f"no *.yaml configs in {folder}")
+    bad = []
+    for p in paths:
+        try:
+            raw = load_yaml(p)
+        except ValueError as e:  # list the others, then fail
+            bad.append(_one_line(e))
+            print(f"{str(p):40s} (invalid: {bad[-1]})")
+            continue
+        print(f"{str(p):40s} {str(raw.get('experiment', '?')):20s} {raw.get('paper', '')} {raw.get('reproduces', '')}")
+    if bad:
+        raise ValueError(f"{len(bad)} of {len(paths)} configs could not be read; first: {bad[0]}")
     return 0
+
+
+RUN_EPILOG = f"""\
+overrides: KEY=VALUE (or --set KEY=VALUE), VALUE in YAML syntax and checked against the
+  runner's config fields: n_demos=8  via_noise=1e-4  via_sigmas=[2, -1.5]  flag=true
+
+exit codes:
+  0    the run finished and every metric is finite
+  1    a metric is NaN or inf (the outputs are kept as evidence), or the run raised
+  2    a bad command line or config (the message says which key and why), or a
+       value the run refused (ValueError)
+  130  interrupted
+A run that raises or is interrupted removes what it wrote (never files that were in --out
+before), so the same --out can be reused. Set {TRACEBACK_ENV}=1 to see tracebacks.
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    ap = argparse.ArgumentParser(prog="torchprim", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="torchprim", description="The torchprim command: run config-driven experiments.",
+                                 epilog="`torchprim run --help` for a run's options, exit codes and overrides.")
     ap.add_argument("--version", action="version", version=f"torchprim {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     for name, text in (("run", "run an experiment config"),
                        ("tune", "run a tuning config (gradient-based tuning with Lightning; see torchprim.tuning)")):
-        r = sub.add_parser(name, help=text)
+        r = sub.add_parser(name, help=text, description=text, epilog=RUN_EPILOG,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
         r.add_argument("config", help="path to a YAML config (see configs/)")
-        r.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="override config values (YAML syntax)")
+        r.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE",
+                       help="override config values (YAML syntax: n=3, noise=1e-4, x=[1, 2], flag=true)")
         r.add_argument("--seed", type=int, default=None, help="override the config's seed")
         r.add_argument("--quick", action="store_true", help="shrink every size (CI smoke run)")
         r.add_argument("--out", default=None, help="write here instead of runs/<name>/<timestamp>/")
@@ -224,27 +325,61 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--experiments", default=None, help="folder with the runners (default: beside configs/)")
     b.set_defaults(func=_cmd_bench)
     ls = sub.add_parser("list", help="list the experiment configs")
-    ls.add_argument("--configs", default="configs")
+    ls.add_argument("--configs", default="configs", help="folder with the configs (default: configs)")
     ls.set_defaults(func=_cmd_list)
     return ap
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def _where(e: BaseException) -> str:
+    """``file:line`` of the innermost frame of ``e``'s traceback."""
+    tb = traceback.extract_tb(e.__traceback__)
+    return f"{tb[-1].filename}:{tb[-1].lineno}" if tb else "?"
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless plots
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
-    # key=value overrides may also follow options (argparse stops collecting positionals at them)
-    overrides = [e for e in extra if "=" in e and not e.startswith("-")]
+    # key=value overrides may also follow options (argparse stops collecting positionals at them);
+    # for run / tune a stray word is taken as an override, so that its error says key=value
+    if args.command in ("run", "tune"):
+        overrides = [e for e in extra if not e.startswith("-")]
+    else:
+        overrides = []
     unknown = [e for e in extra if e not in overrides]
-    if unknown or (overrides and args.command not in ("run", "tune")):
-        parser.error(f"unrecognized arguments: {' '.join(unknown or overrides)}")
+    if unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command in ("run", "tune"):
         args.overrides = list(args.overrides or []) + overrides
     try:
-        return args.func(args)
+        rc = args.func(args)
+        sys.stdout.flush()
+        return rc
     except ValueError as e:
-        print(f"torchprim: error: {e}", file=sys.stderr)
+        kept = getattr(e, "_torchprim_discarded", None)
+        print(f"torchprim: error: {_one_line(e)}{f' (the unfinished run was removed from {kept})' if kept else ''}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:
+        kept = getattr(e, "_torchprim_discarded", None)
+        print(f"torchprim: interrupted{f'; the unfinished run was removed from {kept}' if kept else ''}", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # e.g. `torchprim list | head -1`: the reader went away
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError, AttributeError):
+            pass
+        return 1
+    except Exception as e:  # noqa: BLE001 -- a runner's (or torch's) unexpected error: one line, exit 1
+        if os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
+            traceback.print_exc()
+        kept = getattr(e, "_torchprim_discarded", None)
+        print(f"torchprim: error: {type(e).__name__}: {_one_line(e)} (at {_where(e)}"
+              f"{f'; the unfinished run was removed from {kept}' if kept else ''}; set {TRACEBACK_ENV}=1 for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,20 +15,20 @@ All are plain torch functions of their inputs, batched over leading dims, and di
 
 from __future__ import annotations
 
-import math
+import numbers
 from typing import Optional
 
 import torch
 from torch import Tensor
+
+from ._checks import as_real, check_dtype, describe, positive_int, real_number
 
 __all__ = ["PD", "CartesianImpedance", "HybridForceMotion", "selection_matrix"]
 
 
 def _gain(g, name: str, like: Optional[Tensor] = None) -> Tensor:
     """A gain tensor: scalar, ``(n,)`` (diagonal) or ``(..., n, n)``; finite, non-negative unless a full matrix."""
-    t = torch.as_tensor(g, dtype=like.dtype if like is not None else (None if torch.is_tensor(g) else torch.get_default_dtype()))
-    if not t.is_floating_point():
-        t = t.to(torch.get_default_dtype())
+    t = as_real(g, name, like=like) if like is not None else as_real(g, name)
     if not bool(torch.isfinite(t).all()) or (t.dim() < 2 and bool((t < 0).any())):
         raise ValueError(f"{name} must be finite and >= 0; given {t.tolist() if t.numel() < 10 else tuple(t.shape)}")
     return t
@@ -40,6 +40,11 @@ def _apply_gain(K: Tensor, e: Tensor, name: str) -> Tensor:
     if K.dim() >= 2:
         if K.shape[-2:] != (n, n):
             raise ValueError(f"{name} must be ({n}, {n}) to act on (..., {n}); given {tuple(K.shape)}")
+        try:
+            torch.broadcast_shapes(K.shape[:-2], e.shape[:-1])
+        except RuntimeError:
+            raise ValueError(f"the batch dims of {name} {tuple(K.shape[:-2])} do not broadcast against those of the "
+                             f"state {tuple(e.shape[:-1])}") from None
         return (K @ e.unsqueeze(-1)).squeeze(-1)
     if K.dim() == 1 and K.shape[0] not in (1, n):
         raise ValueError(f"{name} must be a scalar or ({n},); given {tuple(K.shape)}")
@@ -47,21 +52,21 @@ def _apply_gain(K: Tensor, e: Tensor, name: str) -> Tensor:
 
 
 def _vectors(n: Optional[int], like: Optional[Tensor] = None, **named) -> list:
-    """Validate same-width, finite vectors (batch dims may broadcast)."""
+    """Validate same-width (``n >= 1``), finite vectors (batch dims may broadcast); all take the dtype
+    of ``like``, else of the first one (integers and numbers: the default float dtype)."""
     out = []
-    first = None
     for name, v in named.items():
-        t = torch.as_tensor(v, dtype=like.dtype if like is not None else None)
-        if not t.is_floating_point():
-            t = t.to(torch.get_default_dtype() if like is None else like.dtype)
-        if first is None:
-            first = t
-            n = t.shape[-1] if n is None else n
+        ref = like if like is not None else (out[0] if out else None)
+        t = as_real(v, name, like=ref) if ref is not None else as_real(v, name)
+        if n is None:
+            if t.dim() < 1 or t.shape[-1] < 1:
+                raise ValueError(f"{name} must be (..., n) with n >= 1; given {tuple(t.shape)}")
+            n = t.shape[-1]
         if t.dim() < 1 or t.shape[-1] != n:
             raise ValueError(f"{name} must be (..., {n}); given {tuple(t.shape)}")
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{name} contains NaN or inf")
-        out.append(t.to(first.dtype))
+        out.append(t)
     try:
         torch.broadcast_shapes(*[t.shape for t in out])
     except RuntimeError:
@@ -83,14 +88,12 @@ class PD:
     def __call__(self, q: Tensor, qd: Tensor, q_des: Tensor, qd_des: Optional[Tensor] = None,
                  gravity: Optional[Tensor] = None) -> Tensor:
         """Torque ``(..., n)`` from ``q, qd, q_des (..., n)``, optional ``qd_des`` and ``g(q)``."""
-        q = torch.as_tensor(q)
-        n = q.shape[-1] if q.dim() else None
         named = {"q": q, "qd": qd, "q_des": q_des}
         if qd_des is not None:
             named["qd_des"] = qd_des
         if gravity is not None:
             named["gravity"] = gravity
-        vals = dict(zip(named, _vectors(n, **named)))
+        vals = dict(zip(named, _vectors(None, **named)))
         return self._torque(vals["q"], vals["qd"], vals["q_des"], vals.get("qd_des"), vals.get("gravity"))
 
     def _torque(self, q: Tensor, qd: Tensor, q_des: Tensor, qd_des: Optional[Tensor], gravity: Optional[Tensor]) -> Tensor:
@@ -131,22 +134,38 @@ class CartesianImpedance:
     def torque(self, jacobian, x, xd, x_des, xd_des=None, f_ff=None, gravity=None, stiffness=None) -> Tensor:
         """``tau = J^T F + g`` with ``J`` the ``(..., 3, n)`` translational Jacobian."""
         F = self.wrench(x, xd, x_des, xd_des, f_ff, stiffness)
-        J = torch.as_tensor(jacobian, dtype=F.dtype)
-        if J.dim() < 2 or J.shape[-2] != F.shape[-1]:
-            raise ValueError(f"jacobian must be (..., {F.shape[-1]}, n); given {tuple(J.shape)}")
+        J = as_real(jacobian, "jacobian", like=F)
+        if J.dim() < 2 or J.shape[-2] != F.shape[-1] or J.shape[-1] < 1:
+            raise ValueError(f"jacobian must be (..., {F.shape[-1]}, n) with n >= 1; given {tuple(J.shape)}")
         if not bool(torch.isfinite(J).all()):
             raise ValueError("jacobian contains NaN or inf")
+        shapes = [J.shape[:-2], F.shape[:-1]]
+        if gravity is not None:
+            g = _vectors(J.shape[-1], F, gravity=gravity)[0]
+            shapes.append(g.shape[:-1])
+        try:
+            torch.broadcast_shapes(*shapes)
+        except RuntimeError:
+            raise ValueError(f"batch dims of jacobian {tuple(J.shape[:-2])}, the state {tuple(F.shape[:-1])}"
+                             + (f" and gravity {tuple(g.shape[:-1])}" if gravity is not None else "") + " do not broadcast") from None
         tau = (J.transpose(-1, -2) @ F.unsqueeze(-1)).squeeze(-1)
         if gravity is not None:
-            tau = tau + _vectors(J.shape[-1], F, gravity=gravity)[0]
+            tau = tau + g
         return tau
 
 
 def selection_matrix(direction, dim: int = 3) -> Tensor:
-    """``S = n n^T`` projecting onto the force-controlled direction ``n`` (normalised), ``(dim, dim)``."""
-    n = torch.as_tensor(direction, dtype=torch.get_default_dtype() if not torch.is_tensor(direction) else None)
-    if n.shape != (dim,) or not bool(torch.isfinite(n).all()) or float(n.norm()) == 0.0:
-        raise ValueError(f"direction must be a non-zero ({dim},) vector; given {n.tolist()}")
+    """``S = n n^T`` projecting onto the force-controlled direction ``n`` (normalised), ``(dim, dim)``.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision ``direction``, ``dim`` not an int.
+        ValueError: not a finite, non-zero ``(dim,)`` vector.
+    """
+    dim = positive_int(dim, "dim")
+    n = as_real(direction, "direction")
+    if n.shape != (dim,) or not bool(torch.isfinite(n).all()) or not bool((n != 0).any()):
+        raise ValueError(f"direction must be a finite, non-zero ({dim},) vector; given {n.tolist() if n.numel() < 10 else tuple(n.shape)}")
+    n = n / n.abs().max()  # first to unit max-norm: the 2-norm of 1e200 entries would overflow
     n = n / n.norm()
     return torch.outer(n, n)
 
@@ -177,21 +196,20 @@ class HybridForceMotion:
     def tuned(cls, selection, stiffness: float, bandwidth: float, dt: float, max_offset: Optional[float] = None):
         """Gains for a triple closed-loop pole at ``-bandwidth`` (rad/s) given the offset-to-force
         stiffness ``k`` (N/m): ``c = 3 w``, ``k_p = 3 w^2 / k``, ``k_i = w^3 / k``."""
-        if not (stiffness > 0 and bandwidth > 0):
-            raise ValueError(f"stiffness and bandwidth must be > 0; given {stiffness}, {bandwidth}")
+        stiffness = real_number(stiffness, "stiffness", finite=False)
+        bandwidth = real_number(bandwidth, "bandwidth", finite=False)
+        if not (0 < stiffness < float("inf") and 0 < bandwidth < float("inf")):
+            raise ValueError(f"stiffness and bandwidth must be finite and > 0; given {stiffness}, {bandwidth}")
         w = float(bandwidth)
         return cls(selection, 3 * w * w / stiffness, w**3 / stiffness, dt, damping=3 * w, max_offset=max_offset)
 
     def __init__(self, selection, kp, ki, dt: float, damping: float = 0.0, max_offset: Optional[float] = None) -> None:
-        S = torch.as_tensor(selection, dtype=torch.get_default_dtype() if not torch.is_tensor(selection) else None)
-        if S.dim() != 2 or S.shape[0] != S.shape[1] or not bool(torch.isfinite(S).all()):
-            raise ValueError(f"selection must be a square (D, D) matrix; given {tuple(S.shape)}")
-        if not (dt > 0 and math.isfinite(dt)):
-            raise ValueError(f"dt must be finite and > 0; given {dt}")
-        if not (damping >= 0 and math.isfinite(damping)):
-            raise ValueError(f"damping must be finite and >= 0; given {damping}")
-        if max_offset is not None and not (isinstance(max_offset, (int, float)) and max_offset > 0 and math.isfinite(max_offset)):
-            raise ValueError(f"max_offset must be a finite number > 0; given {max_offset!r}")
+        S = as_real(selection, "selection")
+        if S.dim() != 2 or S.shape[0] != S.shape[1] or S.shape[0] < 1 or not bool(torch.isfinite(S).all()):
+            raise ValueError(f"selection must be a finite square (D, D) matrix with D >= 1; given {tuple(S.shape)}")
+        dt = real_number(dt, "dt", positive=True)
+        damping = real_number(damping, "damping", nonnegative=True)
+        max_offset = real_number(max_offset, "max_offset", positive=True, allow_none=True)
         self.S = S
         self.kp, self.ki = _gain(kp, "kp", S), _gain(ki, "ki", S)
         for name, g in (("kp", self.kp), ("ki", self.ki)):
@@ -202,6 +220,10 @@ class HybridForceMotion:
 
     def reset(self, batch_shape=None) -> None:
         """Zero the integrators; ``batch_shape`` fixes the batch, ``None`` takes it from the first :meth:`step`."""
+        if batch_shape is not None:
+            if isinstance(batch_shape, (numbers.Number, str, bytes)) or not hasattr(batch_shape, "__iter__"):
+                raise TypeError(f"batch_shape must be a tuple of ints (or None); given {describe(batch_shape)}")
+            batch_shape = tuple(positive_int(b, "batch_shape entries", minimum=0) for b in batch_shape)
         self._batch = None if batch_shape is None else tuple(batch_shape)
         self.integral = self.offset = self.offset_rate = None
         if self._batch is not None:
@@ -215,8 +237,8 @@ class HybridForceMotion:
     def step(self, x_ref: Tensor, f_des: Tensor, f_meas: Tensor) -> Tensor:
         """Modified reference ``x_ref + S dx`` ``(..., D)`` after one control period."""
         d = self.S.shape[0]
-        xr = torch.as_tensor(x_ref)
-        like = xr if xr.is_floating_point() else self.S  # dtype follows the reference
+        floating = torch.is_tensor(x_ref) and check_dtype(x_ref, "x_ref").is_floating_point()
+        like = x_ref if floating else self.S  # dtype follows the reference
         x_ref, f_des, f_meas = _vectors(d, like, x_ref=x_ref, f_des=f_des, f_meas=f_meas)
         batch = torch.broadcast_shapes(x_ref.shape[:-1], f_des.shape[:-1], f_meas.shape[:-1])
         if self.integral is None or self.integral.dtype != x_ref.dtype:
@@ -241,5 +263,9 @@ class HybridForceMotion:
             offset = torch.where(saturated, offset * (self.max_offset / norm.clamp_min(1e-300)), offset)
             rate = torch.where(saturated, torch.zeros_like(rate), rate)
             integral = torch.where(saturated, self.integral, integral)  # conditional integration: no wind-up
+        out = x_ref + (self.S @ offset.unsqueeze(-1)).squeeze(-1)
+        if not bool(torch.isfinite(out).all()):  # state left as it was: the caller can reset and retune
+            raise ValueError(f"the force loop overflowed {out.dtype} (offset not finite): kp, ki or the force error are "
+                             f"beyond what dt = {self.dt:g} can integrate; reduce the gains or set max_offset")
         self.integral, self.offset_rate, self.offset = integral, rate, offset
-        return x_ref + (self.S @ self.offset.unsqueeze(-1)).squeeze(-1)
+        return out

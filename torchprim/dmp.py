@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from . import gaussian as G
+from ._checks import as_real, check_finite, positive_int, real_number
 from .basis import GaussianBasis
 from .phase import canonical_phase
 
@@ -39,18 +40,20 @@ FORMULATIONS = ("pastor", "ijspeert")
 INTEGRATORS = ("euler", "rk4")
 _DEFAULT_GAINS = {"pastor": (100.0, 20.0), "ijspeert": (25.0, 6.25)}  # both critically damped
 LEARNABLE = ("weights", "alpha", "beta", "alpha_s", "width", "centers")
+MAX_STEPS = 10_000_000  # a rollout longer than this is almost surely a unit mistake (tau in ms, dt in s)
 
 
-def canonical_basis(n_basis: int, alpha_s: float, width_scale: float = 1.0, dtype=None) -> GaussianBasis:
+def canonical_basis(n_basis: int, alpha_s: float, width_scale: float = 1.0, dtype=None,
+                    learnable: Sequence[str] = ()) -> GaussianBasis:
     """Normalised Gaussian basis in the canonical phase ``s``, centres evenly spaced in time.
 
     ``c_i = exp(-alpha_s i / (N - 1))``; each basis is as wide as the gap to its neighbour
     (variance ``(width_scale * |c_{i+1} - c_i|)^2``, the last one reusing the previous gap).
+    ``learnable``: among ``("centers", "width")``, declared as parameters of the basis.
     """
-    if not isinstance(n_basis, int) or n_basis < 1:
-        raise ValueError(f"n_basis must be a positive int; given {n_basis!r}")
-    if not (alpha_s > 0 and math.isfinite(alpha_s)) or not (width_scale > 0 and math.isfinite(width_scale)):
-        raise ValueError(f"alpha_s and width_scale must be finite and > 0; given {alpha_s}, {width_scale}")
+    n_basis = positive_int(n_basis, "n_basis")
+    alpha_s = real_number(alpha_s, "alpha_s", positive=True)
+    width_scale = real_number(width_scale, "width_scale", positive=True)
     dtype = dtype or torch.get_default_dtype()
     grid = torch.linspace(0.0, 1.0, n_basis, dtype=torch.float64)
     c = torch.exp(-alpha_s * grid)  # (N,)
@@ -59,7 +62,8 @@ def canonical_basis(n_basis: int, alpha_s: float, width_scale: float = 1.0, dtyp
         gap = torch.cat([gap, gap[-1:]])
     else:
         gap = torch.ones(1, dtype=torch.float64)
-    return GaussianBasis(n_basis, width=((width_scale * gap) ** 2).to(dtype), centers=c.to(dtype), dtype=dtype)
+    return GaussianBasis(n_basis, width=((width_scale * gap) ** 2).to(dtype), centers=c.to(dtype), dtype=dtype,
+                         learnable=tuple(learnable))
 
 
 def _amplitude(goal: Tensor, x0: Tensor) -> Tensor:
@@ -71,7 +75,7 @@ def _amplitude(goal: Tensor, x0: Tensor) -> Tensor:
 
 
 def _positive(x, name: str, like: Tensor) -> Tensor:
-    t = torch.as_tensor(x, dtype=like.dtype, device=like.device)
+    t = as_real(x, name, like=like)
     if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
         raise ValueError(f"{name} must be finite and > 0; given {t.tolist() if t.numel() < 10 else tuple(t.shape)}")
     return t
@@ -91,10 +95,14 @@ class DMP(nn.Module):
         width_scale: basis width relative to the centre spacing (see :func:`canonical_basis`).
         ridge: ridge of the weight least squares.
         learnable: names among ``("weights", "alpha", "beta", "alpha_s", "width", "centers")`` to
-            hold as ``nn.Parameter`` (the rest are buffers); every one is differentiable either way.
+            declare as ``nn.Parameter`` here, at construction (the rest are buffers); every one is
+            differentiable either way.  To tune constrained values without changing the module, pass
+            them for one call with ``torch.func.functional_call(dmp, {"alpha": a, "basis.width": w}, args)``
+            (``forward`` is :meth:`rollout`); :mod:`torchprim.tuning` does so.
 
     State: ``weights (D, N)`` (DoF-major rows), ``alpha``, ``beta``, ``alpha_s``, the basis
     ``centers`` / ``width``, and defaults from the last fit: ``x0 (D,)``, ``goal (D,)``, ``tau ()``.
+    A fit converts the module to the demos' dtype and device.
     """
 
     def __init__(
@@ -114,13 +122,13 @@ class DMP(nn.Module):
         super().__init__()
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}; given {formulation!r}")
-        if not isinstance(n_dof, int) or n_dof < 1:
-            raise ValueError(f"n_dof must be a positive int; given {n_dof!r}")
+        n_dof, n_basis = positive_int(n_dof, "n_dof"), positive_int(n_basis, "n_basis")
+        if isinstance(learnable, str):
+            learnable = (learnable,)
         bad = sorted(set(learnable) - set(LEARNABLE))
         if bad:
             raise ValueError(f"unknown learnable name(s) {bad}; valid: {list(LEARNABLE)}")
-        if not (ridge >= 0 and math.isfinite(ridge)):
-            raise ValueError(f"ridge must be finite and >= 0; given {ridge}")
+        ridge = real_number(ridge, "ridge", nonnegative=True)
         dtype = dtype or torch.get_default_dtype()
         ref = torch.zeros((), dtype=dtype)
         a0, b0 = _DEFAULT_GAINS[formulation]
@@ -130,8 +138,8 @@ class DMP(nn.Module):
             if g.dim() > 1 or (g.dim() == 1 and g.shape[0] != n_dof):
                 raise ValueError(f"{name} must be a scalar or ({n_dof},); given {tuple(g.shape)}")
         self.n_dof, self.n_basis, self.formulation, self.ridge = n_dof, n_basis, formulation, float(ridge)
-        self.basis = canonical_basis(n_basis, float(alpha_s), width_scale, dtype=dtype)
-        self.fit_weights: Optional[Tensor] = None
+        self.basis = canonical_basis(n_basis, real_number(alpha_s, "alpha_s", positive=True), width_scale, dtype=dtype,
+                                     learnable=[n for n in ("width", "centers") if n in learnable])
         tensors = {
             "weights": torch.zeros(n_dof, n_basis, dtype=dtype),
             "alpha": alpha.clone(),
@@ -143,11 +151,6 @@ class DMP(nn.Module):
                 setattr(self, name, nn.Parameter(value))
             else:
                 self.register_buffer(name, value)
-        for name in ("width", "centers"):
-            if name in learnable:
-                value = getattr(self.basis, name)
-                del self.basis._buffers[name]
-                setattr(self.basis, name, nn.Parameter(value.clone()))
         self.register_buffer("x0", torch.zeros(n_dof, dtype=dtype))
         self.register_buffer("goal", torch.ones(n_dof, dtype=dtype))
         self.register_buffer("tau", torch.ones((), dtype=dtype))
@@ -169,18 +172,14 @@ class DMP(nn.Module):
     # ------------------------------------------------------------------ imitation
 
     def _check_demo(self, demo, name="demo") -> Tensor:
-        y = torch.as_tensor(demo)
-        if not y.is_floating_point():
-            y = y.to(self.alpha.dtype)
+        y = as_real(demo, name) if torch.is_tensor(demo) and demo.is_floating_point() else as_real(demo, name, like=self.alpha)
         if y.dim() == 2:
             y = y.unsqueeze(0)
         if y.dim() != 3 or y.shape[-1] != self.n_dof or y.shape[1] < 3:
-            raise ValueError(f"{name} must be (T, {self.n_dof}) or (B, T, {self.n_dof}) with T >= 3; given {tuple(torch.as_tensor(demo).shape)}")
-        if not bool(torch.isfinite(y).all()):
-            raise ValueError(f"{name} contains NaN or inf")
-        return y
+            raise ValueError(f"{name} must be (T, {self.n_dof}) or (B, T, {self.n_dof}) with T >= 3; given {tuple(y.shape)}")
+        return check_finite(y, name)
 
-    def target_forcing(self, demo: Tensor, dt: float, velocities=None, accelerations=None) -> Tuple[Tensor, Tensor]:
+    def target_forcing(self, demo: Tensor, *, dt: float, velocities=None, accelerations=None) -> Tuple[Tensor, Tensor]:
         """Forcing-term targets from demonstrations (paper 004 eq. 3, paper 002 eq. 6).
 
         Args:
@@ -191,7 +190,7 @@ class DMP(nn.Module):
             ``(f_target (B, T, D), s (T,))``.
         """
         y = self._check_demo(demo)
-        dt = float(_positive(dt, "dt", y))
+        dt = real_number(dt, "dt", positive=True)
         yd = torch.gradient(y, spacing=dt, dim=-2)[0] if velocities is None else self._check_demo(velocities, "velocities")
         ydd = torch.gradient(yd, spacing=dt, dim=-2)[0] if accelerations is None else self._check_demo(accelerations, "accelerations")
         if yd.shape != y.shape or ydd.shape != y.shape:
@@ -199,41 +198,52 @@ class DMP(nn.Module):
         T = y.shape[1]
         tau = (T - 1) * dt
         t = torch.arange(T, dtype=y.dtype, device=y.device) * dt
-        s = canonical_phase(t, tau, self.alpha_s)  # (T,)
+        s = canonical_phase(t, tau, self.alpha_s.to(y))  # (T,)
         g, y0 = y[:, -1:], y[:, :1]  # (B, 1, D)
-        a, b = self.alpha, self.beta
+        a, b = self.alpha.to(y), self.beta.to(y)  # the data's dtype (a fit adopts it afterwards)
         if self.formulation == "pastor":
             f = (tau**2 * ydd + b * tau * yd) / a - (g - y) + (g - y0) * s.unsqueeze(-1)  # paper 004 eq. 3
         else:
             f = (tau**2 * ydd - a * (b * (g - y) - tau * yd)) / _amplitude(g, y0)
         return f, s
 
-    def demo_weights(self, demo: Tensor, dt: float, velocities=None, accelerations=None) -> Tensor:
+    def demo_weights(self, demo: Tensor, *, dt: float, velocities=None, accelerations=None) -> Tensor:
         """Per-demonstration least-squares weights ``(B, D, N)`` (batched, one solve for all DoFs)."""
-        f, s = self.target_forcing(demo, dt, velocities, accelerations)
+        f, s = self.target_forcing(demo, dt=dt, velocities=velocities, accelerations=accelerations)
         X = self._design(s)  # (T, N)
-        gram = X.transpose(-1, -2) @ X + self.ridge * torch.eye(self.n_basis, dtype=X.dtype, device=X.device)
-        L = G.psd_safe_cholesky(gram, name="DMP design Gram matrix")  # (N, N)
-        rhs = X.transpose(-1, -2) @ f  # (B, N, D)
-        return torch.cholesky_solve(rhs, L).transpose(-1, -2)  # (B, D, N)
+        return G.ridge_solve(X.transpose(-1, -2) @ X, X.transpose(-1, -2) @ f, self.ridge,
+                             name="DMP design Gram matrix").transpose(-1, -2)  # (B, N, D) -> (B, D, N)
 
-    def fit(self, demo: Tensor, dt: float, velocities=None, accelerations=None) -> "DMP":
-        """Imitate one demo ``(T, D)`` or a batch ``(B, T, D)``; returns ``self``.
+    def fit(self, demo: Tensor, *, dt: float, velocities=None, accelerations=None,
+            differentiable: bool = False) -> "DMP":
+        """Imitate one demo ``(T, D)`` or a batch ``(B, T, D)`` sampled at ``dt``; returns ``self``.
 
-        Sets ``weights`` to the mean of the per-demo weights (kept in :attr:`fit_weights`,
-        ``(B, D, N)``), and the defaults ``x0``, ``goal`` (means over demos) and ``tau = (T - 1) dt``.
+        Sets ``weights`` to the mean of the per-demo weights (:meth:`demo_weights` gives them), and
+        the defaults ``x0``, ``goal`` (means over demos) and ``tau = (T - 1) dt``.  The module takes
+        the demos' dtype and device; a fit that raises leaves it unchanged.  ``differentiable``
+        keeps the weights on the autograd tape (they become a non-leaf tensor).
         """
         y = self._check_demo(demo)
         if y.shape[0] < 1:
             raise ValueError("fit needs at least one demonstration; given an empty batch")
-        with torch.no_grad():
-            W = self.demo_weights(y, dt, velocities, accelerations)
-            self.fit_weights = W
-            self.weights.copy_(W.mean(0))
-            self.x0 = y[:, 0].mean(0)
-            self.goal = y[:, -1].mean(0)
-            self.tau = torch.tensor((y.shape[1] - 1) * float(dt), dtype=y.dtype, device=y.device)
+        if differentiable and isinstance(self.weights, nn.Parameter):
+            raise ValueError("differentiable=True would replace the learnable weights parameter; fit without it")
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            W = self.demo_weights(y, dt=dt, velocities=velocities, accelerations=accelerations).mean(0)  # (D, N)
+        self.to(dtype=y.dtype, device=y.device)
+        if differentiable:
+            self.weights = W
+        else:
+            with torch.no_grad():
+                self.weights.copy_(W)
+        self.x0 = y[:, 0].mean(0).detach()
+        self.goal = y[:, -1].mean(0).detach()
+        self.tau = torch.tensor((y.shape[1] - 1) * float(dt), dtype=y.dtype, device=y.device)
         return self
+
+    def forward(self, *args, **kwargs) -> Tuple[Tensor, Tensor, Tensor]:
+        """:meth:`rollout` (so ``torch.func.functional_call`` can run the DMP with substituted tensors)."""
+        return self.rollout(*args, **kwargs)
 
     # ------------------------------------------------------------------ rollout
 
@@ -274,7 +284,7 @@ class DMP(nn.Module):
             steps: number of samples returned (``steps - 1`` integration steps); default covers ``tau``.
             dt: step ``> 0``; default ``tau / (steps - 1)`` or 0.01.
             weights: ``(..., D, N)`` instead of the module's.
-            v0: initial scaled velocity ``tau x'(0)`` ``(..., D)``; default 0.
+            v0: initial velocity ``x'(0)`` ``(..., D)`` in real time units (as the returned ``xd``); default 0.
             t0: start time ``>= 0`` on the canonical system, scalar or ``(...)`` (continue a movement
                 from phase ``s = exp(-alpha_s t0 / tau)``, e.g. after a partial observation; pHRIP).
             start: initial position ``(..., D)`` when it differs from the movement's ``x0`` (the robot's
@@ -286,12 +296,16 @@ class DMP(nn.Module):
             ``(x, xd, xdd)``, each ``(..., steps, D)`` in real time units.
 
         The canonical phase is evaluated in closed form at each step, the forcing term for all steps
-        at once; the loop holds no branch on tensor values (torch.compile friendly).
+        at once.  A step that is unstable for the gains (spectral radius of the step map > 1, e.g.
+        Euler with ``dt`` near ``tau / sqrt(K)``) is refused with a ``ValueError`` naming the
+        largest stable ``dt``, instead of returning a diverging trajectory.
         """
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}; given {integrator!r}")
         ref = self.alpha
         tau = self.tau if tau is None else _positive(tau, "tau", ref)
+        if steps is not None:
+            steps = positive_int(steps, "steps", minimum=2)
         if dt is None and steps is None:
             dt = 0.01
         if dt is None:
@@ -299,15 +313,18 @@ class DMP(nn.Module):
             if dt_t.dim() > 0:
                 raise ValueError("give dt explicitly when tau is batched")
             dt = float(dt_t)
-        dt = float(_positive(dt, "dt", ref))
+        dt = real_number(dt, "dt", positive=True)
         if steps is None:
-            steps = int(math.floor(float(tau.max()) / dt + 1e-9)) + 1
-        if not isinstance(steps, int) or steps < 2:
-            raise ValueError(f"steps must be an int >= 2; given {steps!r}")
+            n = float(tau.max()) / dt
+            if not n < MAX_STEPS:
+                raise ValueError(f"tau / dt = {n:.3g} steps exceeds {MAX_STEPS}; give steps, or check the units of tau and dt")
+            steps = int(math.floor(n + 1e-9)) + 1
+        if steps > MAX_STEPS:
+            raise ValueError(f"steps = {steps} exceeds {MAX_STEPS}")
         D = self.n_dof
-        x0 = self.x0 if x0 is None else torch.as_tensor(x0, dtype=ref.dtype, device=ref.device)
-        goal = self.goal if goal is None else torch.as_tensor(goal, dtype=ref.dtype, device=ref.device)
-        w = self.weights if weights is None else torch.as_tensor(weights, dtype=ref.dtype, device=ref.device)
+        x0 = self.x0 if x0 is None else as_real(x0, "x0", like=ref)
+        goal = self.goal if goal is None else as_real(goal, "goal", like=ref)
+        w = self.weights if weights is None else as_real(weights, "weights", like=ref)
         for name, t_, shape in (("x0", x0, (D,)), ("goal", goal, (D,)), ("weights", w, (D, self.n_basis))):
             if t_.dim() < len(shape) or tuple(t_.shape[-len(shape):]) != shape:
                 raise ValueError(f"{name} must be (..., {', '.join(map(str, shape))}); given {tuple(t_.shape)}")
@@ -318,21 +335,21 @@ class DMP(nn.Module):
         except RuntimeError:
             raise ValueError(f"batch dims of x0 {tuple(x0.shape)}, goal {tuple(goal.shape)}, weights "
                              f"{tuple(w.shape)} and tau {tuple(tau.shape)} do not broadcast") from None
+        tau_b = tau.unsqueeze(-1)  # (..., 1) against D
         if v0 is None:
             v = torch.zeros(batch + (D,), dtype=ref.dtype, device=ref.device)
         else:
-            v = torch.as_tensor(v0, dtype=ref.dtype, device=ref.device)
+            v = as_real(v0, "v0", like=ref)
             if v.dim() < 1 or v.shape[-1] != D or not bool(torch.isfinite(v).all()):
                 raise ValueError(f"v0 must be finite (..., {D}); given {tuple(v.shape)}")
             try:
                 batch = torch.broadcast_shapes(batch, v.shape[:-1])
             except RuntimeError:
                 raise ValueError(f"v0 batch dims {tuple(v.shape[:-1])} do not broadcast against {tuple(batch)}") from None
-            v = v.expand(batch + (D,))
-        tau_b = tau.unsqueeze(-1)  # (..., 1) against D
+            v = (v * tau_b).expand(batch + (D,))  # the scaled velocity tau x' the integrator carries
         n_eval = steps if integrator == "euler" else 2 * steps - 1  # rk4 needs half steps
         h = dt if integrator == "euler" else dt / 2
-        t0 = torch.as_tensor(t0, dtype=ref.dtype, device=ref.device)
+        t0 = as_real(t0, "t0", like=ref)
         if not bool(torch.isfinite(t0).all()) or bool((t0 < 0).any()):
             raise ValueError("t0 must be finite and >= 0")
         try:
@@ -344,7 +361,7 @@ class DMP(nn.Module):
         s = canonical_phase(t, tau, self.alpha_s)  # (..., S)
         f = self.forcing(s, w)  # (..., S, D) forcing at every evaluation time
         if not (isinstance(scale, (int, float)) and scale == 1.0):
-            sc = torch.as_tensor(scale, dtype=ref.dtype, device=ref.device)
+            sc = as_real(scale, "scale", like=ref)
             if not bool(torch.isfinite(sc).all()) or (sc.dim() > 0 and sc.shape[-1] not in (1, D)):
                 raise ValueError(f"scale must be finite, a scalar or (..., {D}); given {tuple(sc.shape)}")
             f = f * (sc.unsqueeze(-2) if sc.dim() > 0 else sc)  # (..., 1, D) against the step axis
@@ -352,7 +369,7 @@ class DMP(nn.Module):
         drive, kx, kv = self._drive(s, f, x0, goal)  # (..., S, D)
         inv_tau = 1.0 / tau_b  # (..., 1)
         if start is not None:
-            st = torch.as_tensor(start, dtype=ref.dtype, device=ref.device)
+            st = as_real(start, "start", like=ref)
             if st.dim() < 1 or st.shape[-1] != D or not bool(torch.isfinite(st).all()):
                 raise ValueError(f"start must be finite (..., {D}); given {tuple(st.shape)}")
             try:
@@ -372,6 +389,7 @@ class DMP(nn.Module):
         unit = torch.eye(5, dtype=ref.dtype, device=ref.device).reshape((5, 5) + (1,) * (inv_tau.dim()))  # (5, 5, 1.., 1)
         ux, uv, u0, u1, u2 = unit.unbind(0)  # each (5, 1.., 1): one unit input per row
         px, pv = step(ux, uv, u0, u1, u2, kx, kv, inv_tau, dt)  # (5, ..., D or 1): responses to x, v, d0, d1, d2
+        _check_stable(px[0], px[1], pv[0], pv[1], dt, tau, integrator)
         stride = 1 if integrator == "euler" else 2
         drive_t = drive.movedim(-2, 0).contiguous()  # (S, ..., D): each step reads one contiguous block
         d0 = drive_t[0: stride * (steps - 1): stride]  # (steps-1, ..., D) drive at t_k
@@ -396,6 +414,27 @@ class DMP(nn.Module):
         A = torch.addcmul(drive[..., 0: stride * (steps - 1) + 1: stride, :], kx_t, X, value=-1.0)
         A = A.addcmul_(kv_t, V, value=-1.0).mul_(it * it)  # (..., steps, D)
         return X, V * it, A  # x' = v / tau
+
+
+def _check_stable(p00: Tensor, p01: Tensor, p10: Tensor, p11: Tensor, dt: float, tau: Tensor, integrator: str) -> None:
+    """Refuse a step map ``P = [[p00, p01], [p10, p11]]`` (per DoF / batch member) with spectral radius > 1.
+
+    The continuous DMP is a damped linear system, so every growth of the discrete one is the step's
+    doing; it would otherwise reach 1e200 or NaN without a word.  Eigenvalues of a 2x2 real matrix:
+    ``tr / 2 +- sqrt(tr^2 / 4 - det)``; complex pairs have modulus ``sqrt(det)``.
+    """
+    tr, det = p00 + p11, p00 * p11 - p01 * p10
+    disc = tr * tr / 4 - det
+    real_rad = tr.abs() / 2 + disc.clamp_min(0).sqrt()
+    radius = torch.where(disc >= 0, real_rad, det.clamp_min(0).sqrt())
+    bad = ~(radius <= 1 + 1e-9)  # NaN (tau so small that dt / tau overflows) counts as unstable
+    if bool(bad.any()):
+        ratio = float((dt / tau).max())
+        raise ValueError(
+            f"the {integrator} step dt = {dt:g} is unstable for these gains and tau (dt / tau = {ratio:.3g}, "
+            f"step-map spectral radius {float(radius.nan_to_num(float('inf')).max()):.3g} > 1); use a smaller dt"
+            f"{', integrator=rk4' if integrator == 'euler' else ''} or a larger tau"
+        )
 
 
 def _accel(x, v, d, kx, kv, inv_tau):
@@ -428,18 +467,23 @@ class CoupledDMP(nn.Module):
 
     def __init__(self, motion: DMP, force: DMP) -> None:
         super().__init__()
+        for name, d in (("motion", motion), ("force", force)):
+            if not isinstance(d, DMP):
+                raise TypeError(f"{name} must be a DMP; given {type(d).__name__}")
         if float(motion.alpha_s) != float(force.alpha_s):
             raise ValueError(f"motion and force DMPs must share alpha_s; given {float(motion.alpha_s)} and {float(force.alpha_s)}")
         self.motion, self.force = motion, force
 
-    def fit(self, motion_demo: Tensor, force_demo: Tensor, dt: float) -> "CoupledDMP":
-        """Fit both on demonstrations sampled together (same ``T`` and ``dt``)."""
-        m = torch.as_tensor(motion_demo)
-        f = torch.as_tensor(force_demo)
+    def fit(self, motion_demo: Tensor, force_demo: Tensor, *, dt: float, differentiable: bool = False) -> "CoupledDMP":
+        """Fit both on demonstrations sampled together (same ``T`` and ``dt``); a fit that raises
+        leaves both DMPs unchanged."""
+        m = self.motion._check_demo(motion_demo, "motion_demo")
+        f = self.force._check_demo(force_demo, "force_demo")
         if m.shape[:-1] != f.shape[:-1]:
             raise ValueError(f"motion and force demos must have the same length; given {tuple(m.shape)} and {tuple(f.shape)}")
-        self.motion.fit(m, dt)
-        self.force.fit(f, dt)
+        real_number(dt, "dt", positive=True)  # everything is checked before either DMP changes
+        self.motion.fit(m, dt=dt, differentiable=differentiable)
+        self.force.fit(f, dt=dt, differentiable=differentiable)
         return self
 
     def rollout(self, tau=None, steps=None, dt=None, *, x0=None, goal=None, f0=None, f_goal=None,
@@ -465,9 +509,11 @@ def spatial_scale(dmp: DMP, x0: Tensor, goal: Tensor, min_amplitude: float = 1e-
     demonstrated amplitude is below ``min_amplitude`` keep scale 1 (the ratio is meaningless there).
     ``x0, goal (..., D) -> (..., D)``; pass it as ``rollout(..., scale=...)``.
     """
+    if not isinstance(dmp, DMP):
+        raise TypeError(f"dmp must be a DMP; given {type(dmp).__name__}")
     ref = dmp.alpha
-    x0 = torch.as_tensor(x0, dtype=ref.dtype, device=ref.device)
-    goal = torch.as_tensor(goal, dtype=ref.dtype, device=ref.device)
+    x0 = check_finite(as_real(x0, "x0", like=ref), "x0")
+    goal = check_finite(as_real(goal, "goal", like=ref), "goal")
     if x0.shape[-1:] != (dmp.n_dof,) or goal.shape[-1:] != (dmp.n_dof,):
         raise ValueError(f"x0 and goal must be (..., {dmp.n_dof}); given {tuple(x0.shape)} and {tuple(goal.shape)}")
     if not (min_amplitude > 0 and math.isfinite(min_amplitude)):

@@ -28,6 +28,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ._checks import as_real, check_flag, describe, positive_int, real_number
+
 __all__ = ["dtw", "DTWResult", "soft_dtw", "soft_phase", "phase_from_path", "pairwise_cost"]
 
 
@@ -46,21 +48,55 @@ class DTWResult(NamedTuple):
 
 
 def _check_pair(reference: Tensor, observed: Tensor):
-    a = torch.as_tensor(reference)
-    if not a.is_floating_point():
-        a = a.to(torch.get_default_dtype())
-    b = torch.as_tensor(observed, dtype=a.dtype, device=a.device)
-    if a.dim() < 2 or b.dim() < 2 or a.shape[-1] != b.shape[-1]:
-        raise ValueError(f"reference (..., r, D) and observed (..., v, D) need the same D; given {tuple(a.shape)}, {tuple(b.shape)}")
+    """Both sequences as real tensors of one dtype with broadcast batch dims, and ``max |x|`` over
+    both (a Python float: one host sync that also proves every entry finite)."""
+    a = as_real(reference, "reference")
+    b = as_real(observed, "observed", like=a)
+    if a.dim() < 2 or b.dim() < 2 or a.shape[-1] != b.shape[-1] or a.shape[-1] < 1:
+        raise ValueError(f"reference (..., r, D) and observed (..., v, D) need the same D >= 1; given {tuple(a.shape)}, {tuple(b.shape)}")
     if a.shape[-2] < 1 or b.shape[-2] < 1:
-        raise ValueError("reference and observed must hold at least one sample each (empty observation)")
-    if not bool(torch.isfinite(a).all()) or not bool(torch.isfinite(b).all()):
-        raise ValueError("reference / observed contain NaN or inf")
+        raise ValueError(f"reference and observed must hold at least one sample each (empty observation); given "
+                         f"{tuple(a.shape)}, {tuple(b.shape)}")
     try:
         batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
     except RuntimeError:
         raise ValueError(f"batch dims {tuple(a.shape[:-2])} and {tuple(b.shape[:-2])} do not broadcast") from None
-    return a.expand(batch + a.shape[-2:]), b.expand(batch + b.shape[-2:])
+    if batch.numel() == 0:
+        raise ValueError(f"the batch is empty: reference {tuple(a.shape)}, observed {tuple(b.shape)}")
+    big = float(torch.maximum(a.detach().abs().amax(), b.detach().abs().amax()))  # NaN if any entry is NaN
+    if not math.isfinite(big):
+        raise ValueError("reference / observed contain NaN or inf")
+    return a.expand(batch + a.shape[-2:]), b.expand(batch + b.shape[-2:]), big
+
+
+def _range_scale(big: float, dtype: torch.dtype, dim: int, length: int) -> Optional[float]:
+    """A power of two ``s`` to multiply both sequences by before squaring, or ``None`` when none is needed.
+
+    The squared costs (``<= 4 max|x|^2 D`` per cell) and their sums along a path (``< r + v``
+    cells) must neither overflow nor underflow: for data near ``1e30`` in float32 the squared
+    distance (``1e60``) overflows although the distance itself is representable.  Scaling by a
+    power of two is exact outside the subnormal range, so it changes no bit of a result that the
+    unscaled computation gets right; it is skipped anyway whenever the data are in range
+    (``1e-12 <~ max|x| <~ 1e16`` in float32, ``1e-138 <~ max|x| <~ 1e151`` in float64)."""
+    fi = torch.finfo(dtype)
+    hi = math.sqrt(fi.max / (4.0 * dim * length)) / 4.0
+    lo = math.sqrt(fi.tiny) / fi.eps  # differences of eps * max|x| still square to normal numbers
+    if big == 0.0 or lo <= big <= hi:
+        return None
+    _, e = math.frexp(big)  # big = m 2^e, m in [0.5, 1)
+    return math.ldexp(1.0, -e)  # the scaled maximum is in [0.5, 1)
+
+
+def _unscale(x: Tensor, s: Optional[float], squared: bool, what: str) -> Tensor:
+    """Undo :func:`_range_scale` on costs / distances (``x / s`` or ``x / s^2``); a ``ValueError``
+    when the true value does not fit the dtype."""
+    if s is None:
+        return x
+    out = x / (s * s) if squared else x / s
+    if not bool(torch.isfinite(out.detach()).all()):
+        hint = "rescale the sequences" + (" or use float64" if x.dtype == torch.float32 else "")
+        raise ValueError(f"the {what} overflows {x.dtype} (its value is beyond {torch.finfo(x.dtype).max:.3g}); {hint}")
+    return out
 
 
 def pairwise_cost(reference: Tensor, observed: Tensor, squared: bool = False) -> Tensor:
@@ -68,7 +104,24 @@ def pairwise_cost(reference: Tensor, observed: Tensor, squared: bool = False) ->
 
     Accumulated one coordinate at a time, so the peak memory is a few ``(..., r, v)`` arrays, not
     the ``(..., r, v, D)`` differences (600 MB for 100 pairs of 500 x 3 samples); exact and
-    differentiable (soft-DTW's gradient flows through it)."""
+    differentiable (soft-DTW's gradient flows through it).  Data whose squares would overflow or
+    underflow are rescaled by a power of two first (exact); a cost that does not fit the dtype
+    itself raises a ``ValueError``.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: shapes, empty sequences, NaN / inf, overflowing costs.
+    """
+    squared = check_flag(squared, "squared")
+    a, b, big = _check_pair(reference, observed)
+    s = _range_scale(big, a.dtype, a.shape[-1], 1)
+    if s is None:
+        return _pairwise_cost(a, b, squared)
+    return _unscale(_pairwise_cost(a * s, b * s, squared), s, squared, "squared cost" if squared else "cost")
+
+
+def _pairwise_cost(reference: Tensor, observed: Tensor, squared: bool) -> Tensor:
+    """:func:`pairwise_cost` on checked (and, where needed, rescaled) sequences."""
     d2 = None
     for k in range(reference.shape[-1]):
         term = (reference[..., :, None, k] - observed[..., None, :, k]) ** 2  # (..., r, v)
@@ -235,10 +288,15 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         everywhere w.r.t. both sequences: its gradient is that of the costs summed along the optimal
         path (the path itself is piecewise constant); :func:`soft_dtw` is the smooth alternative.
     """
-    a, b = _check_pair(reference, observed)
+    open_end, return_path, squared = (check_flag(open_end, "open_end"), check_flag(return_path, "return_path"),
+                                      check_flag(squared, "squared"))
+    a, b, big = _check_pair(reference, observed)
     batch, r, v = a.shape[:-2], a.shape[-2], b.shape[-2]
     dim = a.shape[-1]
     a3, b3 = a.reshape((-1, r, dim)), b.reshape((-1, v, dim))  # (B, r, D), (B, v, D)
+    scale = _range_scale(big, a.dtype, dim, r + v)
+    if scale is not None:  # squared costs would overflow / underflow: work on exactly rescaled data
+        a3, b3 = a3 * scale, b3 * scale
     Bn = a3.shape[0]
     grad = torch.is_grad_enabled() and (a3.requires_grad or b3.requires_grad)
     pairwise = Bn <= _NUMPY_MAX_PAIRS or r * v >= _NUMPY_MIN_CELLS
@@ -264,6 +322,7 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         cost = d2 if squared else _safe_sqrt(d2)
         on_path = torch.where(valid, cost, torch.zeros_like(cost)).sum(-1)  # (B,)
         dist = dist + (on_path - on_path.detach())
+    dist = _unscale(dist, scale, squared, "DTW distance")
     paths = [(m - 1).cpu() for m in members] if return_path else None  # 0-based (L, 2)
     rho = rho_idx.to(a3.dtype) / r  # eq. 9
     phase = (rho_idx - 1).to(a3.dtype) / max(r - 1, 1)
@@ -271,17 +330,43 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
 
 
 def phase_from_path(path: Tensor, v: int, r: int) -> Tensor:
-    """Phase index vector (eq. 9) from one warping path ``(L, 2)``: ``rho_x = (max ref index for x + 1) / r``."""
-    path = torch.as_tensor(path)
+    """Phase index vector (eq. 9) from one warping path ``(L, 2)``: ``rho_x = (max ref index for x + 1) / r``.
+
+    Args:
+        path: ``(L, 2)`` integer index pairs ``(reference, observed)``, 0-based, ``0 <= i < r``,
+            ``0 <= j < v``; v, r: the lengths of the observation and the reference (ints >= 1).
+
+    Returns:
+        ``rho (v,)`` in the default dtype (0 for observed samples the path does not visit).
+    """
+    v, r = positive_int(v, "v"), positive_int(r, "r")
+    if path is None or isinstance(path, (str, bytes)):
+        raise TypeError(f"path must be an (L, 2) tensor of integer indices; given {describe(path)}")
+    try:
+        path = torch.as_tensor(path)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise TypeError(f"path must be an (L, 2) tensor of integer indices; given {describe(path)} ({e})") from None
+    if path.dtype == torch.bool or path.is_floating_point() or path.is_complex():
+        raise TypeError(f"path must hold integer indices; given {path.dtype}")
+    if path.dim() != 2 or path.shape[-1] != 2:
+        raise ValueError(f"path must be (L, 2) index pairs (reference, observed); given {tuple(path.shape)}")
+    if path.numel() and (bool((path < 0).any()) or int(path[:, 0].max()) >= r or int(path[:, 1].max()) >= v):
+        raise ValueError(f"path indices must satisfy 0 <= i < r = {r} and 0 <= j < v = {v}; given i in "
+                         f"[{int(path[:, 0].min())}, {int(path[:, 0].max())}], j in [{int(path[:, 1].min())}, {int(path[:, 1].max())}]")
     rho = torch.zeros(v, dtype=torch.get_default_dtype())
     for i, j in path.tolist():
         rho[j] = max(float(rho[j]), (i + 1) / r)
     return rho
 
 
-def _softmin(a: Tensor, b: Tensor, c: Tensor, gamma: float) -> Tensor:
-    stack = torch.stack([a, b, c], -1)
-    return -gamma * torch.logsumexp(-stack / gamma, -1)
+def _softmin(stack: Tensor, gamma: float) -> Tensor:
+    """``softmin_gamma`` over the last dim, ``m - gamma log sum exp(-(x - m) / gamma)`` with
+    ``m = min x``: every exponent is in ``[-inf, 0]``, so no ``-x / gamma`` overflows for tiny
+    ``gamma`` and the weights (its gradient) are a normalised softmax.  ``m`` is a constant shift
+    (detached): the value and all derivatives are those of ``-gamma logsumexp(-x / gamma)``.
+    Every row needs a finite entry (the caller masks rows without one)."""
+    m = stack.detach().amin(-1, keepdim=True)
+    return m.squeeze(-1) - gamma * torch.log(torch.exp((m - stack) / gamma).sum(-1))
 
 
 def _soft_diagonals(r: int, v: int):
@@ -301,7 +386,14 @@ class _SoftDTW(torch.autograd.Function):
     """Soft-DTW value of a batch of cost matrices ``(B, r, v)`` with the Cuturi-Blondel backward.
 
     Both passes run one anti-diagonal per step on strided views of batch-innermost ``(r + 2,
-    v + 2, B)`` matrices, as :func:`_sweep` does for DTW: no index tensors per step."""
+    v + 2, B)`` matrices, as :func:`_sweep` does for DTW: no index tensors per step.
+
+    Stable for any ``gamma > 0`` (down to the hard-DTW limit): the forward evaluates
+    ``R = C + m - gamma log sum exp(-(b - m) / gamma)`` with ``m`` the smallest predecessor, and the
+    backward propagates ``E`` with each cell's softmin weights recomputed from ``R`` as a
+    normalised softmax.  (The textbook backward ``exp((R_succ - R - C_succ) / gamma)`` divides a
+    difference of large, rounded numbers by ``gamma``: for ``gamma = 1e-30`` it overflows to
+    ``inf`` and the gradient is NaN.)"""
 
     @staticmethod
     def forward(ctx, C: Tensor, gamma: float) -> Tensor:
@@ -312,54 +404,85 @@ class _SoftDTW(torch.autograd.Function):
         R[0, 0] = 0.0
         Rf, Cf = R.view(-1, Bn), Ct.view(-1, Bn)  # flat rows
         buf = C.new_empty((3, min(r, v), Bn))
+        mbuf, sbuf = C.new_empty((min(r, v), Bn)), C.new_empty((min(r, v), Bn))
         for n, s, e, st, c0, cs in _soft_diagonals(r, v):
             b = torch.stack([Rf[s - W - 1: e - W - 1: st], Rf[s - W: e - W: st], Rf[s - 1: e - 1: st]],
                             out=buf[:, :n])  # (3, n, B): R[i-1, j-1], R[i-1, j], R[i, j-1]
-            lse = torch.logsumexp(b.div_(-gamma), 0)  # softmin_gamma = -gamma logsumexp(-x / gamma)
-            torch.add(Cf[c0: c0 + (n - 1) * cs + 1: cs], lse, alpha=-gamma, out=Rf[s: e: st])
-        ctx.save_for_backward(C, R)
+            m = torch.amin(b, 0, out=mbuf[:n])  # finite: every cell has a finite predecessor
+            b.sub_(m).div_(-gamma).exp_()  # exp(-(b - m) / gamma) in [0, 1] (inf borders -> 0)
+            lse = torch.sum(b, 0, out=sbuf[:n]).log_()  # >= 0
+            out = torch.add(m, lse, alpha=-gamma, out=Rf[s: e: st])  # softmin = m - gamma log sum
+            out.add_(Cf[c0: c0 + (n - 1) * cs + 1: cs])
+        ctx.save_for_backward(R)
         ctx.gamma = gamma
         return R[r, v].clone()
 
     @staticmethod
     @torch.autograd.function.once_differentiable  # the hand-written backward is first order only
     def backward(ctx, grad_out: Tensor):
-        C, R = ctx.saved_tensors
+        (R,) = ctx.saved_tensors
         gamma = ctx.gamma
-        Bn, r, v = C.shape
+        r, v, Bn = R.shape[0] - 2, R.shape[1] - 2, R.shape[2]
         W = v + 2
-        Cp = C.new_zeros((r + 2, W, Bn))  # (r + 2, v + 2, B) zero-padded costs
-        Cp[1: r + 1, 1: v + 1] = C.permute(1, 2, 0)
-        R = R.clone()
-        R[:, v + 1] = -float("inf")
-        R[r + 1, :] = -float("inf")
-        R[r + 1, v + 1] = R[r, v]
-        E = C.new_zeros((r + 2, W, Bn))  # expected alignment, E[r+1, v+1] = 1
-        E[r + 1, v + 1] = 1.0
-        Rf, Cf, Ef = R.view(-1, Bn), Cp.view(-1, Bn), E.view(-1, Bn)
-        b1, b2 = C.new_empty((3, min(r, v), Bn)), C.new_empty((3, min(r, v), Bn))
-        for n, s, e, st, _, _ in reversed(list(_soft_diagonals(r, v))):  # reverse anti-diagonals
-            nb = [(s + W, e + W), (s + 1, e + 1), (s + W + 1, e + W + 1)]  # (i+1, j), (i, j+1), (i+1, j+1)
-            x = torch.stack([Rf[a: z: st] for a, z in nb], out=b1[:, :n]).sub_(Rf[s: e: st])  # (3, n, B)
-            x.sub_(torch.stack([Cf[a: z: st] for a, z in nb], out=b2[:, :n])).div_(gamma).exp_()
-            out = torch.mul(Ef[nb[0][0]: nb[0][1]: st], x[0], out=Ef[s: e: st])
-            out.addcmul_(Ef[nb[1][0]: nb[1][1]: st], x[1]).addcmul_(Ef[nb[2][0]: nb[2][1]: st], x[2])
+        # softmin weights of every cell's predecessors (diag, up, left), all cells at once:
+        # P[:, i, j] = softmax(-(R[pred] - m) / gamma), zero on the padding (row r + 1, column v + 1)
+        P = R.new_zeros((3, r + 2, W, Bn))
+        w = P[:, 1: r + 1, 1: v + 1]  # (3, r, v, B) view
+        w[0], w[1], w[2] = R[0: r, 0: v], R[0: r, 1: v + 1], R[1: r + 1, 0: v]
+        m = w.amin(0, keepdim=True)
+        w.sub_(m).div_(-gamma).exp_()
+        w.div_(w.sum(0, keepdim=True))  # the minimum contributes exp(0) = 1: the sum is >= 1
+        E = R.new_zeros((r + 2, W, Bn))  # expected alignment dR[r, v] / dR[i, j]
+        E[r, v] = 1.0
+        Ef, Pd, Pu, Pl = E.view(-1, Bn), P[0].view(-1, Bn), P[1].view(-1, Bn), P[2].view(-1, Bn)
+        # E[i, j] = E[i+1, j] P_up[i+1, j] + E[i, j+1] P_left[i, j+1] + E[i+1, j+1] P_diag[i+1, j+1]
+        for n, s, e, st, _, _ in list(_soft_diagonals(r, v))[-2::-1]:  # reverse anti-diagonals, (r, v) set
+            out = torch.mul(Ef[s + W: e + W: st], Pu[s + W: e + W: st], out=Ef[s: e: st])
+            out.addcmul_(Ef[s + 1: e + 1: st], Pl[s + 1: e + 1: st]).addcmul_(Ef[s + W + 1: e + W + 1: st],
+                                                                              Pd[s + W + 1: e + W + 1: st])
         return grad_out[:, None, None] * E[1: r + 1, 1: v + 1].permute(2, 0, 1), None
+
+
+def _gamma(gamma) -> float:
+    return real_number(gamma, "gamma", positive=True)
+
+
+def _soft_inputs(reference, observed, gamma):
+    """Checked sequences, their squared costs ``(B, r, v)`` and ``gamma``, rescaled together by a
+    power of two when the squared costs would overflow / underflow (soft-DTW is homogeneous:
+    ``sdtw(s a, s b, s^2 gamma) = s^2 sdtw(a, b, gamma)``).  Returns ``(a, b, C, gamma, s)``."""
+    gamma = _gamma(gamma)
+    a, b, big = _check_pair(reference, observed)
+    r, v = a.shape[-2], b.shape[-2]
+    s = _range_scale(big, a.dtype, a.shape[-1], r + v)
+    if s is not None:
+        a, b = a * s, b * s
+        # a gamma that the rescaling makes subnormal is far below the costs' resolution: the floor
+        # changes nothing but keeps 1 / gamma finite
+        gamma = max(gamma * s * s, torch.finfo(a.dtype).tiny)
+        if not math.isfinite(gamma):
+            raise ValueError(f"gamma = {gamma / (s * s):g} is too large for data of this scale in {a.dtype}")
+    C = _pairwise_cost(a, b, squared=True).reshape((-1, r, v))  # (B, r, v)
+    return a, b, C, gamma, s
 
 
 def soft_dtw(reference: Tensor, observed: Tensor, gamma: float = 0.1) -> Tensor:
     """Soft-DTW discrepancy on squared Euclidean costs: ``(..., r, D), (..., v, D) -> (...)``.
 
     Differentiable w.r.t. both sequences (and anything upstream, e.g. a DMP rollout); tends to the
-    DTW value on squared costs as ``gamma -> 0``.  Can be negative (it is not a distance).
+    DTW value on squared costs as ``gamma -> 0``, its gradient to that of the hard-DTW path (the
+    recursions are stable for any ``gamma > 0``).  Can be negative (it is not a distance).
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input, a ``gamma`` that is not a number.
+        ValueError: shapes, empty sequences, NaN / inf, ``gamma`` not finite and > 0, a value that
+            overflows the dtype (e.g. a huge ``gamma``: the value is about ``-gamma log(#paths)``).
     """
-    if not isinstance(gamma, (int, float)) or not (gamma > 0 and math.isfinite(gamma)):
-        raise ValueError(f"gamma must be a finite number > 0; given {gamma!r}")
-    a, b = _check_pair(reference, observed)
-    batch = a.shape[:-2]
-    C = pairwise_cost(a, b, squared=True)  # (..., r, v)
-    out = _SoftDTW.apply(C.reshape((-1,) + C.shape[-2:]), float(gamma))
-    return out.reshape(batch)
+    a, b, C, g, s = _soft_inputs(reference, observed, gamma)
+    out = _SoftDTW.apply(C, g)
+    if s is None and not bool(torch.isfinite(out.detach()).all()):
+        raise ValueError(f"the soft-DTW value overflows {out.dtype} (gamma = {g:g}; about -gamma log(#paths))")
+    return _unscale(out, s, True, "soft-DTW value").reshape(a.shape[:-2])
 
 
 def _soft_dtw_autograd(C: Tensor, gamma: float) -> Tensor:
@@ -378,7 +501,10 @@ def _soft_dtw_autograd(C: Tensor, gamma: float) -> Tensor:
         left = diag_prev  # R[i, j-1] on diagonal k-1 at i
         diag = torch.cat([inf, diag_prev2[:, :-1]], -1)  # R[i-1, j-1] on diagonal k-2 at i-1
         cost = C[:, (i_all - 1).clamp(0, r - 1), (j - 1).clamp(0, v - 1)]  # (B, r+1)
-        new = cost + _softmin(diag, up, left, gamma)
+        # cells off the matrix have no finite predecessor: give them zeros (masked below) so no
+        # inf - inf enters the graph (its NaN would leak into the gradient through the mask)
+        stack = torch.where(valid[:, None], torch.stack([diag, up, left], -1), torch.zeros((), dtype=C.dtype, device=C.device))
+        new = cost + _softmin(stack, gamma)
         cur = torch.where(valid, new, torch.full_like(new, float("inf")))
         diag_prev2, diag_prev = diag_prev, cur
     return diag_prev[:, r]  # R[r, v] is on diagonal r + v
@@ -392,15 +518,15 @@ def soft_phase(reference: Tensor, observed: Tensor, gamma: float = 0.1) -> Tenso
     differentiable w.r.t. both sequences: the soft counterpart of :attr:`DTWResult.phase` (which
     takes the *largest* matched reference index, eq. 9; the soft phase is the alignment's mean, so
     they differ where one observed sample matches many reference samples, e.g. at a closed end).
+
+    Raises:
+        TypeError / ValueError: as :func:`soft_dtw`.
     """
-    if not isinstance(gamma, (int, float)) or not (gamma > 0 and math.isfinite(gamma)):
-        raise ValueError(f"gamma must be a finite number > 0; given {gamma!r}")
-    a, b = _check_pair(reference, observed)
+    a, b, C, g, _ = _soft_inputs(reference, observed, gamma)
     batch, r, v = a.shape[:-2], a.shape[-2], b.shape[-2]
-    C = pairwise_cost(a, b, squared=True).reshape((-1, r, v))
     with torch.enable_grad():
         Cg = C if C.requires_grad else C.detach().requires_grad_(True)
-        val = _soft_dtw_autograd(Cg, float(gamma)).sum()
+        val = _soft_dtw_autograd(Cg, g).sum()
         (E,) = torch.autograd.grad(val, Cg, create_graph=C.requires_grad)
     t = torch.arange(r, dtype=C.dtype, device=C.device) / max(r - 1, 1)  # (r,)
     phase = (E * t[:, None]).sum(-2) / E.sum(-2).clamp_min(torch.finfo(C.dtype).tiny)

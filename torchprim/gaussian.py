@@ -25,6 +25,8 @@ import torch
 from torch import Tensor
 from torch.distributions import MultivariateNormal
 
+from ._checks import as_real, check_finite, real_number
+
 __all__ = [
     # numerics
     "NumericalWarning",
@@ -45,6 +47,9 @@ __all__ = [
     # combining Gaussians
     "product",
     "moment_match",
+    # estimation
+    "from_samples",
+    "ridge_solve",
 ]
 
 NoiseLike = Union[float, Tensor]
@@ -118,6 +123,7 @@ def psd_safe_cholesky(
     Raises:
         ValueError: non-square input, NaN/inf entries, or not positive definite even with jitter.
     """
+    a = as_real(a, name)
     _check_square(a, name)
     if not bool(torch.isfinite(a).all()):
         raise ValueError(f"{name} contains NaN or inf; expected finite entries")
@@ -168,6 +174,7 @@ def to_mvn(mean: Tensor, cov: Tensor, *, name: str = "covariance") -> Multivaria
     conditioning on a via-point with tiny noise) do not fail inside ``torch.distributions``.
     """
     L = psd_safe_cholesky(cov, name=name)
+    mean = check_finite(as_real(mean, "mean", like=L), "mean")
     mean, L = _broadcast_mean_tril(mean, L)
     return MultivariateNormal(mean, scale_tril=L, validate_args=False)
 
@@ -187,7 +194,7 @@ def _noise_matrix(noise: Optional[NoiseLike], noise_cov: Optional[Tensor], m: in
     if (noise is None) == (noise_cov is None):
         raise ValueError("give exactly one of `noise` (variances) and `noise_cov` (full covariance)")
     if noise_cov is not None:
-        noise_cov = torch.as_tensor(noise_cov, dtype=like.dtype, device=like.device)
+        noise_cov = as_real(noise_cov, "noise_cov", like=like)
         if noise_cov.dim() < 2 or noise_cov.shape[-2:] != (m, m):
             raise ValueError(f"noise_cov must be (..., {m}, {m}); given {tuple(noise_cov.shape)}")
         if not bool(torch.isfinite(noise_cov).all()):
@@ -195,7 +202,9 @@ def _noise_matrix(noise: Optional[NoiseLike], noise_cov: Optional[Tensor], m: in
         if not bool((noise_cov.diagonal(dim1=-2, dim2=-1) > 0).all()):
             raise ValueError("noise_cov must have a positive diagonal")
         return noise_cov
-    noise = torch.as_tensor(noise, dtype=like.dtype, device=like.device)
+    if isinstance(noise, (int, float, bool, complex, str)) or noise is None:
+        noise = real_number(noise, "noise", positive=True)
+    noise = as_real(noise, "noise", like=like)
     if noise.dim() > 0 and noise.shape[-1] not in (1, m):
         raise ValueError(
             f"noise must be a scalar or variances of shape (..., {m}); given {tuple(noise.shape)}"
@@ -222,12 +231,16 @@ def _innovation(
     and ``A = L^-1 H Sigma``.  Only the prior, ``H`` and ``R`` enter here, so one factorisation
     serves every observation vector ``y`` that broadcasts against it.
     """
-    if mean.dim() < 1:
-        raise ValueError(f"mean must be (..., n); given {tuple(mean.shape)}")
+    mean = as_real(mean, "mean")
+    cov = as_real(cov, "cov", like=mean)
+    if mean.dim() < 1 or mean.shape[-1] == 0:
+        raise ValueError(f"mean must be (..., n) with n >= 1; given {tuple(mean.shape)}")
     n = mean.shape[-1]
     _check_square(cov, "cov")
     if cov.shape[-1] != n:
         raise ValueError(f"cov must be (..., {n}, {n}) to match mean (..., {n}); given {tuple(cov.shape)}")
+    check_finite(mean, "mean")
+    check_finite(cov, "cov")
     if (H is None) == (index is None):
         raise ValueError("give exactly one of H (observation matrix) and index (observed entries)")
     if index is not None:
@@ -240,8 +253,9 @@ def _innovation(
         HS = cov[..., index, :]  # (..., m, n)
         HSHt = HS[..., index]  # (..., m, m)
     else:
-        if H.dim() < 2 or H.shape[-1] != n:
-            raise ValueError(f"H must be (..., m, {n}); given {tuple(H.shape)}")
+        H = check_finite(as_real(H, "H", like=mean), "H")
+        if H.dim() < 2 or H.shape[-1] != n or H.shape[-2] == 0:
+            raise ValueError(f"H must be (..., m >= 1, {n}); given {tuple(H.shape)}")
         Hmu = (H @ mean.unsqueeze(-1)).squeeze(-1)  # (..., m)
         HS = H @ cov  # (..., m, n)
         HSHt = HS @ H.transpose(-1, -2)  # (..., m, m)
@@ -299,7 +313,7 @@ def _solve_lower_vec(L: Tensor, r: Tensor) -> Tensor:
 def _whiten(Hmu: Tensor, L: Tensor, y) -> Tuple[Tensor, Tensor]:
     """``white = L^-1 (y - H mu)`` ``(..., m)`` and ``log N(y; H mu, L L^T)`` ``(...)``."""
     m = Hmu.shape[-1]
-    y = torch.as_tensor(y, dtype=Hmu.dtype, device=Hmu.device)
+    y = as_real(y, "observation y", like=Hmu)
     if y.dim() < 1 or y.shape[-1] != m:
         raise ValueError(f"observation y must be (..., {m}); given {tuple(y.shape)}")
     if not bool(torch.isfinite(y).all()):
@@ -353,6 +367,8 @@ def condition_with_evidence(
     Raises:
         ValueError: mismatched shapes, NaN/inf, indices out of range, non-positive noise.
     """
+    mean = as_real(mean, "mean")
+    cov = as_real(cov, "cov", like=mean)
     Hmu, L, A = _innovation(mean, cov, H, index, noise, noise_cov)
     white, log_ev = _whiten(Hmu, L, y)  # (..., m) L^-1 (y - H mu), (...)
     # white (..., 1, m) @ A (..., m, n): a row-vector product, so a shared A is not copied per y
@@ -419,10 +435,13 @@ def lowrank_marginal_log_likelihood(mean: Tensor, scale_tril: Tensor, y: Tensor,
     Returns:
         ``(...)`` log-densities, equal to :func:`marginal_log_likelihood` with ``noise``.
     """
-    r = torch.as_tensor(noise, dtype=mean.dtype, device=mean.device)
-    if not bool((r > 0).all()):
-        raise ValueError("lowrank_marginal_log_likelihood needs noise variances > 0 (use marginal_log_likelihood)")
-    y = torch.as_tensor(y, dtype=mean.dtype, device=mean.device)
+    mean = check_finite(as_real(mean, "mean"), "mean")
+    scale_tril = as_real(scale_tril, "scale_tril", like=mean)
+    H = as_real(H, "H", like=mean)
+    r = as_real(noise, "noise", like=mean)
+    if not bool((r > 0).all() & torch.isfinite(r).all()):
+        raise ValueError("lowrank_marginal_log_likelihood needs finite noise variances > 0 (use marginal_log_likelihood)")
+    y = as_real(y, "observation y", like=mean)
     if y.shape[-1] != H.shape[-2] or r.shape[-1] != H.shape[-2] or mean.shape[-1] != H.shape[-1]:
         raise ValueError(f"need y (..., m), H (..., m, n), noise (..., m), mean (..., n); given {tuple(y.shape)}, "
                          f"{tuple(H.shape)}, {tuple(r.shape)}, {tuple(mean.shape)}")
@@ -477,6 +496,10 @@ def conditional_factors(mean: Tensor, cov: Tensor, in_dims, out_dims=None) -> Co
     ``out_dims`` defaults to the dimensions not in ``in_dims``.  Raises ``ValueError`` on
     out-of-range, repeated or overlapping indices.
     """
+    mean = check_finite(as_real(mean, "mean"), "mean")
+    cov = as_real(cov, "cov", like=mean)
+    if mean.dim() < 1:
+        raise ValueError(f"mean must be (..., n); given a scalar")
     n = mean.shape[-1]
     _check_square(cov, "cov")
     if cov.shape[-1] != n:
@@ -540,6 +563,9 @@ def conditional(
 
 
 def _check_stack(means: Tensor, covs: Tensor, what: str) -> Tuple[int, int]:
+    if not torch.is_tensor(means) or not torch.is_tensor(covs) or not means.is_floating_point():
+        raise TypeError(f"{what}: means and covs must be real float tensors (checked by the caller)")
+    check_finite(means, f"{what}: means")
     if means.dim() < 2:
         raise ValueError(f"{what}: means must be (..., K, n); given {tuple(means.shape)}")
     k, n = means.shape[-2:]
@@ -576,13 +602,15 @@ def product(means: Tensor, covs: Tensor, weights: Optional[Tensor] = None) -> Tu
     Raises:
         ValueError: shape mismatch, negative / all-zero weights, or a singular total precision.
     """
+    means = as_real(means, "means")
+    covs = as_real(covs, "covs", like=means)
     k, n = _check_stack(means, covs, "product")
     L = psd_safe_cholesky(covs, name="component covariance")  # (..., K, n, n)
     eye = torch.eye(n, dtype=means.dtype, device=means.device)
     prec = torch.cholesky_solve(eye.expand(L.shape), L)  # (..., K, n, n) Sigma_k^-1
     eta = torch.cholesky_solve(means.unsqueeze(-1), L).squeeze(-1)  # (..., K, n) Sigma_k^-1 mu_k
     if weights is not None:
-        weights = torch.as_tensor(weights, dtype=means.dtype, device=means.device)
+        weights = as_real(weights, "weights", like=means)
         _check_weights(weights, k, "product")
         prec = prec * weights[..., None, None]
         eta = eta * weights[..., None]
@@ -608,8 +636,10 @@ def moment_match(weights: Tensor, means: Tensor, covs: Tensor) -> Tuple[Tensor, 
     Returns:
         ``(mean (..., n), cov (..., n, n))``.
     """
+    means = as_real(means, "means")
+    covs = as_real(covs, "covs", like=means)
     k, _ = _check_stack(means, covs, "moment_match")
-    weights = torch.as_tensor(weights, dtype=means.dtype, device=means.device)
+    weights = as_real(weights, "weights", like=means)
     _check_weights(weights, k, "moment_match")
     w = weights / weights.sum(-1, keepdim=True)  # (..., K)
     # contractions over K as (batched) matrix products: no (..., K, n, n) temporaries, and a shared
@@ -619,3 +649,75 @@ def moment_match(weights: Tensor, means: Tensor, covs: Tensor) -> Tuple[Tensor, 
     spread = torch.einsum("...ki,...kj->...ij", w.unsqueeze(-1) * d, d)  # (..., n, n)
     cov = torch.einsum("...k,...kij->...ij", w, covs) + spread  # (..., n, n)
     return mean, symmetrize(cov)
+
+
+# ----------------------------------------------------------------------------------------------
+# Estimation: a Gaussian from samples, ridge least squares
+# ----------------------------------------------------------------------------------------------
+
+
+def from_samples(samples: Tensor, cov_reg: float = 0.0, *, name: str = "weight covariance") -> Tuple[Tensor, Tensor]:
+    """Gaussian of per-demonstration parameter vectors: ``(mean (..., n), scale_tril (..., n, n))``.
+
+    ``mean`` is the sample mean and the covariance the unbiased sample covariance ``S`` plus
+    ``cov_reg * s * I``.  The regulariser is **relative**: ``s`` is the mean of ``diag(S)`` (the data's
+    own variance scale, so data in metres and in micrometres get the same relative regularisation),
+    falling back to the mean square of the samples, then to 1, when the samples do not vary.  A
+    positive ``cov_reg`` below ``10 eps`` of the dtype is raised to it (it would vanish in rounding).
+    This is the one place where the ProMP-family models (paper 000 / 001 / 004) turn per-demo
+    weights into ``N(mu_w, Sigma_w)``.
+
+    Args:
+        samples: ``(..., B, n)``, ``B >= 2``.
+        cov_reg: relative regulariser ``>= 0``; with ``cov_reg = 0`` at least ``n + 1`` samples are
+            required (the sample covariance of fewer is singular).
+
+    Raises:
+        ValueError: fewer than 2 samples, or ``cov_reg = 0`` with ``B <= n``.
+    """
+    samples = check_finite(as_real(samples, "samples"), "samples")
+    cov_reg = real_number(cov_reg, "cov_reg", nonnegative=True)
+    if samples.dim() < 2:
+        raise ValueError(f"samples must be (..., B, n); given {tuple(samples.shape)}")
+    b, n = samples.shape[-2:]
+    if b < 2:
+        raise ValueError(f"a covariance needs >= 2 demonstrations; given {b}")
+    if cov_reg == 0 and b <= n:
+        raise ValueError(
+            f"a full covariance of {n} parameters without regularisation needs >= {n + 1} demonstrations; "
+            f"given {b}. Set cov_reg > 0."
+        )
+    mean = samples.mean(-2)  # (..., n)
+    c = samples - mean.unsqueeze(-2)  # (..., B, n)
+    cov = c.transpose(-1, -2) @ c / (b - 1)  # (..., n, n) unbiased sample covariance
+    if cov_reg > 0:
+        tiny = torch.finfo(samples.dtype).tiny
+        scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1)  # (...,) the data's variance scale
+        ms = samples.pow(2).mean((-2, -1))
+        scale = torch.where(scale > tiny, scale, torch.where(ms > tiny, ms, torch.ones_like(ms)))
+        eye = torch.eye(n, dtype=samples.dtype, device=samples.device)
+        # a regulariser below the dtype's resolution cannot make S positive definite (float32: 1e-8 of
+        # the scale vanishes in rounding), so it is raised to 10 eps of the dtype
+        reg = max(float(cov_reg), 10.0 * torch.finfo(samples.dtype).eps)
+        cov = cov + (reg * scale)[..., None, None] * eye
+    return mean, psd_safe_cholesky(cov, name=name)
+
+
+def ridge_solve(gram: Tensor, rhs: Tensor, ridge: float = 0.0, *, name: str = "Gram matrix") -> Tensor:
+    """``(G + ridge I)^-1 B`` through a Cholesky factor: ``gram (..., n, n)``, ``rhs (..., n, k) -> (..., n, k)``.
+
+    The one ridge least-squares solve of torchprim (ProMP / model-free weights, DMP imitation):
+    ``gram = X^T X`` and ``rhs = X^T Y`` of a design ``X``.  ``ridge`` is absolute: the designs are
+    built from normalised bases, so ``gram`` has a fixed scale whatever the data's units.
+    """
+    gram = as_real(gram, "gram")
+    rhs = as_real(rhs, "rhs", like=gram)
+    ridge = real_number(ridge, "ridge", nonnegative=True)
+    _check_square(gram, name)
+    n = gram.shape[-1]
+    if rhs.dim() < 2 or rhs.shape[-2] != n:
+        raise ValueError(f"rhs must be (..., {n}, k) to match the {name}; given {tuple(rhs.shape)}")
+    if ridge:
+        gram = gram + ridge * torch.eye(n, dtype=gram.dtype, device=gram.device)
+    L = psd_safe_cholesky(gram, name=name)  # (..., n, n)
+    return torch.cholesky_solve(rhs, L)  # (..., n, k)

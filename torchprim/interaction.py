@@ -17,6 +17,7 @@ per demo (eq. 12; ``T_i`` the duration), ``p(alpha)`` Gaussian, samples ``alpha_
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import NamedTuple, Optional, Sequence, Tuple
 
@@ -25,7 +26,8 @@ from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
 from . import gaussian as G
-from ._state import BatchedState
+from ._checks import as_real, check_generator, positive_int, real_number
+from ._state import BatchedState, GaussianState
 from .mixture import GaussianMixture, ModelSelection, select_n_components
 from .promp import ProMP, _check_broadcast, _pad_demos
 
@@ -40,7 +42,7 @@ __all__ = [
 AGENTS = ("observed", "controlled")
 
 
-class InteractionProMP(BatchedState):
+class InteractionProMP(GaussianState):
     """One ProMP over an observed and a controlled agent (paper 001 eq. 3).
 
     Args:
@@ -48,7 +50,7 @@ class InteractionProMP(BatchedState):
         n_basis: bases of the observed agent; n_basis_controlled: of the controlled one (default the same).
         width, margin: basis settings (shared).
         ridge: per-demo least-squares ridge.
-        cov_reg: added to the diagonal of the weight covariance (see :class:`ProMP`).
+        cov_reg: relative regulariser of the weight covariance (see :class:`ProMP`).
 
     State (buffers): ``mean (..., W)``, ``scale_tril (..., W, W)`` with
     ``W = n_observed N_o + n_controlled N_c`` (observed block first), ``noise_var (..., n_o + n_c)``,
@@ -61,15 +63,13 @@ class InteractionProMP(BatchedState):
                  width: Optional[float] = None, margin: float = 0.0, ridge: float = 1e-6, cov_reg: float = 1e-6,
                  dtype: Optional[torch.dtype] = None) -> None:
         super().__init__()
-        n_basis_controlled = n_basis if n_basis_controlled is None else n_basis_controlled
+        n_basis_controlled = n_basis if n_basis_controlled is None else positive_int(n_basis_controlled, "n_basis_controlled")
         self.observed = ProMP(n_observed, n_basis, width=width, margin=margin, ridge=ridge, cov_reg=cov_reg, dtype=dtype)
         self.controlled = ProMP(n_controlled, n_basis_controlled, ridge=ridge, cov_reg=cov_reg, dtype=dtype,
                                 margin=margin, width=None if n_basis_controlled != n_basis else width)
         self.cov_reg = float(cov_reg)
-        dtype = dtype or torch.get_default_dtype()
-        W = self.n_weights
-        self.register_buffer("mean", torch.zeros(W, dtype=dtype))
-        self.register_buffer("scale_tril", torch.eye(W, dtype=dtype))
+        self._init_gaussian(self.n_weights, dtype)
+        dtype = self.mean.dtype
         self.register_buffer("noise_var", torch.full((n_observed + n_controlled,), 1e-6, dtype=dtype))
         # p(alpha) is unknown (NaN) until a fit with dt
         self.register_buffer("alpha_mean", torch.full((), float("nan"), dtype=dtype))
@@ -85,23 +85,6 @@ class InteractionProMP(BatchedState):
     def n_weights(self) -> int:
         return self.observed.n_weights + self.controlled.n_weights
 
-    @property
-    def batch_shape(self) -> torch.Size:
-        return torch.broadcast_shapes(self.mean.shape[:-1], self.scale_tril.shape[:-2])
-
-    @property
-    def covariance(self) -> Tensor:
-        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
-
-
-    def _derived(self, mean: Tensor, scale_tril: Tensor) -> "InteractionProMP":
-        p = type(self).__new__(type(self))
-        nn.Module.__init__(p)
-        p.observed, p.controlled, p.cov_reg = self.observed, self.controlled, self.cov_reg
-        for name, value in (("mean", mean), ("scale_tril", scale_tril), ("noise_var", self.noise_var),
-                            ("alpha_mean", self.alpha_mean), ("alpha_std", self.alpha_std)):
-            p.register_buffer(name, value)
-        return p
 
     def agent(self, name: str) -> ProMP:
         """The weight distribution of one agent as a :class:`ProMP` (``"observed"`` / ``"controlled"``)."""
@@ -112,18 +95,19 @@ class InteractionProMP(BatchedState):
         base = self.observed if name == "observed" else self.controlled
         d = self.observed.n_dof
         nv = self.noise_var[..., :d] if name == "observed" else self.noise_var[..., d:]
-        cov = self.covariance[..., sl, sl]
-        p = base._derived(self.mean[..., sl], G.psd_safe_cholesky(cov, name=f"{name} weight covariance"))
-        p.noise_var = nv
-        return p
+        # the block's factor: for the observed (leading) block it is the leading block of L itself
+        L = self.scale_tril[..., sl, sl] if name == "observed" else G.psd_safe_cholesky(
+            self.covariance[..., sl, sl], name=f"{name} weight covariance")
+        return base._derived(self.mean[..., sl], L, noise_var=nv)
 
     # ------------------------------------------------------------------ learning
 
-    def demo_weights(self, observed, controlled) -> Tensor:
+    def demo_weights(self, observed, controlled, *, dt=None) -> Tensor:
         """Stacked per-demo weights ``(B, W)`` (observed block first) from paired demos.
 
         ``observed``: ``(B, T, n_o)`` or a list of ``(T_i, n_o)``; ``controlled`` likewise with the
-        same lengths (recorded together).
+        same lengths (recorded together).  ``dt`` is accepted for the protocol's sake and unused (the
+        phase of a sample is its index fraction).
         """
         wo, _ = self.observed._least_squares(observed, None, None)
         wc, _ = self.controlled._least_squares(controlled, None, None)
@@ -131,38 +115,38 @@ class InteractionProMP(BatchedState):
             raise ValueError(f"need as many observed as controlled demos; given {wo.shape[0]} and {wc.shape[0]}")
         return torch.cat([wo, wc.to(wo)], -1)
 
-    def fit(self, observed, controlled, dt: Optional[float] = None) -> "InteractionProMP":
+    def fit(self, observed, controlled, *, dt: Optional[float] = None, differentiable: bool = False) -> "InteractionProMP":
         """Fit the joint weight Gaussian from paired demos; returns ``self``.
 
-        With ``dt`` the demos' phase speeds ``alpha_i = 1 / ((T_i - 1) dt)`` give ``p(alpha)``
-        (paper 001 eq. 12) for :func:`estimate_speed`.
+        Args:
+            observed: ``(B, T, n_o)`` or a list of ``(T_i, n_o)``.
+            controlled: ``(B, T, n_c)`` or a list of ``(T_i, n_c)`` with the same lengths.
+            dt: sample period; with it the demos' phase speeds ``alpha_i = 1 / ((T_i - 1) dt)`` give
+                ``p(alpha)`` (paper 001 eq. 12) for :func:`estimate_speed`.
+            differentiable: keep the fit on the autograd tape.
+
+        The model takes the demos' dtype and device; a fit that raises leaves it unchanged.
         """
+        dt = real_number(dt, "dt", positive=True, allow_none=True)
         _, _, lo = _pad_demos(observed, self.observed.n_dof, "observed")
         _, _, lc = _pad_demos(controlled, self.controlled.n_dof, "controlled")
         if lo.shape != lc.shape or not torch.equal(lo, lc.to(lo.device)):
             raise ValueError(f"observed and controlled demos must pair up with equal lengths; given {lo.tolist()} and {lc.tolist()}")
-        with torch.no_grad():
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
             wo, nvo = self.observed._least_squares(observed, None, None)
             wc, nvc = self.controlled._least_squares(controlled, None, None)
             W = torch.cat([wo, wc.to(wo)], -1)  # (B, W)
+            mean, L = self._gaussian_of(W)
             b = W.shape[0]
-            if b < 2:
-                raise ValueError(f"fit needs >= 2 demonstrations; given {b}")
-            if self.cov_reg == 0 and b <= self.n_weights:
-                raise ValueError(f"a full covariance of {self.n_weights} weights without regularisation needs >= "
-                                 f"{self.n_weights + 1} demonstrations; given {b}. Set cov_reg > 0.")
-            mean = W.mean(0)
-            Wc = W - mean
-            cov = Wc.T @ Wc / (b - 1) + self.cov_reg * torch.eye(W.shape[1], dtype=W.dtype, device=W.device)
-            floor = torch.finfo(W.dtype).eps
-            self.mean, self.scale_tril = mean, G.psd_safe_cholesky(cov, name="weight covariance")
-            self.noise_var = torch.cat([nvo, nvc.to(nvo)]).clamp_min(floor)
             if dt is not None:
-                if not (dt > 0 and math.isfinite(dt)):
-                    raise ValueError(f"dt must be finite and > 0; given {dt}")
-                alpha = 1.0 / ((lo.to(W.dtype) - 1.0) * dt)  # (B,) paper 001 eq. 12 with Z = 1
-                self.alpha_mean = alpha.mean()
-                self.alpha_std = alpha.std() if b > 1 else torch.zeros((), dtype=W.dtype)
+                alpha = 1.0 / ((lo.to(W) - 1.0) * dt)  # (B,) paper 001 eq. 12 with Z = 1
+                a_mean, a_std = alpha.mean(), alpha.std()
+            else:
+                a_mean = a_std = torch.full((), float("nan"), dtype=W.dtype, device=W.device)
+        self._adopt(W)
+        self.mean, self.scale_tril = mean, L
+        self.noise_var = torch.cat([nvo, nvc.to(nvo)])
+        self.alpha_mean, self.alpha_std = a_mean, a_std
         return self
 
     # ------------------------------------------------------------------ conditioning
@@ -175,16 +159,16 @@ class InteractionProMP(BatchedState):
 
     def _obs(self, z_obs, observed, noise, dofs):
         d = self.observed._check_dofs(dofs)
-        y = torch.as_tensor(observed, dtype=self.mean.dtype, device=self.mean.device)
+        y = as_real(observed, "observed", like=self.mean)
         if y.dim() < 2 or y.shape[-1] != d.numel():
             raise ValueError(f"observed must be (..., T_obs, {d.numel()}) for dofs {d.tolist()}; given {tuple(y.shape)}")
-        z = torch.as_tensor(z_obs, dtype=self.mean.dtype, device=self.mean.device)
+        z = as_real(z_obs, "z_obs", like=self.mean)
         if z.dim() < 1 or z.shape[-1] != y.shape[-2]:
             raise ValueError(f"z_obs must be (..., {y.shape[-2]}) to match observed; given {tuple(z.shape)}")
         batch = _check_broadcast(self.batch_shape, y.shape[:-2], "observed (..., T_obs, C)")
         _check_broadcast(batch, z.shape[:-1], "z_obs (..., T_obs)")
         H = self.observation_matrix(z, d)  # (..., m, W)
-        nz = torch.as_tensor(noise, dtype=self.mean.dtype, device=self.mean.device)
+        nz = as_real(noise, "noise", like=self.mean)
         try:
             nz = nz.expand(nz.shape[:-2] + y.shape[-2:]) if nz.dim() >= 2 else nz.expand(y.shape[-2:])
         except RuntimeError:
@@ -193,7 +177,9 @@ class InteractionProMP(BatchedState):
         return H, y.flatten(-2), nz.flatten(-2)
 
     def condition_with_evidence(self, z_obs, observed, noise=1e-4, dofs=None) -> Tuple["InteractionProMP", Tensor]:
-        """Posterior InteractionProMP and ``log p(D)`` ``(...)`` (the evidence used by mixtures and speed)."""
+        """Posterior InteractionProMP and ``log p(D)`` ``(...)`` (the evidence used by mixtures and speed).
+
+        Arguments as :meth:`condition`."""
         H, y, nz = self._obs(z_obs, observed, noise, dofs)
         mean, cov, log_ev = G.condition_with_evidence(self.mean, self.covariance, y, H=H, noise=nz)
         return self._derived(mean, G.psd_safe_cholesky(cov, name="posterior weight covariance")), log_ev
@@ -265,13 +251,18 @@ class MixturePrediction(NamedTuple):
 
     def mixture_marginal(self, z: Tensor, agent: str = "controlled") -> MultivariateNormal:
         """The full posterior mixture read out at ``z``, moment-matched per step (``batch (..., T)``)."""
-        m = self.components.marginal(z, agent)  # batch (..., K, T)
-        w = self.responsibilities.unsqueeze(-1).expand(m.mean.shape[:-1]).movedim(-2, -1)  # (..., T, K)
-        mean, cov = G.moment_match(w, m.mean.movedim(-3, -2), m.covariance_matrix.movedim(-4, -3))
-        return G.to_mvn(mean, cov)
+        return _mixture_marginal(self.components, self.responsibilities, z, agent)
 
 
-class MixtureInteractionProMP(nn.Module):
+def _mixture_marginal(components: InteractionProMP, weights: Tensor, z: Tensor, agent: str) -> MultivariateNormal:
+    """Per-step moments of ``sum_k w_k p_k(y_t)`` (paper 001 eqs. 15-16): components batch ``(..., K)``."""
+    m = components.marginal(z, agent)  # batch (..., K, T)
+    w = weights.unsqueeze(-1).expand(m.mean.shape[:-1]).movedim(-2, -1)  # (..., T, K)
+    mean, cov = G.moment_match(w, m.mean.movedim(-3, -2), m.covariance_matrix.movedim(-4, -3))
+    return G.to_mvn(mean, cov)
+
+
+class MixtureInteractionProMP(BatchedState):
     """A Gaussian mixture over stacked interaction weights (paper 001 eqs. 4-11).
 
     Args:
@@ -304,26 +295,38 @@ class MixtureInteractionProMP(nn.Module):
         """The components as a batch ``(K,)`` of InteractionProMPs."""
         return self.base._derived(self.gmm.means, self.gmm.scale_tril)
 
-    def fit(self, observed, controlled, dt: Optional[float] = None, *, n_components=None, criterion: str = "loo",
+    def fit(self, observed, controlled, *, dt: Optional[float] = None, candidates=None, criterion: str = "loo",
             generator: Optional[torch.Generator] = None) -> "MixtureInteractionProMP":
         """EM with k-means++ initialisation on unlabeled demos; returns ``self``.
 
         Args:
-            n_components: ``None`` (keep ``K``), or candidates (e.g. ``range(1, 6)``) to choose from by
-                ``criterion`` = ``"loo"`` (leave-one-out log-likelihood, paper 001) or ``"bic"`` / ``"aic"``;
-                the choice is kept in :attr:`selection`.
+            observed, controlled, dt: as :meth:`InteractionProMP.fit`.
+            candidates: ``None`` (keep ``K = n_components``), or candidate ``K`` values (e.g.
+                ``range(1, 6)``) to choose from by ``criterion`` = ``"loo"`` (leave-one-out
+                log-likelihood, paper 001) or ``"bic"`` / ``"aic"``; the choice is kept in
+                :attr:`selection`.
+            generator: seeds the k-means++ initialisation.
+
+        The model takes the demos' dtype and device; a fit that raises leaves it unchanged.
         """
+        check_generator(generator)
+        if candidates is not None and (isinstance(candidates, (str, bytes)) or not hasattr(candidates, "__iter__")):
+            raise TypeError(f"candidates must be a sequence of ints (e.g. range(1, 6)) or None; given {candidates!r}")
+        base = copy.deepcopy(self.base)
         with torch.no_grad():
-            self.base.fit(observed, controlled, dt)  # noise, alpha statistics (its Gaussian is the K = 1 model)
-            W = self.base.demo_weights(observed, controlled)  # (B, W)
-            reg = self.reg_covar * float(W.var(0).mean().clamp_min(torch.finfo(W.dtype).tiny))
-            if n_components is not None:
-                cands = [int(c) for c in n_components]
-                self.selection = select_n_components(W, cands, criterion, generator=generator, reg_covar=reg,
-                                                     **self.gmm_kwargs)
-                self.n_components = int(self.selection.best)
-            self.gmm = GaussianMixture(self.n_components, W.shape[-1], dtype=W.dtype, reg_covar=reg, **self.gmm_kwargs)
-            self.gmm.fit(W, generator=generator)
+            base.fit(observed, controlled, dt=dt)  # noise, alpha statistics (its Gaussian is the K = 1 model)
+            W = base.demo_weights(observed, controlled)  # (B, W)
+            # reg_covar is relative to the mean (unbiased) variance of the demo weights, one scale for every
+            # candidate and leave-one-out fold (the mixture's own default would rescale per fold)
+            scale = float(W.var(0).mean().clamp_min(torch.finfo(W.dtype).tiny))
+            selection, k = None, self.n_components
+            if candidates is not None:
+                selection = select_n_components(W, list(candidates), criterion, generator=generator,
+                                                reg_covar=self.reg_covar, reg_scale=scale, **self.gmm_kwargs)
+                k = int(selection.best)
+            gmm = GaussianMixture(k, W.shape[-1], dtype=W.dtype, reg_covar=self.reg_covar, **self.gmm_kwargs)
+            gmm.fit(W, generator=generator, reg_scale=scale)
+        self.base, self.gmm, self.selection, self.n_components = base, gmm, selection, k
         return self
 
     def cluster_posterior(self, z_obs, observed, noise=1e-4, dofs=None) -> Tuple[Tensor, Tensor]:
@@ -337,12 +340,60 @@ class MixtureInteractionProMP(nn.Module):
         ``observed (..., T_obs, C)``; everything is batched over the leading dims (one call).
         """
         comps = self.components
-        y = torch.as_tensor(observed, dtype=comps.mean.dtype)
-        zz = torch.as_tensor(z_obs, dtype=comps.mean.dtype)
+        y = as_real(observed, "observed", like=comps.mean)
+        zz = as_real(z_obs, "z_obs", like=comps.mean)
+        if y.dim() < 2:
+            raise ValueError(f"observed must be (..., T_obs, C); given {tuple(y.shape)}")
         post, log_ev = comps.condition_with_evidence(zz.unsqueeze(-2) if zz.dim() > 1 else zz, y.unsqueeze(-3), noise, dofs)
-        log_post = log_ev + self.gmm.weights.clamp_min(torch.finfo(log_ev.dtype).tiny).log()  # (..., K)
+        log_post = log_ev + self.gmm.mixing_weights.clamp_min(torch.finfo(log_ev.dtype).tiny).log()  # (..., K)
         resp = G.softmax(log_post)
         return MixturePrediction(resp, resp.argmax(-1), post, log_ev)
+
+    def condition_with_evidence(self, z_obs, observed, noise=1e-4, dofs=None) -> Tuple["MixtureInteractionProMP", Tensor]:
+        """The posterior mixture (see :meth:`condition`) and ``log p(D) = log sum_k pi_k p(D | k)`` ``(...)``."""
+        pred = self.predict(z_obs, observed, noise, dofs)
+        comps = pred.components
+        # the posterior mixture p(w | D) = sum_k p(k | D) N(w; mu_k|D, Sigma_k|D): the components' factor is
+        # shared across observation sets ((K, W, W)), the mixture's batch dims come from the weights and means
+        gmm = self.gmm._shallow_copy(mixing=pred.responsibilities, loc=comps.mean, scale_tril=comps.scale_tril)
+        post = self._shallow_copy()
+        post._modules["gmm"] = gmm
+        log_prior = self.gmm.mixing_weights.clamp_min(torch.finfo(pred.log_evidence.dtype).tiny).log()
+        return post, torch.logsumexp(pred.log_evidence + log_prior, -1)
+
+    def condition(self, z_obs, observed, noise=1e-4, dofs=None) -> "MixtureInteractionProMP":
+        """``p(w | D) = sum_k p(k | D) N(w; mu_k|D, Sigma_k|D)`` (paper 001 eqs. 9-11) as a mixture model.
+
+        Args as :meth:`predict`.  The result's :attr:`gmm` has the cluster posterior ``p(k | D)`` as its
+        mixing weights and the conditioned components; its batch dims are the observations'.
+        """
+        return self.condition_with_evidence(z_obs, observed, noise, dofs)[0]
+
+    def marginal(self, z: Tensor, agent: str = "controlled") -> MultivariateNormal:
+        """Per-step moment-matched marginal of one agent under the mixture: batch ``batch_shape + (T,)``."""
+        return _mixture_marginal(self.components, self.gmm.mixing_weights, z, agent)
+
+    def mean_trajectory(self, z: Tensor, agent: str = "controlled") -> Tensor:
+        """Mixture mean trajectory of one agent ``(..., T, C)``: ``sum_k pi_k m_k(t)``."""
+        m = self.components.mean_trajectory(z, agent)  # (..., K, T, C)
+        return torch.einsum("...k,...ktc->...tc", self.gmm.mixing_weights.to(m), m)
+
+    def sample(self, n: int, z: Tensor, agent: str = "controlled", *, generator: Optional[torch.Generator] = None) -> Tensor:
+        """Trajectories of one agent from weights drawn from the mixture: ``(n, ...batch, T, C)``."""
+        w = self.gmm.sample(n, generator=generator)  # (n, ..., W)
+        promp = self.base.agent(agent)
+        sl = slice(0, self.base.n_observed_weights) if agent == "observed" else slice(self.base.n_observed_weights, None)
+        H = promp.features(z)  # (..., T*C, W_agent)
+        y = (H @ w[..., sl].unsqueeze(-1)).squeeze(-1)  # (n, ..., T*C)
+        return y.reshape(y.shape[:-1] + (-1, promp.n_dof))  # (n, ..., T, C)
+
+    def log_prob(self, observed, controlled) -> Tensor:
+        """``log p(w_i)`` under the mixture of each demonstration's stacked weights ``(B,)``."""
+        return self.gmm.log_prob(self.base.demo_weights(observed, controlled))
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.gmm.batch_shape
 
 
 # ----------------------------------------------------------------------------------------------
@@ -401,24 +452,31 @@ def estimate_speed(
     Returns:
         :class:`SpeedEstimate`.
     """
+    if not isinstance(model, InteractionProMP):
+        raise TypeError(f"model must be an InteractionProMP; given a {type(model).__name__}")
     dtype, device = model.mean.dtype, model.mean.device
-    am = float(model.alpha_mean) if alpha_mean is None else float(alpha_mean)
-    sd = float(model.alpha_std) if alpha_std is None else float(alpha_std)
+    am = float(model.alpha_mean) if alpha_mean is None else real_number(alpha_mean, "alpha_mean", finite=False)
+    sd = float(model.alpha_std) if alpha_std is None else real_number(alpha_std, "alpha_std", finite=False)
     if not (am > 0 and math.isfinite(am)) or not (sd >= 0 and math.isfinite(sd)):
         raise ValueError(f"p(alpha) needs alpha_mean > 0 and alpha_std >= 0; given {am}, {sd} (fit with dt, or pass them)")
-    if not isinstance(n_samples, int) or n_samples < 1:
-        raise ValueError(f"n_samples must be a positive int; given {n_samples!r}")
+    n_samples = positive_int(n_samples, "n_samples")
+    check_generator(generator)
     if generator is None:
         u = (torch.arange(n_samples, dtype=dtype, device=device) + 0.5) / n_samples
         eps = math.sqrt(2.0) * torch.erfinv(2 * u - 1)  # standard-normal quantiles
     else:
         eps = torch.randn(n_samples, generator=generator, dtype=dtype).to(device)
     alphas = (am + sd * eps).clamp_min(1e-3 * am)  # (J,)
-    t_obs = torch.as_tensor(t_obs, dtype=dtype, device=device)
-    t_query = torch.as_tensor(t_query, dtype=dtype, device=device)
-    if t_obs.dim() != 1 or t_query.dim() != 1 or not bool((t_obs >= 0).all()):
-        raise ValueError(f"t_obs and t_query must be 1-D times >= 0; given {tuple(t_obs.shape)}, {tuple(t_query.shape)}")
-    y = torch.as_tensor(observed, dtype=dtype, device=device)
+    t_obs = as_real(t_obs, "t_obs", like=model.mean)
+    t_query = as_real(t_query, "t_query", like=model.mean)
+    if t_obs.dim() != 1 or t_query.dim() != 1 or t_obs.numel() == 0 or t_query.numel() == 0:
+        raise ValueError(f"t_obs and t_query must be non-empty 1-D times; given shapes {tuple(t_obs.shape)}, "
+                         f"{tuple(t_query.shape)}")
+    if not bool(torch.isfinite(t_obs).all() & (t_obs >= 0).all()) or not bool(torch.isfinite(t_query).all() & (t_query >= 0).all()):
+        raise ValueError("t_obs and t_query must be finite times >= 0 (seconds from the movement's start)")
+    y = as_real(observed, "observed", like=model.mean)
+    if y.dim() < 2 or y.shape[-2] != t_obs.shape[0]:
+        raise ValueError(f"observed must be (..., T_obs = {t_obs.shape[0]}, C) to match t_obs; given {tuple(y.shape)}")
     z_obs = (alphas[:, None] * t_obs).clamp(0.0, 1.0)  # (J, T_obs)  z = alpha t (eq. 12)
     post, log_ev = model.condition_with_evidence(z_obs, y.unsqueeze(-3), noise, dofs)  # batch (..., J)
     w = G.softmax(log_ev)  # (..., J) p(alpha_j | D), eq. 14

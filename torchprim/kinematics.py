@@ -21,6 +21,8 @@ from typing import NamedTuple, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor
 
+from ._checks import FLOAT_DTYPES, as_real, check_finite, check_flag, describe, positive_int, real_number
+
 __all__ = ["Kinematics", "IKResult", "rotation_error"]
 
 _PATCHED = False
@@ -138,7 +140,24 @@ def _without_sites(xml: str, keep=()) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def _chain_dtype(dtype) -> torch.dtype:
+    if not isinstance(dtype, torch.dtype) or dtype not in FLOAT_DTYPES:
+        raise TypeError(f"dtype must be torch.float32 or torch.float64; given "
+                        f"{dtype if isinstance(dtype, torch.dtype) else describe(dtype)}")
+    return dtype
+
+
+def _name(x, name: str, allow_none: bool = False) -> Optional[str]:
+    if x is None and allow_none:
+        return None
+    if not isinstance(x, str):
+        raise TypeError(f"{name} must be a str (a body / site / link name); given {describe(x)}")
+    return x
+
+
 def _read(source: Union[str, os.PathLike]) -> Tuple[str, Optional[Path]]:
+    if not isinstance(source, (str, os.PathLike)):
+        raise TypeError(f"source must be a path (str / os.PathLike) or an XML string; given {describe(source)}")
     s = str(source)
     if s.lstrip().startswith("<"):
         return s, None
@@ -152,8 +171,28 @@ def rotation_error(R_target: Tensor, R: Tensor) -> Tensor:
     """Rotation vector (axis * angle, base frame) of ``R_target R^T``: ``(..., 3, 3) x2 -> (..., 3)``.
 
     The orientation error that IK drives to zero; ``angle / (2 sin angle) vee(E - E^T)`` with its
-    series near 0 and the eigen-axis near ``pi`` (where ``vee`` vanishes).
+    series near 0 and the eigen-axis near ``pi`` (where ``vee`` vanishes).  Batch dims broadcast;
+    ``R`` takes ``R_target``'s dtype.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: not ``(..., 3, 3)``, NaN / inf, batch dims that do not broadcast.
     """
+    R_target = as_real(R_target, "R_target")
+    R = as_real(R, "R", like=R_target)
+    for name, M in (("R_target", R_target), ("R", R)):
+        if M.dim() < 2 or M.shape[-2:] != (3, 3):
+            raise ValueError(f"{name} must be (..., 3, 3) rotation matrices; given {tuple(M.shape)}")
+        check_finite(M, name)
+    try:
+        torch.broadcast_shapes(R_target.shape[:-2], R.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"batch dims of R_target {tuple(R_target.shape[:-2])} and R {tuple(R.shape[:-2])} do not broadcast") from None
+    return _rotation_error(R_target, R)
+
+
+def _rotation_error(R_target: Tensor, R: Tensor) -> Tensor:
+    """:func:`rotation_error` on checked inputs (the IK loop calls it every iteration)."""
     E = R_target @ R.transpose(-1, -2)  # (..., 3, 3)
     v = torch.stack([E[..., 2, 1] - E[..., 1, 2], E[..., 0, 2] - E[..., 2, 0], E[..., 1, 0] - E[..., 0, 1]], -1)
     cos = ((E.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
@@ -185,6 +224,7 @@ class Kinematics:
 
     def __init__(self, chain, tool_offset: Optional[Tensor] = None, tool_rot: Optional[Tensor] = None,
                  dtype: torch.dtype = torch.float64, device=None) -> None:
+        dtype = _chain_dtype(dtype)
         self.chain = chain.to(dtype=dtype, device=device)
         self.dtype, self.device = dtype, device
         self.joint_names = list(self.chain.get_joint_parameter_names())
@@ -210,6 +250,7 @@ class Kinematics:
         import mujoco
         import pytorch_kinematics as pk
 
+        end, root, dtype = _name(end, "end"), _name(root, "root", allow_none=True), _chain_dtype(dtype)
         _patch_joint_type_map()
         xml, path = _read(source)
         try:
@@ -266,6 +307,7 @@ class Kinematics:
         """Chain from a URDF file or string to link ``end``."""
         import pytorch_kinematics as pk
 
+        end, root, dtype = _name(end, "end"), _name(root, "root", allow_none=True), _chain_dtype(dtype)
         xml, _ = _read(source)
         try:
             with _default_dtype(torch.float64):
@@ -276,17 +318,28 @@ class Kinematics:
 
     # ------------------------------------------------------------------ evaluation
 
-    def _q(self, q) -> Tuple[Tensor, torch.Size]:
-        q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
+    def _q(self, q, name: str = "q") -> Tuple[Tensor, torch.Size]:
+        q = as_real(q, name, dtype=self.dtype)
+        if self.device is not None:
+            q = q.to(self.device)
         if q.dim() < 1 or q.shape[-1] != self.n_joints:
-            raise ValueError(f"q must be (..., {self.n_joints}) for joints {self.joint_names}; given {tuple(q.shape)}")
+            raise ValueError(f"{name} must be (..., {self.n_joints}) for joints {self.joint_names}; given {tuple(q.shape)}")
         if not bool(torch.isfinite(q).all()):
-            raise ValueError("q contains NaN or inf")
+            raise ValueError(f"{name} contains NaN or inf")
         return q.reshape(-1, self.n_joints), q.shape[:-1]
 
     def fk(self, q: Tensor) -> Tensor:
-        """Pose of the end (body or site) in the base frame: ``(..., n) -> (..., 4, 4)``."""
+        """Pose of the end (body or site) in the base frame: ``(..., n) -> (..., 4, 4)``.
+
+        Raises:
+            TypeError: non-numeric, complex or half-precision ``q``.
+            ValueError: not ``(..., n)``, NaN / inf.
+        """
         qf, batch = self._q(q)
+        return self._fk(qf).reshape(batch + (4, 4))
+
+    def _fk(self, qf: Tensor) -> Tensor:
+        """:meth:`fk` of checked, flat ``q (B, n)`` -> ``(B, 4, 4)``."""
         T = self.chain.forward_kinematics(qf).get_matrix()  # (B, 4, 4) of the end body
         R, p = T[:, :3, :3], T[:, :3, 3]
         pos = p + (R @ self.tool_offset.unsqueeze(-1)).squeeze(-1)  # site offset on the body
@@ -295,7 +348,7 @@ class Kinematics:
         out[:, :3, :3] = rot
         out[:, :3, 3] = pos
         out[:, 3, 3] = 1.0
-        return out.reshape(batch + (4, 4))
+        return out
 
     def position(self, q: Tensor) -> Tensor:
         """End position ``(..., 3)``."""
@@ -304,8 +357,13 @@ class Kinematics:
     def jacobian(self, q: Tensor) -> Tensor:
         """Geometric Jacobian ``(..., 6, n)`` (linear rows first) of the end point in the base frame."""
         qf, batch = self._q(q)
-        J = self.chain.jacobian(qf, locations=self.tool_offset.expand(qf.shape[0], 3))  # (B, 6, n)
-        return J.reshape(batch + J.shape[-2:])
+        return self._jacobian(qf).reshape(batch + (6, self.n_joints))
+
+    def _jacobian(self, qf: Tensor) -> Tensor:
+        """:meth:`jacobian` of checked, flat ``q (B, n)`` -> ``(B, 6, n)``."""
+        if qf.shape[0] == 0:  # pytorch-kinematics cannot stack an empty batch
+            return qf.new_zeros((0, 6, self.n_joints))
+        return self.chain.jacobian(qf, locations=self.tool_offset.expand(qf.shape[0], 3))  # (B, 6, n)
 
     def ik(self, target: Tensor, q0: Optional[Tensor] = None, *, rotation: Optional[Tensor] = None,
            rot_weight: float = 0.1, max_iter: int = 200, tol: float = 1e-6,
@@ -321,17 +379,34 @@ class Kinematics:
                 (``0.1``: one radian counts like 10 cm).
             damping: ``lambda`` (metres): trades accuracy near singularities for bounded steps.
 
+            max_iter: iterations (an int >= 1); tol: convergence threshold on the task error (> 0);
+            step: step length (> 0) along the damped Newton direction.
+
         Returns:
             :class:`IKResult`; ``error`` is ``sqrt(|e_p|^2 + (rot_weight |e_r|)^2)`` with ``e_r`` the
             rotation vector of ``R_target R^T``; unreachable targets come back with ``converged = False``.
+
+        Raises:
+            TypeError: non-numeric / complex / half-precision tensors, numbers that are not numbers.
+            ValueError: shapes, NaN / inf, non-positive ``rot_weight`` / ``tol`` / ``damping`` /
+                ``step``, ``max_iter < 1``, improper rotations, or an iteration that diverges.
         """
-        target = torch.as_tensor(target, dtype=self.dtype, device=self.device)
+        target = as_real(target, "target", dtype=self.dtype)
+        if self.device is not None:
+            target = target.to(self.device)
         if target.dim() < 1 or target.shape[-1] != 3 or not bool(torch.isfinite(target).all()):
             raise ValueError(f"target must be finite (..., 3); given {tuple(target.shape)}")
-        if not (rot_weight > 0 and math.isfinite(rot_weight)):
-            raise ValueError(f"rot_weight must be finite and > 0; given {rot_weight}")
+        rot_weight = real_number(rot_weight, "rot_weight", positive=True)
+        max_iter = positive_int(max_iter, "max_iter")
+        tol = real_number(tol, "tol", positive=True)
+        # lambda > 0: J J^T + lambda^2 I must stay positive definite at singular configurations
+        damping = real_number(damping, "damping", positive=True)
+        step = real_number(step, "step", positive=True)
+        respect_limits = check_flag(respect_limits, "respect_limits")
         if rotation is not None:
-            rotation = torch.as_tensor(rotation, dtype=self.dtype, device=self.device)
+            rotation = as_real(rotation, "rotation", dtype=self.dtype)
+            if self.device is not None:
+                rotation = rotation.to(self.device)
             if rotation.dim() < 2 or rotation.shape[-2:] != (3, 3) or not bool(torch.isfinite(rotation).all()):
                 raise ValueError(f"rotation must be finite (..., 3, 3); given {tuple(rotation.shape)}")
             eye3 = torch.eye(3, dtype=self.dtype, device=self.device)
@@ -341,7 +416,11 @@ class Kinematics:
             finite = torch.isfinite(self.lower) & torch.isfinite(self.upper) & (self.upper > self.lower)
             mid = torch.where(finite, 0.5 * (self.lower + self.upper), torch.zeros_like(self.lower))
             q0 = mid.expand(target.shape[:-1] + (self.n_joints,))
-        q = torch.as_tensor(q0, dtype=self.dtype, device=self.device)
+        q = as_real(q0, "q0", dtype=self.dtype)
+        if self.device is not None:
+            q = q.to(self.device)
+        if q.dim() < 1 or q.shape[-1] != self.n_joints:
+            raise ValueError(f"q0 must be (..., {self.n_joints}) for joints {self.joint_names}; given {tuple(q.shape)}")
         shapes = [q.shape[:-1] if q.dim() else torch.Size(), target.shape[:-1]]
         if rotation is not None:
             shapes.append(rotation.shape[:-2])
@@ -351,7 +430,7 @@ class Kinematics:
             raise ValueError(f"batch dims of q0 {tuple(shapes[0])}, target {tuple(shapes[1])}"
                              + (f" and rotation {tuple(shapes[2])}" if rotation is not None else "") + " do not broadcast") from None
         q = q.expand(bshape + q.shape[-1:]).clone() if q.dim() else q
-        q, batch = self._q(q)
+        q, batch = self._q(q, "q0")
         tgt = target.expand(batch + (3,)).reshape(-1, 3)
         rot = None if rotation is None else rotation.expand(batch + (3, 3)).reshape(-1, 3, 3)
         m = 3 if rot is None else 6
@@ -359,26 +438,33 @@ class Kinematics:
         lim = torch.isfinite(self.lower) & torch.isfinite(self.upper) & (self.upper > self.lower)
 
         def residual(qq):  # (B, m) task error, orientation rows scaled to metres
-            T = self.fk(qq)
+            T = self._fk(qq)
             e = tgt - T[:, :3, 3]
             if rot is None:
                 return e
-            return torch.cat([e, rot_weight * rotation_error(rot, T[:, :3, :3])], -1)
+            return torch.cat([e, rot_weight * _rotation_error(rot, T[:, :3, :3])], -1)
 
         it = 0
         for it in range(1, max_iter + 1):
             e = residual(q)  # (B, m)
             if bool((e.norm(dim=-1) < tol).all()):
                 break
-            J = self.jacobian(q)[:, :m]  # (B, m, n): linear rows, then angular rows (world frame)
+            J = self._jacobian(q)[:, :m]  # (B, m, n): linear rows, then angular rows (world frame)
             if rot is not None:
                 J = torch.cat([J[:, :3], rot_weight * J[:, 3:]], 1)
             A = J @ J.transpose(-1, -2) + damping**2 * eye
-            dq = (J.transpose(-1, -2) @ torch.cholesky_solve(e.unsqueeze(-1), torch.linalg.cholesky(A))).squeeze(-1)
+            L, info = torch.linalg.cholesky_ex(A)
+            if bool((info > 0).any()):  # lambda^2 below the resolution of J J^T at a singularity
+                raise ValueError(f"IK: J J^T + damping^2 I is singular for {int((info > 0).sum())} target(s) (damping = "
+                                 f"{damping:g} is below the resolution of J J^T); increase damping")
+            dq = (J.transpose(-1, -2) @ torch.cholesky_solve(e.unsqueeze(-1), L)).squeeze(-1)
             q = q + step * dq
             if respect_limits:
                 q = torch.where(lim, torch.minimum(torch.maximum(q, self.lower), self.upper), q)
         err = residual(q).norm(dim=-1)
+        if not bool(torch.isfinite(err).all()):
+            raise ValueError(f"IK diverged to non-finite joint values for {int((~torch.isfinite(err)).sum())} target(s); "
+                             f"reduce step ({step:g}) or increase damping ({damping:g})")
         return IKResult(q.reshape(batch + (self.n_joints,)), (err < tol).reshape(batch), err.reshape(batch), it)
 
     def ik_trajectory(self, targets: Tensor, q0: Tensor, **kwargs) -> IKResult:
@@ -387,10 +473,15 @@ class Kinematics:
 
         Returns an :class:`IKResult` with ``q (..., T, n)``, ``converged`` / ``error`` ``(..., T)``.
         """
-        targets = torch.as_tensor(targets, dtype=self.dtype, device=self.device)
-        if targets.dim() < 2 or targets.shape[-1] != 3:
-            raise ValueError(f"targets must be (..., T, 3); given {tuple(targets.shape)}")
-        q = torch.as_tensor(q0, dtype=self.dtype, device=self.device)
+        targets = as_real(targets, "targets", dtype=self.dtype)
+        if self.device is not None:
+            targets = targets.to(self.device)
+        if targets.dim() < 2 or targets.shape[-1] != 3 or targets.shape[-2] < 1:
+            raise ValueError(f"targets must be (..., T, 3) with T >= 1; given {tuple(targets.shape)}")
+        check_finite(targets, "targets")
+        q = as_real(q0, "q0", dtype=self.dtype)
+        if self.device is not None:
+            q = q.to(self.device)
         if q.dim() < 1 or q.shape[-1] != self.n_joints:
             raise ValueError(f"q0 must be (..., {self.n_joints}); given {tuple(q.shape)}")
         try:
@@ -399,7 +490,9 @@ class Kinematics:
             raise ValueError(f"q0 batch dims {tuple(q.shape[:-1])} do not broadcast against {tuple(targets.shape[:-2])}") from None
         rotation = kwargs.pop("rotation", None)
         if rotation is not None:
-            rotation = torch.as_tensor(rotation, dtype=self.dtype, device=self.device)
+            rotation = as_real(rotation, "rotation", dtype=self.dtype)
+            if self.device is not None:
+                rotation = rotation.to(self.device)
             if rotation.dim() < 2 or rotation.shape[-2:] != (3, 3):
                 raise ValueError(f"rotation must be (3, 3) or (..., T, 3, 3); given {tuple(rotation.shape)}")
             if rotation.dim() == 2:  # one orientation for the whole path

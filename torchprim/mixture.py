@@ -5,21 +5,31 @@ EM (paper 001 eqs. 4-8) is written as plain torch ops over leading batch dims, s
 * many independent mixtures are fitted in one call: data ``(..., n, D)`` gives parameters
   ``(..., K, D)``; restarts are folded into the same batch, never a Python loop over members;
 * responsibilities are computed in log space (log-sum-exp), so 300-dimensional data does not
-  underflow;
+  underflow, and the read-outs (:meth:`GaussianMixture.log_prob`, ``responsibilities``, GMR) stay
+  finite far from the data: a squared Mahalanobis distance that overflows the dtype makes the
+  component with the smallest distance take all the responsibility instead of giving NaN;
+* **scale invariance**: :meth:`GaussianMixture.fit` runs k-means++ and EM on the data centred and
+  divided by one scale per batch member (the square root of the mean per-dimension variance), and
+  maps the parameters back, so data in metres and in micrometres (or at 1e-30 and 1e30) give the
+  same clustering and parameters scaled accordingly; ``reg_covar`` is relative to that variance;
 * with ``fit(..., differentiable=True)`` every E and M step stays on the autograd tape: a loss on
-  the fitted weights / means / covariances back-propagates through the unrolled iterations to the
-  data (and to the sample weights).  Fix the number of steps with ``tol=0, max_iter=n`` for a
-  smooth unrolled map; the k-means++ seeding picks data points, so it contributes gradients only
+  the fitted mixing weights / means / covariances back-propagates through the unrolled iterations
+  to the data (and to the sample weights).  Fix the number of steps with ``tol=0, max_iter=n`` for
+  a smooth unrolled map; the k-means++ seeding picks data points, so it contributes gradients only
   through the chosen points.
 
-Layout: component dimension ``K`` is the last batch dim of the parameters (``weights (..., K)``,
+Layout: component dimension ``K`` is the last batch dim of the parameters (``mixing_weights (..., K)``,
 ``means (..., K, D)``, ``covariances (..., K, D, D)``) as in ``torch.distributions.MixtureSameFamily``.
-Responsibilities returned to users are ``(..., n, K)``.
+Responsibilities returned to users are ``(..., n, K)``.  "Weights" elsewhere in torchprim are
+primitive weights; the mixing proportions are always called ``mixing_weights``, the per-sample
+weights of a fit ``sample_weight``.
 """
 
 from __future__ import annotations
 
+import collections.abc
 import math
+import numbers
 import warnings
 from typing import Callable, Dict, NamedTuple, Optional, Sequence, Tuple, Union
 
@@ -28,6 +38,8 @@ from torch import Tensor, nn
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
 from . import gaussian as G
+from ._checks import (FLOAT_DTYPES, as_real, check_dtype, check_finite, check_flag, check_generator, describe,
+                      positive_int, real_number)
 from ._state import BatchedState
 
 __all__ = [
@@ -48,6 +60,7 @@ __all__ = [
 ]
 
 COVARIANCE_TYPES = ("full", "diag")
+CRITERIA = ("bic", "aic", "loo")
 
 
 class EMResult(NamedTuple):
@@ -57,6 +70,7 @@ class EMResult(NamedTuple):
     log-likelihood per sample fell below ``tol``, ``log_likelihood (...)`` final total (weighted)
     log-likelihood, ``history (..., I)`` mean log-likelihood per sample at each iteration (held at
     its last value after a member converged), ``restart (...)`` index of the restart kept.
+    Likelihoods are densities of the data in its own units.
     """
 
     n_iter: Tensor
@@ -67,12 +81,150 @@ class EMResult(NamedTuple):
 
 
 # ----------------------------------------------------------------------------------------------
+# Argument checks (TypeError for the wrong kind of value, ValueError for a value out of range)
+# ----------------------------------------------------------------------------------------------
+
+
+def _as_float(x, name: str, dtype: Optional[torch.dtype]) -> Tensor:
+    """Floating tensors keep their dtype; ints, bools, lists, arrays take ``dtype`` (see ``_checks``)."""
+    if torch.is_tensor(x) and x.is_floating_point():
+        return check_dtype(x, name)
+    return as_real(x, name, dtype=dtype)
+
+
+def _model_dtype(dtype) -> torch.dtype:
+    if dtype is None:
+        return torch.get_default_dtype()
+    if not isinstance(dtype, torch.dtype) or dtype not in FLOAT_DTYPES:
+        given = dtype if isinstance(dtype, torch.dtype) else describe(dtype)
+        raise TypeError(f"dtype must be torch.float32, torch.float64 or None; given {given}")
+    return dtype
+
+
+def _check_generator(generator, device: torch.device) -> Optional[torch.Generator]:
+    """``None`` or a ``torch.Generator`` on ``device``'s type (TypeError / ValueError)."""
+    generator = check_generator(generator)
+    if generator is not None and generator.device.type != device.type:
+        raise ValueError(f"generator is on {generator.device}; expected one on the data's device ({device})")
+    return generator
+
+
+def _check_covariance_type(covariance_type) -> str:
+    if not isinstance(covariance_type, str):
+        raise TypeError(f"covariance_type must be one of {COVARIANCE_TYPES}; given {describe(covariance_type)}")
+    if covariance_type not in COVARIANCE_TYPES:
+        raise ValueError(f"covariance_type must be one of {COVARIANCE_TYPES}; given {covariance_type!r}")
+    return covariance_type
+
+
+def _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter) -> Dict[str, object]:
+    """The EM options of :class:`GaussianMixture` and :class:`~torchprim.tpgmm.TPGMM`, validated."""
+    return dict(
+        covariance_type=_check_covariance_type(covariance_type),
+        reg_covar=real_number(reg_covar, "reg_covar", nonnegative=True),
+        tol=real_number(tol, "tol", nonnegative=True),
+        max_iter=positive_int(max_iter, "max_iter"),
+        n_init=positive_int(n_init, "n_init"),
+        kmeans_iter=positive_int(kmeans_iter, "kmeans_iter", minimum=0),
+    )
+
+
+def _check_data(x, name: str, event: Tuple[int, ...], dtype: Optional[torch.dtype], *, like: Optional[Tensor] = None,
+                what: str = "n", batch: Optional[torch.Size] = None) -> Tensor:
+    """``x (..., n, *event)`` as a finite real tensor (cast to ``like`` when given, else floats keep
+    their dtype) whose batch dims broadcast against ``batch`` (a model's) when given."""
+    x = as_real(x, name, like=like) if like is not None else _as_float(x, name, dtype)
+    if x.dim() < 1 + len(event) or tuple(x.shape[x.dim() - len(event):]) != event:
+        dims = ", ".join(str(e) for e in event)
+        raise ValueError(f"{name} must be (..., {what}, {dims}); given {tuple(x.shape)}")
+    if batch is not None:
+        try:
+            torch.broadcast_shapes(x.shape[:x.dim() - len(event) - 1], batch)
+        except RuntimeError:
+            raise ValueError(f"{name} batch dims {tuple(x.shape[:x.dim() - len(event) - 1])} do not broadcast against "
+                             f"the model's batch_shape {tuple(batch)}") from None
+    return check_finite(x, name)
+
+
+def _check_reg_scale(reg_scale, batch: torch.Size, like: Tensor) -> Optional[Tensor]:
+    """``reg_scale``: None, a number or a tensor broadcasting to the data's batch dims, finite and > 0."""
+    if reg_scale is None:
+        return None
+    if torch.is_tensor(reg_scale) and reg_scale.dim() > 0:
+        s = as_real(reg_scale, "reg_scale", like=like)
+        try:
+            if torch.broadcast_shapes(s.shape, batch) != batch:
+                raise RuntimeError
+        except RuntimeError:
+            raise ValueError(f"reg_scale must broadcast to the data's batch dims {tuple(batch)}; given "
+                             f"{tuple(s.shape)}") from None
+        if not bool((torch.isfinite(s) & (s > 0)).all()):
+            raise ValueError("reg_scale must be finite and > 0")
+        return s
+    return torch.tensor(real_number(reg_scale, "reg_scale", positive=True), dtype=like.dtype, device=like.device)
+
+
+def _check_init_means(init_means, k: int, f: int, batch: torch.Size, like: Tensor) -> Tensor:
+    init = as_real(init_means, "init_means", like=like)
+    if init.dim() < 2 or init.shape[-2:] != (k, f):
+        raise ValueError(f"init_means must be (..., {k}, {f}); given {tuple(init.shape)}")
+    if not bool(torch.isfinite(init).all()):
+        raise ValueError("init_means contain NaN or inf")
+    try:
+        if torch.broadcast_shapes(init.shape[:-2], batch) != batch:
+            raise RuntimeError
+    except RuntimeError:
+        raise ValueError(f"init_means batch dims {tuple(init.shape[:-2])} must broadcast to the data's "
+                         f"{tuple(batch)}") from None
+    return init
+
+
+def _check_labels(init_labels, shape: torch.Size, k: int, device: torch.device) -> Tensor:
+    if init_labels is None or isinstance(init_labels, (str, bytes)):
+        raise TypeError(f"init_labels must be integers of shape {tuple(shape)}; given {describe(init_labels)}")
+    try:
+        labels = torch.as_tensor(init_labels, device=device)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"init_labels must be integers of shape {tuple(shape)}; given {describe(init_labels)}") from None
+    if labels.shape != shape or labels.is_floating_point() or labels.is_complex() or labels.dtype == torch.bool:
+        raise ValueError(f"init_labels must be integers of shape {tuple(shape)}; given {describe(labels)}")
+    if bool((labels < 0).any()) or bool((labels >= k).any()):
+        raise ValueError(f"init_labels must lie in [0, {k})")
+    return labels.long()
+
+
+def _dims_arg(idx, name: str) -> list:
+    """``in_dims`` / ``out_dims`` as a list of ints; range, repeats and overlap are checked by
+    :func:`torchprim.gaussian.conditional_factors` (ValueError)."""
+    bad = TypeError(f"{name} must be an int or a sequence of ints; given {describe(idx)}")
+    if torch.is_tensor(idx):
+        if idx.is_floating_point() or idx.is_complex() or idx.dtype == torch.bool or idx.dim() > 1:
+            raise bad
+        return idx.reshape(-1).tolist()
+    if isinstance(idx, numbers.Integral) and not isinstance(idx, bool):
+        return [int(idx)]
+    if isinstance(idx, (str, bytes)) or not isinstance(idx, collections.abc.Iterable):
+        raise bad
+    out = []
+    for i in idx:
+        if torch.is_tensor(i) and i.dim() == 0 and not (i.is_floating_point() or i.is_complex() or i.dtype == torch.bool):
+            i = int(i)
+        if isinstance(i, bool) or not isinstance(i, numbers.Integral):
+            raise TypeError(f"{name} must be an int or a sequence of ints; given an entry {describe(i)}")
+        out.append(int(i))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
 # Pure building blocks
 # ----------------------------------------------------------------------------------------------
 
 
 def component_log_prob(x: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
-    """``log N(x_j; mu_k, L_k L_k^T)`` for every component and sample.
+    """``log N(x_j; mu_k, L_k L_k^T)`` for every component and sample (the E step's fast path).
+
+    Meant for data of moderate scale (EM runs on standardised data); the models' read-outs use an
+    overflow-safe evaluation instead.
 
     Args:
         x: ``(..., n, D)``; means: ``(..., K, D)``; scale_tril: ``(..., K, D, D)``.
@@ -81,12 +233,91 @@ def component_log_prob(x: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
         ``(..., K, n)``.
     """
     d = x.shape[-1]
+    if means.dim() < 2 or means.shape[-1] != d or scale_tril.dim() < 3 or scale_tril.shape[-3:] != means.shape[-2:] + (d,):
+        raise ValueError(f"component_log_prob: expected x (..., n, D), means (..., K, D), scale_tril (..., K, D, D); "
+                         f"given {tuple(x.shape)}, {tuple(means.shape)}, {tuple(scale_tril.shape)}")
     diff = x.unsqueeze(-3) - means.unsqueeze(-2)  # (..., K, n, D)
     Lb = scale_tril.expand(diff.shape[:-2] + scale_tril.shape[-2:])
     white = torch.linalg.solve_triangular(Lb, diff.transpose(-1, -2), upper=False)  # (..., K, D, n)
     maha = white.pow(2).sum(-2)  # (..., K, n)
     log_det = 2.0 * scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (..., K)
     return -0.5 * (maha + log_det.unsqueeze(-1) + d * math.log(2.0 * math.pi))
+
+
+def _scaled_mahalanobis(q: Tensor, c: Tensor, g: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """Squared Mahalanobis distances ``(c / g)^2 q`` without overflow.
+
+    ``q`` are sums of squares of whitened differences that were multiplied by ``g / c`` (``c``, ``g``
+    detached, broadcasting against ``q``).  Returns ``(maha, finite, log_maha)``: ``maha`` where it
+    is representable (0 elsewhere, so gradients stay finite), the mask ``finite``, and ``log(maha)``
+    (detached, finite where ``maha`` overflows), which ranks components where every distance does.
+    """
+    scale = (c / g).pow(2)  # inf where the distance overflows
+    finite = torch.isfinite(scale * q.detach())
+    maha = torch.where(finite, scale, torch.zeros_like(scale)) * q
+    return maha, finite, 2.0 * (c.log() - g.log()) + q.detach().log()
+
+
+def _posterior_logits(maha: Tensor, finite: Tensor, log_maha: Tensor, bias: Tensor, dim: int) -> Tensor:
+    """Logits of ``p(k | x)`` along ``dim`` from ``-maha / 2 + bias``, shifted by the smallest distance.
+
+    Where every component's distance overflows the one with the smallest ``log_maha`` takes all the
+    mass (ties share it by ``bias``): the limit of the posterior far from the data, never NaN.
+    """
+    inf = torch.full_like(maha, math.inf)
+    m_min = torch.where(finite, maha, inf).amin(dim, keepdim=True)
+    near = torch.where(finite, -0.5 * (maha - m_min), -inf)
+    far = torch.where(log_maha == log_maha.amin(dim, keepdim=True), torch.zeros_like(maha), -inf)
+    return torch.where(torch.isfinite(m_min), near, far) + bias
+
+
+def _model_scale(loc: Tensor, g: Tensor) -> Tensor:
+    """``max(|mu|, max_k g_k)`` per mixture ``(...)`` from ``loc (..., P, K, D)``, ``g (..., K)``."""
+    return torch.maximum(loc.detach().abs().flatten(-3).amax(-1), g.amax(-1))
+
+
+def _whitening_scale(x_scale: Tensor, model_scale: Tensor) -> Tensor:
+    """Per-sample ``c = max(|x_j|, |mu|, max_k g_k)`` ``(..., n)`` (detached, > 0).
+
+    Multiplying the differences to component ``k`` by ``g_k / c <= 1`` (``g_k`` its smallest
+    Cholesky diagonal) keeps them and their whitened squares representable at any scale of the
+    data and of the query.
+    """
+    c = torch.maximum(x_scale, model_scale.unsqueeze(-1))
+    return torch.where(c > 0, c, torch.ones_like(c))
+
+
+def _frame_read_out(x: Tensor, loc: Tensor, tril: Tensor, mixing: Tensor, *, posterior: bool) -> Tensor:
+    """Overflow-safe log joint ``(..., K, n)`` or (``posterior=True``) posterior logits ``(..., K, n)``.
+
+    ``x (..., P, n, D)``, ``loc (..., P, K, D)``, ``tril (..., P, K, D, D)``, ``mixing (..., K)``: a
+    product over ``P`` frames (a plain mixture is ``P = 1``).  The plain evaluation is used when
+    every squared distance is finite (one host sync, as the input check); otherwise the
+    differences to component ``k`` are multiplied by ``g_k / c_j <= 1`` before the solve (see
+    :func:`_whitening_scale`) and the distances restored in :func:`_scaled_mahalanobis`.
+    """
+    p, d = x.shape[-3], x.shape[-1]
+    half_log_det = tril.diagonal(dim1=-2, dim2=-1).log().sum(-1).sum(-2)  # (..., P, K) -> (..., K)
+    bias = (_log(mixing) - half_log_det).unsqueeze(-1)  # (..., K, 1)
+    const = 0.5 * p * d * math.log(2.0 * math.pi)
+
+    def mahalanobis(diff: Tensor) -> Tensor:  # diff (..., P, K, n, D) -> sum over frames (..., K, n)
+        Lb = tril.expand(diff.shape[:-2] + tril.shape[-2:])
+        white = torch.linalg.solve_triangular(Lb, diff.transpose(-1, -2), upper=False)  # (..., P, K, D, n)
+        return white.pow(2).sum(-2).sum(-3)
+
+    maha = mahalanobis(x.unsqueeze(-3) - loc.unsqueeze(-2))
+    if bool(torch.isfinite(maha).all()):  # the usual case
+        return -0.5 * maha + bias if posterior else -0.5 * maha + bias - const
+    g = tril.detach().diagonal(dim1=-2, dim2=-1).abs().amin(-1).amin(-2)  # (..., K) smallest diagonal
+    c = _whitening_scale(x.detach().abs().amax((-3, -1)), _model_scale(loc, g))  # (..., n)
+    tiny = torch.finfo(x.dtype).tiny
+    f = (g.unsqueeze(-1) / c.unsqueeze(-2)).clamp_min(tiny).unsqueeze(-3).unsqueeze(-1)  # (..., 1, K, n, 1)
+    q = mahalanobis(x.unsqueeze(-3) * f - loc.unsqueeze(-2) * f)  # scaled: neither overflows
+    maha, finite, log_maha = _scaled_mahalanobis(q, c.unsqueeze(-2), g.unsqueeze(-1))
+    if posterior:
+        return _posterior_logits(maha, finite, log_maha, bias, -2)
+    return torch.where(finite, -0.5 * maha, torch.full_like(maha, -math.inf)) + bias - const
 
 
 def _weighted_choice(p: Tensor, generator: Optional[torch.Generator]) -> Tensor:
@@ -96,62 +327,110 @@ def _weighted_choice(p: Tensor, generator: Optional[torch.Generator]) -> Tensor:
     return torch.multinomial(p, 1, generator=generator).squeeze(-1)  # (B,)
 
 
+def _unit_box(x: Tensor, *others: Tensor) -> Tuple[Tensor, Tensor, Tuple[Tensor, ...]]:
+    """``x (B, n, D)`` centred and divided by its largest deviation (and ``others`` the same way).
+
+    Distances computed there cannot overflow or underflow whatever the data's units, and every
+    choice made on them (k-means++ picks, nearest centres) is the same at any scale.
+    Returns ``(x_unit, (mid, a), others_unit)`` with ``x = mid + a * x_unit``.
+    """
+    mid = x.mean(-2, keepdim=True)  # (B, 1, D)
+    a = (x - mid).abs().amax((-2, -1), keepdim=True)  # (B, 1, 1)
+    a = torch.where(a > 0, a, torch.ones_like(a))
+    return (x - mid) / a, (mid, a), tuple((o - mid) / a for o in others)
+
+
+def _check_points(x: Tensor, name: str, what: str) -> Tuple[int, int]:
+    if not torch.is_tensor(x) or not x.is_floating_point():
+        raise TypeError(f"{what}: {name} must be a floating tensor (..., n, D); given {describe(x)}")
+    check_dtype(x, name)
+    if x.dim() < 2:
+        raise ValueError(f"{what}: {name} must be (..., n, D); given {tuple(x.shape)}")
+    return x.shape[-2], x.shape[-1]
+
+
 def kmeans_plusplus(
     x: Tensor, n_clusters: int, *, sample_weight: Optional[Tensor] = None, generator: Optional[torch.Generator] = None
 ) -> Tensor:
-    """k-means++ seeding (Arthur & Vassilvitskii), batched over leading dims.
+    """k-means++ seeding (Arthur & Vassilvitskii), batched over leading dims; scale-invariant.
 
     Args:
         x: ``(..., n, D)`` data; sample_weight: optional ``(..., n)`` non-negative weights.
-        n_clusters: ``K``; generator: on ``x.device``, for repeatable seeds.
+        n_clusters: ``K <= n``; generator: on ``x.device``, for repeatable seeds.
 
     Returns:
         ``(..., K, D)`` initial centres (data points).
     """
-    batch, (n, d) = x.shape[:-2], x.shape[-2:]
+    n, d = _check_points(x, "x", "kmeans_plusplus")
+    k = positive_int(n_clusters, "n_clusters")
+    if k > n:
+        raise ValueError(f"kmeans_plusplus: n_clusters = {k} exceeds the number of samples n = {n}")
+    generator = _check_generator(generator, x.device)
+    batch = x.shape[:-2]
     xb = x.reshape(-1, n, d)  # (B, n, D)
-    sw = torch.ones(xb.shape[:2], dtype=x.dtype, device=x.device) if sample_weight is None else sample_weight.reshape(-1, n)
+    # squared distances in units of each member's spread: 1e30-scale float32 data would overflow
+    xs = _unit_box(xb)[0].detach()  # (B, n, D)
+    if sample_weight is None:
+        sw = torch.ones(xb.shape[:2], dtype=x.dtype, device=x.device)
+    else:
+        if not torch.is_tensor(sample_weight) or sample_weight.shape[-1:] != (n,):
+            raise ValueError(f"kmeans_plusplus: sample_weight must be (..., {n}); given {describe(sample_weight)}")
+        sw = sample_weight.detach().expand(batch + (n,)).reshape(-1, n)
+        sw = sw / sw.amax(-1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
     rows = torch.arange(xb.shape[0], device=x.device)
     idx = _weighted_choice(sw, generator)
-    centres = [xb[rows, idx]]  # each (B, D)
-    d2 = (xb - centres[0].unsqueeze(1)).pow(2).sum(-1)  # (B, n)
-    for _ in range(1, n_clusters):  # loop over K (small), never over the batch
+    picks = [idx]
+    d2 = (xs - xs[rows, idx].unsqueeze(1)).pow(2).sum(-1)  # (B, n)
+    for _ in range(1, k):  # loop over K (small), never over the batch
         idx = _weighted_choice(d2 * sw, generator)
-        c = xb[rows, idx]
-        centres.append(c)
-        d2 = torch.minimum(d2, (xb - c.unsqueeze(1)).pow(2).sum(-1))
-    return torch.stack(centres, dim=1).reshape(batch + (n_clusters, d))  # (..., K, D)
+        picks.append(idx)
+        d2 = torch.minimum(d2, (xs - xs[rows, idx].unsqueeze(1)).pow(2).sum(-1))
+    centres = torch.stack([xb[rows, i] for i in picks], dim=1)  # (B, K, D) the data points themselves
+    return centres.reshape(batch + (k, d))  # (..., K, D)
 
 
 def kmeans(x: Tensor, centres: Tensor, n_iter: int = 10, sample_weight: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
-    """Lloyd iterations from given centres, batched.  Empty clusters keep their centre.
+    """Lloyd iterations from given centres, batched; scale-invariant.  Empty clusters keep their centre.
 
     Args:
-        x: ``(..., n, D)``; centres: ``(..., K, D)``; sample_weight: ``(..., n)`` or None.
+        x: ``(..., n, D)``; centres: ``(..., K, D)``; n_iter: ``>= 0`` (0: only assign);
+        sample_weight: ``(..., n)`` or None.
 
     Returns:
         ``(centres (..., K, D), labels (..., n))``.
     """
-    sw = torch.ones(x.shape[:-1], dtype=x.dtype, device=x.device) if sample_weight is None else sample_weight
+    n, d = _check_points(x, "x", "kmeans")
+    if not torch.is_tensor(centres) or centres.dim() < 2 or centres.shape[-1] != d:
+        raise ValueError(f"kmeans: centres must be (..., K, {d}); given {describe(centres)}")
+    n_iter = positive_int(n_iter, "n_iter", minimum=0)
+    if sample_weight is not None and (not torch.is_tensor(sample_weight) or sample_weight.shape[-1:] != (n,)):
+        raise ValueError(f"kmeans: sample_weight must be (..., {n}); given {describe(sample_weight)}")
+    k = centres.shape[-2]
+    batch = torch.broadcast_shapes(x.shape[:-2], centres.shape[:-2])
+    xb = x.expand(batch + (n, d)).reshape(-1, n, d)  # (B, n, D)
+    cb = centres.to(x.dtype).expand(batch + (k, d)).reshape(-1, k, d)  # (B, K, D)
+    xs, (mid, a), (cs,) = _unit_box(xb, cb)  # distances in the unit box: no overflow at any scale
+    sw = torch.ones(xb.shape[:-1], dtype=x.dtype, device=x.device) if sample_weight is None else \
+        sample_weight.to(x.dtype).expand(batch + (n,)).reshape(-1, n)
     labels = None
-    for it in range(max(n_iter, 0) + 1):
-        dist = torch.cdist(x, centres)  # (..., n, K)
-        labels = dist.argmin(-1)  # (..., n)
+    for it in range(n_iter + 1):
+        dist = torch.cdist(xs, cs)  # (B, n, K)
+        labels = dist.argmin(-1)  # (B, n)
         if it == n_iter:
             break
-        onehot = nn.functional.one_hot(labels, centres.shape[-2]).to(x.dtype) * sw.unsqueeze(-1)  # (..., n, K)
-        count = onehot.sum(-2)  # (..., K)
-        sums = onehot.transpose(-1, -2) @ x  # (..., K, D)
+        onehot = nn.functional.one_hot(labels, k).to(x.dtype) * sw.unsqueeze(-1)  # (B, n, K)
+        count = onehot.sum(-2)  # (B, K)
+        sums = onehot.transpose(-1, -2) @ xs  # (B, K, D)
         new = sums / count.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
-        centres = torch.where((count > 0).unsqueeze(-1), new, centres)
-    return centres, labels
+        cs = torch.where((count > 0).unsqueeze(-1), new, cs)
+    return (mid + a * cs).reshape(batch + (k, d)), labels.reshape(batch + (n,))
 
 
 def m_step(
     x: Tensor,
     resp: Tensor,
     sample_weight: Tensor,
-    reg_covar: float,
+    reg_covar: Union[float, Tensor],
     covariance_type: str = "full",
     log_lik: Optional[Tensor] = None,
     data_cov: Optional[Tensor] = None,
@@ -165,15 +444,22 @@ def m_step(
 
     Args:
         x: ``(..., n, D)``; resp: ``(..., K, n)`` responsibilities; sample_weight: ``(..., n)``.
-        reg_covar: added to every covariance diagonal.
+        reg_covar: added to every covariance diagonal, in the units of ``x`` squared (absolute
+            here: the models pass their relative ``reg_covar`` times the data's variance scale):
+            a number, or a tensor ``(...)`` broadcasting against the batch dims.
         covariance_type: ``"full"`` or ``"diag"``.
         log_lik: ``(..., n)`` per-sample log-likelihood (for re-seeding); data_cov: ``(..., D, D)``.
 
     Returns:
-        ``(weights (..., K), means (..., K, D), scale_tril (..., K, D, D), n_empty (...))``.
+        ``(mixing_weights (..., K), means (..., K, D), scale_tril (..., K, D, D), n_empty (...))``.
     """
+    covariance_type = _check_covariance_type(covariance_type)
     n, d = x.shape[-2:]
+    if resp.dim() < 2 or resp.shape[-1] != n or sample_weight.shape[-1:] != (n,):
+        raise ValueError(f"m_step: expected resp (..., K, {n}) and sample_weight (..., {n}) for x {tuple(x.shape)}; "
+                         f"given {tuple(resp.shape)}, {tuple(sample_weight.shape)}")
     k = resp.shape[-2]
+    reg = reg_covar[..., None, None] if torch.is_tensor(reg_covar) else reg_covar  # (..., 1, 1) per member
     r = resp * sample_weight.unsqueeze(-2)  # (..., K, n)
     nk = r.sum(-1)  # (..., K)
     total = sample_weight.sum(-1, keepdim=True)  # (..., 1)
@@ -185,7 +471,8 @@ def m_step(
         cov = (r.unsqueeze(-1) * diff).transpose(-1, -2) @ diff  # (..., K, D, D)
     else:
         cov = torch.diag_embed((r.unsqueeze(-1) * diff.pow(2)).sum(-2))  # (..., K, D, D)
-    cov = cov / nk.clamp_min(tiny)[..., None, None] + reg_covar * eye
+    reg_k = reg.unsqueeze(-3) if torch.is_tensor(reg) else reg  # (..., 1, 1, 1) against (..., K, D, D)
+    cov = cov / nk.clamp_min(tiny)[..., None, None] + reg_k * eye
     weights = nk / total  # (..., K)
     empty = nk < 1e-8 * total  # (..., K)
     n_empty = empty.sum(-1)
@@ -199,7 +486,7 @@ def m_step(
         seed = torch.gather(x.expand(batch + x.shape[-2:]), -2, pick.unsqueeze(-1).expand(batch + (k, d)))  # (..., K, D)
         means = torch.where(empty.unsqueeze(-1), seed, means)
         dc = data_cov if covariance_type == "full" else torch.diag_embed(data_cov.diagonal(dim1=-2, dim2=-1))
-        cov = torch.where(empty[..., None, None], (dc + reg_covar * eye).unsqueeze(-3).expand_as(cov), cov)
+        cov = torch.where(empty[..., None, None], (dc + reg * eye).unsqueeze(-3).expand_as(cov), cov)
         weights = torch.where(empty, torch.full_like(weights, 1.0 / n), weights)
         weights = weights / weights.sum(-1, keepdim=True)
     L = G.psd_safe_cholesky(cov, name="component covariance")
@@ -213,13 +500,51 @@ def _data_covariance(x: Tensor, sw: Tensor) -> Tensor:
     return (w.unsqueeze(-1) * dx).transpose(-1, -2) @ dx  # (..., D, D)
 
 
+def _standardise(x: Tensor, sw: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """Centre and scale data ``x (..., n, *E)`` with sample weights ``sw (..., n)`` per batch member.
+
+    Returns ``(x_std (..., n, *E), centre (..., *E), s (...))`` with ``x = centre + s * x_std``;
+    ``s**2`` is the mean over the ``E`` coordinates of their (weighted, biased) variance -- the
+    variance scale ``reg_covar`` is relative to.  Data that do not vary (up to rounding) use their
+    root mean square, then 1.  Computed without squaring raw values, so float32 data at 1e30 do not overflow.
+    """
+    b = sw.dim()
+    event = x.shape[b:]
+    xf = x.flatten(b)  # (..., n, F)
+    w = (sw / sw.sum(-1, keepdim=True)).unsqueeze(-1)  # (..., n, 1)
+    centre = (w * xf).sum(-2)  # (..., F)
+
+    def rms(v: Tensor) -> Tuple[Tensor, Tensor]:  # sqrt(mean_F sum_n w v^2), normalised by max |v| first
+        a = v.detach().abs().amax((-2, -1))  # (...,)
+        a = torch.where(a > 0, a, torch.ones_like(a))
+        ms = (w * (v / a[..., None, None]).pow(2)).sum(-2).mean(-1)
+        ok = ms > 0
+        return a * torch.where(ok, ms, torch.ones_like(ms)).sqrt(), ok  # no sqrt(0): finite gradients
+
+    xc = xf - centre.unsqueeze(-2)
+    (s, varies), (r, nonzero) = rms(xc), rms(xf)
+    # a spread at the rounding level of the values (constant data, up to the mean's rounding) is no scale
+    varies = varies & (s > 64 * torch.finfo(x.dtype).eps * r)
+    s = torch.where(varies, s, torch.where(nonzero, r, torch.ones_like(r)))
+    x_std = (xc / s[..., None, None]).reshape(x.shape)
+    return x_std, centre.reshape(centre.shape[:-1] + event), s
+
+
 def time_bins(t: Tensor, n_bins: int) -> Tensor:
     """Equal-width bins of a time (or phase) coordinate ``t (..., n)`` -> labels ``(..., n)`` in ``[0, K)``.
 
     The usual initialisation of mixtures over ``[t, x]`` data (components ordered in time), as an
     alternative to k-means when the spatial spread would otherwise dominate the clustering.
+
+    Raises:
+        TypeError: ``n_bins`` not an int, ``t`` not numeric.
+        ValueError: ``n_bins < 1``, ``t`` empty, 0-d or not finite.
     """
-    t = torch.as_tensor(t)
+    n_bins = positive_int(n_bins, "n_bins")
+    t = as_real(t, "t")
+    if t.dim() < 1 or t.shape[-1] == 0:
+        raise ValueError(f"t must be (..., n) with n >= 1; given {tuple(t.shape)}")
+    check_finite(t, "t")
     lo = t.min(-1, keepdim=True).values
     hi = t.max(-1, keepdim=True).values
     u = (t - lo) / (hi - lo).clamp_min(torch.finfo(t.dtype).tiny)
@@ -234,9 +559,10 @@ def _sample_weights(shape: torch.Size, weights: Optional[Tensor], like: Tensor) 
     """Validated sample weights ``shape`` (= data dims up to the sample dim)."""
     if weights is None:
         return torch.ones(shape, dtype=like.dtype, device=like.device)
-    sw = torch.as_tensor(weights, dtype=like.dtype, device=like.device)
+    sw = as_real(weights, "sample_weight", like=like)
     if sw.shape != shape and sw.shape != shape[-1:]:
-        raise ValueError(f"weights must be {tuple(shape)} (or ({shape[-1]},)) matching the data; given {tuple(sw.shape)}")
+        alt = f" (or ({shape[-1]},))" if len(shape) > 1 else ""
+        raise ValueError(f"sample_weight must be {tuple(shape)}{alt} matching the data; given {tuple(sw.shape)}")
     if not bool(torch.isfinite(sw).all()) or bool((sw < 0).any()) or bool((sw.sum(-1) <= 0).any()):
         raise ValueError("sample weights must be finite, >= 0, with a positive sum")
     return sw.expand(shape)
@@ -272,40 +598,27 @@ def run_em(
     enters only through ``e_fn(x, params) -> log pi_k + log p(x_j | k)`` ``(..., K, n)`` and
     ``m_fn(x, sw, resp (..., K, n), log_lik (..., n), data_cov) -> params``.  Members that
     converged stop changing, so a batched fit equals a loop of single fits.  ``init_labels (..., n)``
-    (hard assignments, e.g. time bins) replaces the k-means initialisation.
+    (hard assignments, e.g. time bins) replaces the k-means initialisation.  The models call it on
+    standardised data (see :func:`_standardise`); it works in whatever units it is given.
 
     Returns ``(params, EMResult)`` with the best restart picked per member.
     """
     n = x_flat.shape[-2]
+    k = positive_int(k, "n_components")
     if k > n:
         raise ValueError(f"n_components = {k} exceeds the number of samples n = {n}")
     if init_means is not None and init_labels is not None:
         raise ValueError("give at most one of init_means and init_labels")
     if init_labels is not None:
-        labels = torch.as_tensor(init_labels, device=x_flat.device)
-        if labels.shape != x_flat.shape[:-1] or labels.is_floating_point() or labels.dtype == torch.bool:
-            raise ValueError(f"init_labels must be integers of shape {tuple(x_flat.shape[:-1])}; given {tuple(labels.shape)}")
-        if bool((labels < 0).any()) or bool((labels >= k).any()):
-            raise ValueError(f"init_labels must lie in [0, {k})")
-        given_labels = labels.long()
+        given_labels = _check_labels(init_labels, x_flat.shape[:-1], k, x_flat.device)
         onehot = nn.functional.one_hot(given_labels, k).to(x_flat.dtype)  # (..., n, K)
         count = onehot.sum(-2)
         init_means = (onehot.transpose(-1, -2) @ x_flat) / count.clamp_min(1.0).unsqueeze(-1)  # (..., K, F)
         kmeans_iter = 0
     if init_means is not None:
-        init = torch.as_tensor(init_means, dtype=x_flat.dtype, device=x_flat.device)
-        if init.shape[-2:] != (k, x_flat.shape[-1]):
-            raise ValueError(f"init_means must be (..., {k}, {x_flat.shape[-1]}); given {tuple(init.shape)}")
-        if not bool(torch.isfinite(init).all()):
-            raise ValueError("init_means contain NaN or inf")
-        try:
-            if torch.broadcast_shapes(init.shape[:-2], x_flat.shape[:-2]) != x_flat.shape[:-2]:
-                raise RuntimeError
-        except RuntimeError:
-            raise ValueError(f"init_means batch dims {tuple(init.shape[:-2])} must broadcast to the data's "
-                             f"{tuple(x_flat.shape[:-2])}") from None
+        init = _check_init_means(init_means, k, x_flat.shape[-1], x_flat.shape[:-2], x_flat)
         restarts = 1
-        centres = init.expand(torch.broadcast_shapes(init.shape[:-2], x_flat.shape[:-2]) + init.shape[-2:]).unsqueeze(0)
+        centres = init.expand(x_flat.shape[:-2] + init.shape[-2:]).unsqueeze(0)
     else:
         restarts = n_init
     lead = (restarts,)
@@ -363,6 +676,23 @@ def run_em(
     return tuple(pick(p) for p in params), res
 
 
+def _prepare_fit(x: Tensor, sw: Tensor, reg_covar: float, reg_scale):
+    """Standardise the data of a fit; returns ``(x_std, centre, s, reg)`` with ``reg`` the regulariser
+    in standardised units: ``reg_covar`` (relative to the data's variance), or ``reg_covar * reg_scale / s^2``."""
+    batch = sw.shape[:-1]
+    reg_scale = _check_reg_scale(reg_scale, batch, x)
+    x_std, centre, s = _standardise(x, sw)
+    if reg_scale is None:
+        return x_std, centre, s, reg_covar
+    return x_std, centre, s, reg_covar * (reg_scale / s) / s  # (...) never squares s: no overflow
+
+
+def _unstandardise_result(res: EMResult, sw: Tensor, s: Tensor, n_coords: int) -> EMResult:
+    """Likelihoods of standardised data -> of the data: ``log p(x) = log p(x_std) - F log s`` per sample."""
+    shift = n_coords * s.log()  # (...)
+    return res._replace(log_likelihood=res.log_likelihood - sw.sum(-1) * shift, history=res.history - shift.unsqueeze(-1))
+
+
 # ----------------------------------------------------------------------------------------------
 # The model
 # ----------------------------------------------------------------------------------------------
@@ -372,21 +702,33 @@ class GaussianMixture(BatchedState):
     """A (batch of) Gaussian mixture model(s) with ``K`` components in ``D`` dimensions.
 
     State (buffers, ``state_dict`` round-trips including batched mixtures): ``mixing (..., K)``,
-    ``loc (..., K, D)``, ``scale_tril (..., K, D, D)``.  Read them as :attr:`weights`,
+    ``loc (..., K, D)``, ``scale_tril (..., K, D, D)``.  Read them as :attr:`mixing_weights`,
     :attr:`means`, :attr:`covariances`; set them with :meth:`set_parameters` (e.g. for GMR on a
     mixture learned elsewhere).
 
     Args:
-        n_components: ``K``.
-        dim: ``D``.
+        n_components: ``K >= 1``.
+        dim: ``D >= 1``.
         covariance_type: ``"full"`` (default) or ``"diag"``.
-        reg_covar: added to each covariance diagonal in every M step (keeps covariances positive
-            definite with few samples, constant dimensions or ``D > n``).
-        tol: convergence tolerance on the change of the mean log-likelihood per sample.
-        max_iter: maximum EM iterations.
-        n_init: number of k-means++ restarts; the one with the best final likelihood is kept
+        reg_covar: ``>= 0``, **relative** regulariser: every M step adds ``reg_covar * s`` to each
+            covariance diagonal, where ``s`` is the mean over the ``D`` dimensions of the data's
+            per-dimension variance (sample-weighted, biased ``1/n`` normalisation; per batch member;
+            the root mean square, then 1, for data that do not vary).  So the fitted model does not
+            depend on the data's units: at scale ``c`` every covariance is ``c^2`` times the one
+            at scale 1.  It keeps covariances positive definite with few samples, constant
+            dimensions or ``D > n``.  *Changed from absolute*: a value tuned as an absolute variance
+            ``r`` is now ``r / s``; it is unchanged for data whose mean variance is 1, and
+            ``fit(..., reg_scale=1.0)`` keeps the absolute meaning.
+        tol: ``>= 0``, convergence tolerance on the change of the mean log-likelihood per sample.
+        max_iter: ``>= 1`` maximum EM iterations.
+        n_init: ``>= 1`` k-means++ restarts; the one with the best final likelihood is kept
             (restarts run batched).
-        kmeans_iter: Lloyd iterations after k-means++ seeding.
+        kmeans_iter: ``>= 0`` Lloyd iterations after k-means++ seeding.
+        dtype: ``torch.float32`` / ``torch.float64`` of the initial buffers (a fit follows the data).
+
+    Raises:
+        TypeError: an argument of the wrong type (e.g. ``n_components=2.0``, a string ``tol``).
+        ValueError: an argument out of range (e.g. ``tol=nan``, ``reg_covar < 0``).
     """
 
     _batched_buffers = ("mixing", "loc", "scale_tril")
@@ -405,29 +747,23 @@ class GaussianMixture(BatchedState):
         dtype: Optional[torch.dtype] = None,
     ) -> None:
         super().__init__()
-        if not isinstance(n_components, int) or n_components < 1:
-            raise ValueError(f"n_components must be a positive int; given {n_components!r}")
-        if not isinstance(dim, int) or dim < 1:
-            raise ValueError(f"dim must be a positive int; given {dim!r}")
-        if covariance_type not in COVARIANCE_TYPES:
-            raise ValueError(f"covariance_type must be one of {COVARIANCE_TYPES}; given {covariance_type!r}")
-        if reg_covar < 0 or tol < 0 or max_iter < 1 or n_init < 1 or kmeans_iter < 0:
-            raise ValueError("need reg_covar >= 0, tol >= 0, max_iter >= 1, n_init >= 1, kmeans_iter >= 0")
-        self.n_components, self.dim = n_components, dim
-        self.covariance_type = covariance_type
-        self.reg_covar, self.tol, self.max_iter = float(reg_covar), float(tol), int(max_iter)
-        self.n_init, self.kmeans_iter = int(n_init), int(kmeans_iter)
+        k, d = positive_int(n_components, "n_components"), positive_int(dim, "dim")
+        opts = _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter)
+        dtype = _model_dtype(dtype)
+        self.n_components, self.dim = k, d
+        self.covariance_type = opts["covariance_type"]
+        self.reg_covar, self.tol, self.max_iter = opts["reg_covar"], opts["tol"], opts["max_iter"]
+        self.n_init, self.kmeans_iter = opts["n_init"], opts["kmeans_iter"]
         self.fit_result: Optional[EMResult] = None
-        dtype = dtype or torch.get_default_dtype()
-        self.register_buffer("mixing", torch.full((n_components,), 1.0 / n_components, dtype=dtype))
-        self.register_buffer("loc", torch.zeros(n_components, dim, dtype=dtype))
-        self.register_buffer("scale_tril", torch.eye(dim, dtype=dtype).expand(n_components, dim, dim).clone())
+        self.register_buffer("mixing", torch.full((k,), 1.0 / k, dtype=dtype))
+        self.register_buffer("loc", torch.zeros(k, d, dtype=dtype))
+        self.register_buffer("scale_tril", torch.eye(d, dtype=dtype).expand(k, d, d).clone())
 
     # ------------------------------------------------------------------ parameters
 
     @property
-    def weights(self) -> Tensor:
-        """Mixing weights ``(..., K)``."""
+    def mixing_weights(self) -> Tensor:
+        """Mixing proportions ``pi_k`` ``(..., K)`` (non-negative, summing to 1)."""
         return self.mixing
 
     @property
@@ -444,47 +780,58 @@ class GaussianMixture(BatchedState):
     def batch_shape(self) -> torch.Size:
         return torch.broadcast_shapes(self.mixing.shape[:-1], self.loc.shape[:-2], self.scale_tril.shape[:-3])
 
-    def set_parameters(self, weights: Tensor, means: Tensor, covariances: Tensor) -> "GaussianMixture":
-        """Set ``weights (..., K)``, ``means (..., K, D)``, ``covariances (..., K, D, D)``; returns ``self``.
+    def set_parameters(self, mixing_weights: Tensor, means: Tensor, covariances: Tensor) -> "GaussianMixture":
+        """Set ``mixing_weights (..., K)``, ``means (..., K, D)``, ``covariances (..., K, D, D)``; returns ``self``.
 
-        Weights must be non-negative and are normalised; covariances must be symmetric PSD.
-        Differentiable: gradients flow from later read-outs to the given tensors.
+        Mixing weights must be non-negative (they are normalised); covariances symmetric positive
+        definite (diagonal for ``covariance_type="diag"``).  Everything is checked before anything
+        is assigned.  Differentiable: gradients flow from later read-outs to the given tensors.
+
+        Raises:
+            TypeError: non-numeric, complex or half-precision input.
+            ValueError: wrong shapes, NaN/inf, negative weights, non-broadcasting batch dims,
+                asymmetric or not positive definite covariances.
         """
-        means = torch.as_tensor(means)
-        if not means.is_floating_point():
-            means = means.to(torch.get_default_dtype())
+        means = _as_float(means, "means", self.loc.dtype)
+        mixing_weights = as_real(mixing_weights, "mixing_weights", like=means)
+        covariances = as_real(covariances, "covariances", like=means)
         k, d = self.n_components, self.dim
-        weights = torch.as_tensor(weights, dtype=means.dtype, device=means.device)
-        covariances = torch.as_tensor(covariances, dtype=means.dtype, device=means.device)
-        if means.shape[-2:] != (k, d) or weights.shape[-1:] != (k,) or covariances.shape[-3:] != (k, d, d):
+        if (means.dim() < 2 or means.shape[-2:] != (k, d) or mixing_weights.dim() < 1 or mixing_weights.shape[-1:] != (k,)
+                or covariances.dim() < 3 or covariances.shape[-3:] != (k, d, d)):
             raise ValueError(
-                f"expected weights (..., {k}), means (..., {k}, {d}), covariances (..., {k}, {d}, {d}); "
-                f"given {tuple(weights.shape)}, {tuple(means.shape)}, {tuple(covariances.shape)}"
+                f"expected mixing_weights (..., {k}), means (..., {k}, {d}), covariances (..., {k}, {d}, {d}); "
+                f"given {tuple(mixing_weights.shape)}, {tuple(means.shape)}, {tuple(covariances.shape)}"
             )
-        for name, t in (("weights", weights), ("means", means), ("covariances", covariances)):
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"{name} contain NaN or inf")
-        if bool((weights < 0).any()) or bool((weights.sum(-1) <= 0).any()):
-            raise ValueError("weights must be >= 0 with a positive sum")
+        for name, t in (("mixing_weights", mixing_weights), ("means", means), ("covariances", covariances)):
+            check_finite(t, name)
+        if bool((mixing_weights < 0).any()) or bool((mixing_weights.sum(-1) <= 0).any()):
+            raise ValueError("mixing_weights must be >= 0 with a positive sum")
         try:
-            torch.broadcast_shapes(weights.shape[:-1], means.shape[:-2], covariances.shape[:-3])
+            torch.broadcast_shapes(mixing_weights.shape[:-1], means.shape[:-2], covariances.shape[:-3])
         except RuntimeError:
-            raise ValueError(f"batch dims of weights {tuple(weights.shape[:-1])}, means {tuple(means.shape[:-2])} and "
-                             f"covariances {tuple(covariances.shape[:-3])} do not broadcast") from None
+            raise ValueError(f"batch dims of mixing_weights {tuple(mixing_weights.shape[:-1])}, means "
+                             f"{tuple(means.shape[:-2])} and covariances {tuple(covariances.shape[:-3])} do not "
+                             f"broadcast") from None
         asym = (covariances - covariances.transpose(-1, -2)).abs().amax((-1, -2))
         if bool((asym > 1e-8 * covariances.abs().amax((-1, -2)).clamp_min(torch.finfo(means.dtype).tiny)).any()):
             raise ValueError("covariances must be symmetric")
-        self.mixing = weights / weights.sum(-1, keepdim=True)
+        if self.covariance_type == "diag" and bool((covariances != torch.diag_embed(
+                covariances.diagonal(dim1=-2, dim2=-1))).any()):
+            raise ValueError("covariance_type='diag' needs diagonal covariances; build a 'full' mixture instead")
+        L = G.psd_safe_cholesky(covariances, name="component covariance")  # raises before anything is set
+        self.mixing = mixing_weights / mixing_weights.sum(-1, keepdim=True)
         self.loc = means
-        self.scale_tril = G.psd_safe_cholesky(covariances, name="component covariance")
+        self.scale_tril = L
         return self
 
     @classmethod
-    def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor, **kwargs) -> "GaussianMixture":
-        """A mixture with the given parameters (``K, D`` read from ``means (..., K, D)``)."""
-        k, d = torch.as_tensor(means).shape[-2:]
-        return cls(int(k), int(d), **kwargs).set_parameters(weights, means, covariances)
-
+    def from_parameters(cls, mixing_weights: Tensor, means: Tensor, covariances: Tensor, **kwargs) -> "GaussianMixture":
+        """A mixture with the given parameters (``K, D`` read from ``means (..., K, D)``); see :meth:`set_parameters`."""
+        means = _as_float(means, "means", _model_dtype(kwargs.get("dtype")))
+        if means.dim() < 2:
+            raise ValueError(f"means must be (..., K, D); given {tuple(means.shape)}")
+        k, d = means.shape[-2:]
+        return cls(int(k), int(d), **kwargs).set_parameters(mixing_weights, means, covariances)
 
     def n_parameters(self) -> int:
         """Free parameters: ``(K - 1) + K D + K D (D + 1) / 2`` (full) or ``(K - 1) + 2 K D`` (diag)."""
@@ -494,92 +841,131 @@ class GaussianMixture(BatchedState):
 
     # ------------------------------------------------------------------ validation
 
-    def _check_x(self, x, name: str = "x") -> Tensor:
-        x = torch.as_tensor(x)
-        if not x.is_floating_point():
-            x = x.to(self.loc.dtype)
-        if x.dim() < 2 or x.shape[-1] != self.dim:
-            raise ValueError(f"{name} must be (..., n, {self.dim}); given {tuple(x.shape)}")
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError(f"{name} contains NaN or inf")
-        return x
+    def _check_x(self, x, name: str = "x", *, fit: bool = False) -> Tensor:
+        """Data ``(..., n, D)``: a fit keeps a floating dtype (the model follows the data), read-outs
+        convert to the model's dtype and device."""
+        if fit:
+            return _check_data(x, name, (self.dim,), self.loc.dtype)
+        return _check_data(x, name, (self.dim,), None, like=self.loc, batch=self.batch_shape)
 
     # ------------------------------------------------------------------ EM
 
     def fit(
         self,
         x: Tensor,
-        weights: Optional[Tensor] = None,
         *,
+        sample_weight: Optional[Tensor] = None,
         init_means: Optional[Tensor] = None,
         init_labels: Optional[Tensor] = None,
         generator: Optional[torch.Generator] = None,
+        reg_scale: Optional[Union[float, Tensor]] = None,
         differentiable: bool = False,
         warn_not_converged: bool = True,
     ) -> "GaussianMixture":
         """Fit by EM; returns ``self`` with :attr:`fit_result` (an :class:`EMResult`).
 
+        k-means++ and EM run on the data centred and divided by ``sqrt(s)`` per batch member (``s``
+        the mean per-dimension variance, see ``reg_covar``), so fits do not depend on the units.
+
         Args:
             x: data ``(..., n, D)``; leading dims are independent datasets fitted in one call.
-            weights: optional sample weights ``(..., n)``, non-negative.
+                Integer data are converted to the model's dtype; floating data keep theirs.
+            sample_weight: optional sample weights ``(..., n)`` (or ``(n,)``), non-negative.
             init_means: optional initial means ``(..., K, D)``; then no k-means++ / restarts
                 (a given initialisation makes fits reproducible across batch layouts).
             init_labels: optional initial hard assignment ``(..., n)`` in ``[0, K)`` (e.g. from
                 :func:`time_bins`), instead of k-means.
-            generator: seeds k-means++ (on ``x.device``).
+            generator: a ``torch.Generator`` on ``x.device``; seeds k-means++.
+            reg_scale: the variance ``reg_covar`` is relative to: ``None`` (default) for the
+                data's ``s``; a number or a tensor ``(...)`` to fix it (``1.0``: ``reg_covar`` is an
+                absolute variance, as before).
             differentiable: keep the autograd graph through the EM iterations.
             warn_not_converged: warn when some member hit ``max_iter``.
 
         Raises:
-            ValueError: bad shapes, NaN/inf, negative weights, ``K`` > number of samples.
+            TypeError: non-numeric / complex / half data, a ``generator`` that is not a Generator.
+            ValueError: bad shapes, NaN/inf, negative weights, ``K`` > number of samples.  A fit
+                that raises leaves the model unchanged.
         """
-        x = self._check_x(x)
-        sw = _sample_weights(x.shape[:-1], weights, x)
-        reg, ctype = self.reg_covar, self.covariance_type
-
-        def e_fn(x, params):
-            w_, mu, L = params
-            return component_log_prob(x, mu, L) + _log(w_).unsqueeze(-1)  # (..., K, n)
-
-        def m_fn(x, sw, resp, ll_n, data_cov):
-            return m_step(x, resp, sw, reg, ctype, ll_n, data_cov)[:3]
+        x = self._check_x(x, fit=True)
+        check_flag(differentiable, "differentiable")
+        check_flag(warn_not_converged, "warn_not_converged")
+        generator = _check_generator(generator, x.device)
+        k, n = self.n_components, x.shape[-2]
+        if k > n:
+            raise ValueError(f"n_components = {k} exceeds the number of samples n = {n}")
+        sw = _sample_weights(x.shape[:-1], sample_weight, x)
+        if init_means is not None:
+            init_means = _check_init_means(init_means, k, self.dim, x.shape[:-2], x)
+        ctype = self.covariance_type
 
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            params, res = run_em(x, sw, x, self.n_components, e_fn, m_fn, _data_covariance,
-                                 n_init=self.n_init, kmeans_iter=self.kmeans_iter, tol=self.tol,
-                                 max_iter=self.max_iter, init_means=init_means, init_labels=init_labels,
-                                 generator=generator)
-            self.mixing, self.loc, self.scale_tril = params
-            self.fit_result = res
+            xs, centre, s, reg = _prepare_fit(x, sw, self.reg_covar, reg_scale)
+            if init_means is not None:
+                init_means = (init_means - centre.unsqueeze(-2)) / s[..., None, None]
+
+            def e_fn(x, params):
+                w_, mu, L = params
+                return component_log_prob(x, mu, L) + _log(w_).unsqueeze(-1)  # (..., K, n)
+
+            def m_fn(x, sw, resp, ll_n, data_cov):
+                return m_step(x, resp, sw, reg, ctype, ll_n, data_cov)[:3]
+
+            (w_, mu, L), res = run_em(xs, sw, xs, k, e_fn, m_fn, _data_covariance,
+                                      n_init=self.n_init, kmeans_iter=self.kmeans_iter, tol=self.tol,
+                                      max_iter=self.max_iter, init_means=init_means, init_labels=init_labels,
+                                      generator=generator)
+            sc = s[..., None, None]  # (..., 1, 1) back to the data's units
+            params = (w_, centre.unsqueeze(-2) + sc * mu, sc.unsqueeze(-1) * L)
+            res = _unstandardise_result(res, sw, s, self.dim)
+        # warn before assigning: with warnings as errors a fit that raises leaves the model as it was
         _warn_not_converged(res, warn_not_converged, self.max_iter, self.tol, type(self).__name__)
+        self.mixing, self.loc, self.scale_tril = params
+        self.fit_result = res
         return self
 
     # ------------------------------------------------------------------ read-outs
 
-    def _log_joint(self, x: Tensor) -> Tensor:
-        """``log pi_k + log N(x_j; mu_k, Sigma_k)``: ``(..., K, n)``."""
+    def _read_out(self, x, posterior: bool) -> Tensor:
+        """Overflow-safe ``log pi_k + log N(x_j; mu_k, Sigma_k)`` or posterior logits, ``(..., K, n)``."""
         x = self._check_x(x)
-        return component_log_prob(x, self.loc, self.scale_tril) + _log(self.mixing).unsqueeze(-1)
+        return _frame_read_out(x.unsqueeze(-3), self.loc.unsqueeze(-3), self.scale_tril.unsqueeze(-4), self.mixing,
+                               posterior=posterior)
 
     def log_prob(self, x: Tensor) -> Tensor:
-        """``log p(x_j)`` per sample: ``(..., n, D) -> (..., n)``."""
-        return torch.logsumexp(self._log_joint(x), dim=-2)
+        """``log p(x_j)`` per sample: ``(..., n, D) -> (..., n)`` (``-inf``, never NaN, beyond the float range)."""
+        return torch.logsumexp(self._read_out(x, False), dim=-2)
 
     def responsibilities(self, x: Tensor) -> Tensor:
-        """Posterior ``p(k | x_j)``: ``(..., n, D) -> (..., n, K)`` (log-space softmax)."""
-        return torch.softmax(self._log_joint(x), dim=-2).transpose(-1, -2)
+        """Posterior ``p(k | x_j)``: ``(..., n, D) -> (..., n, K)`` (log-space softmax).
+
+        Finite everywhere: where every squared Mahalanobis distance overflows the dtype, the
+        component with the smallest distance gets 1 (components tied at float precision share by
+        weight and determinant).
+        """
+        return G.softmax(self._read_out(x, True).transpose(-1, -2))
+
+    def _n_samples(self, x: Tensor) -> int:
+        if x.shape[-2] == 0:
+            raise ValueError(f"x must hold at least one sample; given {tuple(x.shape)}")
+        return x.shape[-2]
 
     def score(self, x: Tensor) -> Tensor:
-        """Mean log-likelihood per sample ``(...)``."""
+        """Mean log-likelihood per sample ``(...)`` of ``x (..., n, D)``, ``n >= 1``."""
+        x = self._check_x(x)
+        self._n_samples(x)
         return self.log_prob(x).mean(-1)
 
     def bic(self, x: Tensor) -> Tensor:
         """Bayesian information criterion ``-2 log L + p log n`` (paper 003), ``(...)``; lower is better."""
         x = self._check_x(x)
-        return -2.0 * self.log_prob(x).sum(-1) + self.n_parameters() * math.log(x.shape[-2])
+        n = self._n_samples(x)
+        return -2.0 * self.log_prob(x).sum(-1) + self.n_parameters() * math.log(n)
 
     def aic(self, x: Tensor) -> Tensor:
         """Akaike information criterion ``-2 log L + 2 p``, ``(...)``."""
+        x = self._check_x(x)
+        self._n_samples(x)
         return -2.0 * self.log_prob(x).sum(-1) + 2.0 * self.n_parameters()
 
     def distribution(self) -> MixtureSameFamily:
@@ -590,10 +976,18 @@ class GaussianMixture(BatchedState):
                                   validate_args=False)
         return MixtureSameFamily(Categorical(probs=self.mixing.expand(batch + (k,))), comp, validate_args=False)
 
-    def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Tensor]:
-        """Draw ``n`` samples per mixture: ``(x (n, ..., D), component (n, ...))``."""
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(f"n must be a positive int; given {n!r}")
+    def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Tensor:
+        """Draw ``n >= 1`` samples per mixture: ``(n, *batch_shape, D)``.
+
+        ``generator``: a ``torch.Generator`` on the model's device.  The drawn components come from
+        :meth:`sample_with_components`.
+        """
+        return self.sample_with_components(n, generator)[0]
+
+    def sample_with_components(self, n: int, generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Tensor]:
+        """Draw ``n >= 1`` samples per mixture and their components: ``(x (n, ..., D), component (n, ...))``."""
+        n = positive_int(n, "n")
+        generator = _check_generator(generator, self.loc.device)
         batch = self.batch_shape
         k, d = self.n_components, self.dim
         probs = self.mixing.expand(batch + (k,)).reshape(-1, k)
@@ -621,7 +1015,7 @@ class GaussianMixture(BatchedState):
         """Gaussian mixture regression: conditional mean ``(..., Q, O)`` and covariance ``(..., Q, O, O)``.
 
         ``x_in (..., Q, I)``: ``Q`` queries per mixture (paper 003 eq. 17: the moment-matched
-        conditional mixture).
+        conditional mixture).  ``in_dims`` / ``out_dims``: ints or sequences of ints in ``[0, D)``.
         """
         return self.regressor(in_dims, out_dims)(x_in)
 
@@ -636,24 +1030,43 @@ class GMR:
     Built by :meth:`GaussianMixture.regressor`; holds the ``ConditionalFactors`` of every component
     (Cholesky of ``Sigma_II``, regression gain, conditional covariance), so a call costs one batched
     triangular solve, a softmax and a moment match.  It is a snapshot: rebuild it after the mixture
-    changes.
+    changes.  Queries far outside the data keep finite responsibilities (the component broadest
+    towards the query takes over), never NaN.
     """
 
     def __init__(self, gmm: GaussianMixture, in_dims, out_dims=None) -> None:
+        if not isinstance(gmm, GaussianMixture):
+            raise TypeError(f"GMR needs a GaussianMixture; given {describe(gmm)}")
+        in_dims = _dims_arg(in_dims, "in_dims")
+        out_dims = None if out_dims is None else _dims_arg(out_dims, "out_dims")
         # components as a batch dim: means (..., K, D), covariances (..., K, D, D); a query dim is
         # inserted before K so x_in (..., Q, 1, I) broadcasts against (..., 1, K, I)
         self.factors = G.conditional_factors(gmm.loc.unsqueeze(-3), gmm.covariances.unsqueeze(-4), in_dims, out_dims)
         self.log_weights = _log(gmm.mixing).unsqueeze(-2)  # (..., 1, K)
+        diag = self.factors.scale_tril_in.diagonal(dim1=-2, dim2=-1)  # (..., 1, K, I)
+        self._bias = self.log_weights - diag.log().sum(-1)  # (..., 1, K) log pi_k - log|L_k|, once
+        self._g = diag.detach().abs().amin(-1)  # (..., 1, K) smallest diagonal (see _whitening_scale)
+        self._scale = _model_scale(self.factors.mean_in, self._g.squeeze(-2))  # (...)
         self.n_in = self.factors.mean_in.shape[-1]
 
     def conditional_mixture(self, x_in: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         """``(h (..., Q, K), means (..., Q, K, O), covariances (..., K, O, O))`` for ``x_in (..., Q, I)``."""
-        x_in = torch.as_tensor(x_in, dtype=self.factors.mean_in.dtype, device=self.factors.mean_in.device)
-        if x_in.dim() < 2 or x_in.shape[-1] != self.n_in:
-            raise ValueError(f"x_in must be (..., Q, {self.n_in}); given {tuple(x_in.shape)}")
-        mean, log_p = G.apply_conditional(self.factors, x_in.unsqueeze(-2))  # (..., Q, K, O), (..., Q, K)
-        h = G.softmax(self.log_weights + log_p)  # (..., Q, K)  paper 003 eq. 16
-        return h, mean, self.factors.cov_out.squeeze(-4)
+        f = self.factors
+        x_in = _check_data(x_in, "x_in", (self.n_in,), None, like=f.mean_in, what="Q", batch=f.mean_in.shape[:-3])
+        white = G._solve_lower_vec(f.scale_tril_in, x_in.unsqueeze(-2) - f.mean_in)  # (..., Q, K, I)
+        maha = white.pow(2).sum(-1)  # (..., Q, K)
+        if bool(torch.isfinite(maha).all()):  # the usual case (one host sync, as the input check)
+            mean = f.mean_out + torch.einsum("...i,...io->...o", white, f.gain)  # (..., Q, K, O)
+            h = G.softmax(self._bias - 0.5 * maha)  # (..., Q, K)  paper 003 eq. 16
+            return h, mean, f.cov_out.squeeze(-4)
+        # far queries: whiten the differences times g_k / c <= 1 so neither they nor their squares overflow
+        c = _whitening_scale(x_in.detach().abs().amax(-1), self._scale).unsqueeze(-1)  # (..., Q, 1)
+        sc = (self._g / c).clamp_min(torch.finfo(c.dtype).tiny).unsqueeze(-1)  # (..., Q, K, 1) <= 1
+        white = G._solve_lower_vec(f.scale_tril_in, x_in.unsqueeze(-2) * sc - f.mean_in * sc)  # (..., Q, K, I) scaled
+        mean = f.mean_out + torch.einsum("...i,...io->...o", white, f.gain) / sc  # (..., Q, K, O)
+        maha, finite, log_maha = _scaled_mahalanobis(white.pow(2).sum(-1), c, self._g)  # (..., Q, K)
+        h = G.softmax(_posterior_logits(maha, finite, log_maha, self._bias, -1))  # (..., Q, K)
+        return h, mean, f.cov_out.squeeze(-4)
 
     def __call__(self, x_in: Tensor) -> Tuple[Tensor, Tensor]:
         """Conditional mean ``(..., Q, O)`` and covariance ``(..., Q, O, O)`` (paper 003 eq. 17)."""
@@ -676,6 +1089,30 @@ class ModelSelection(NamedTuple):
     criterion: str
 
 
+def _check_candidates(candidates, n: int, criterion: str) -> Tuple[int, ...]:
+    bad = TypeError(f"candidates must be a non-empty sequence of ints (values of K); given {describe(candidates)}")
+    if torch.is_tensor(candidates):
+        if candidates.is_floating_point() or candidates.is_complex() or candidates.dtype == torch.bool or candidates.dim() > 1:
+            raise bad
+        candidates = candidates.reshape(-1).tolist()
+    if isinstance(candidates, (str, bytes)) or not isinstance(candidates, collections.abc.Iterable):
+        raise bad
+    out = []
+    for c in candidates:
+        if isinstance(c, bool) or not isinstance(c, numbers.Integral):
+            raise TypeError(f"candidates must be ints (values of K); given an entry {describe(c)}")
+        out.append(int(c))
+    if not out:
+        raise ValueError("candidates is empty; give at least one K")
+    if min(out) < 1:
+        raise ValueError(f"candidates must be ints >= 1; given {tuple(out)}")
+    top = n - 1 if criterion == "loo" else n
+    if max(out) > top:
+        what = f"leave-one-out fits on n - 1 = {n - 1} samples" if criterion == "loo" else f"n = {n} samples"
+        raise ValueError(f"candidate K = {max(out)} exceeds the {what}")
+    return tuple(out)
+
+
 def _select(
     make: Callable[[int], nn.Module],
     x: Tensor,
@@ -684,34 +1121,39 @@ def _select(
     criterion: str,
     generator: Optional[torch.Generator],
     init_labels: Optional[Callable[[int], Tensor]],
+    reg_scale=None,
 ) -> ModelSelection:
-    """Model selection shared by GaussianMixture (``sample_dim=-2``) and TPGMM (``sample_dim=-3``)."""
-    criteria = ("bic", "aic", "loo")
-    if criterion not in criteria:
-        raise ValueError(f"criterion must be one of {criteria}; given {criterion!r}")
-    candidates = tuple(int(c) for c in candidates)
-    if not candidates or min(candidates) < 1:
-        raise ValueError(f"candidates must be positive ints; given {candidates}")
-    if x.dim() < -sample_dim:
-        raise ValueError(f"data has too few dims for this model; given {tuple(x.shape)}")
+    """Model selection shared by GaussianMixture (``sample_dim=-2``) and TPGMM (``sample_dim=-3``).
+
+    Everything is validated before the first fit.  With ``"loo"`` each subset's regulariser is
+    relative to that subset's own variance (unless ``reg_scale`` fixes it).
+    """
+    if not isinstance(criterion, str) or criterion not in CRITERIA:
+        raise ValueError(f"criterion must be one of {CRITERIA}; given {criterion!r}")
+    if init_labels is not None and not callable(init_labels):
+        raise TypeError(f"init_labels must be a callable K -> labels (..., n); given {describe(init_labels)}")
     n = x.shape[sample_dim]
+    candidates = _check_candidates(candidates, n, criterion)
+    generator = _check_generator(generator, x.device)
     trailing = (slice(None),) * (-sample_dim - 1)
+    if criterion == "loo":
+        keep = ~torch.eye(n, dtype=torch.bool, device=x.device)  # row i drops sample i
+        idx = keep.nonzero(as_tuple=True)[1].reshape(n, n - 1)  # (n, n-1)
+        subsets = x[(Ellipsis, idx) + trailing]  # (..., n, n-1, ...) n datasets in one batch
+        if torch.is_tensor(reg_scale) and reg_scale.dim() > 0:
+            reg_scale = reg_scale.unsqueeze(-1)  # (..., 1): the same for every subset of a member
     scores = []
     for k in candidates:  # a handful of K values; each fit is batched
         model = make(k)
-        labels = init_labels(k) if init_labels is not None else None
+        labels = None if init_labels is None else _check_labels(init_labels(k), x.shape[:x.dim() + sample_dim + 1], k,
+                                                                  x.device)
         if criterion == "loo":
-            if k > n - 1:
-                raise ValueError(f"leave-one-out with K = {k} needs > {k} samples; given n = {n}")
-            keep = ~torch.eye(n, dtype=torch.bool, device=x.device)  # row i drops sample i
-            idx = keep.nonzero(as_tuple=True)[1].reshape(n, n - 1)  # (n, n-1)
-            subsets = x[(Ellipsis, idx) + trailing]  # (..., n, n-1, ...) n datasets in one batch
             sub_labels = None if labels is None else labels[..., idx]
-            model.fit(subsets, init_labels=sub_labels, generator=generator, warn_not_converged=False)
+            model.fit(subsets, init_labels=sub_labels, generator=generator, reg_scale=reg_scale, warn_not_converged=False)
             held = x.unsqueeze(sample_dim)  # (..., n, 1, ...): sample i against the mixture without it
             scores.append(model.log_prob(held).squeeze(-1).sum(-1))  # (...) total held-out log-likelihood
         else:
-            model.fit(x, init_labels=labels, generator=generator, warn_not_converged=False)
+            model.fit(x, init_labels=labels, generator=generator, reg_scale=reg_scale, warn_not_converged=False)
             scores.append(model.bic(x) if criterion == "bic" else model.aic(x))
     scores = torch.stack(scores)  # (C, ...)
     pos = scores.argmax(0) if criterion == "loo" else scores.argmin(0)
@@ -726,6 +1168,7 @@ def select_n_components(
     *,
     generator: Optional[torch.Generator] = None,
     init_labels: Optional[Callable[[int], Tensor]] = None,
+    reg_scale: Optional[Union[float, Tensor]] = None,
     **gmm_kwargs,
 ) -> ModelSelection:
     """Choose ``K`` for a :class:`GaussianMixture` by BIC / AIC (paper 003) or leave-one-out (paper 001).
@@ -734,18 +1177,27 @@ def select_n_components(
     batched call* and scores the total held-out log-likelihood (higher is better).
 
     Args:
-        x: ``(..., n, D)``; candidates: ``K`` values to try; criterion: ``"bic" | "aic" | "loo"``.
+        x: ``(..., n, D)``; candidates: ``K`` values to try (ints in ``[1, n]``, ``[1, n - 1]``
+            for ``"loo"``); criterion: ``"bic" | "aic" | "loo"``.
         init_labels: optional ``K -> (..., n)`` initial assignment (e.g. ``lambda k: time_bins(t, k)``).
-        gmm_kwargs: passed to :class:`GaussianMixture`.
+        reg_scale: passed to every :meth:`GaussianMixture.fit` (``None``: each fit's own data).
+        gmm_kwargs: passed to :class:`GaussianMixture` (``dtype`` also converts ``x``).
 
     Returns:
         :class:`ModelSelection` with ``best (...)`` (a ``K`` per batch member).
+
+    Raises:
+        TypeError: non-integer / bool candidates, non-numeric data, unknown keyword arguments.
+        ValueError: empty candidates, ``K < 1`` or more than the samples, unknown criterion.
     """
-    x = torch.as_tensor(x)
-    if not x.is_floating_point():
-        x = x.to(torch.get_default_dtype())
+    dtype = gmm_kwargs.pop("dtype", None)
+    x = _as_float(x, "x", _model_dtype(dtype))
+    if dtype is not None:
+        x = x.to(dtype)
     if x.dim() < 2:
         raise ValueError(f"x must be (..., n, D); given {tuple(x.shape)}")
+    check_finite(x, "x")
     d = x.shape[-1]
+    GaussianMixture(1, d, dtype=x.dtype, **gmm_kwargs)  # the options are checked before any fit
     return _select(lambda k: GaussianMixture(k, d, dtype=x.dtype, **gmm_kwargs), x, -2, candidates, criterion,
-                   generator, init_labels)
+                   generator, init_labels, reg_scale)

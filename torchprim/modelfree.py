@@ -35,6 +35,8 @@ import torch
 from torch import Tensor, nn
 
 from . import gaussian as G
+from ._checks import as_real, check_finite, check_generator, positive_int, real_number
+from ._state import GaussianState
 from .basis import GaussianBasis
 from .control import PD
 from .phase import phase_grid
@@ -53,7 +55,7 @@ class FeedbackGains(NamedTuple):
     scale_tril_x: Tensor
 
 
-class ModelFreeProMP(nn.Module):
+class ModelFreeProMP(GaussianState):
     """State-action ProMP over ``[q, qd, f, u]`` (paper 000).
 
     Args:
@@ -61,29 +63,28 @@ class ModelFreeProMP(nn.Module):
             (default ``D``).
         n_basis: position bases ``N_q``; n_basis_control: force/control bases ``N_u`` (default ``N_q``).
         width, margin: passed to both bases (controls may be rougher: give them more bases).
-        ridge: per-demo least-squares ridge; cov_reg: added to the weight covariance diagonal.
+        ridge: per-demo least-squares ridge (on the channel-normalised design, so unit-free);
+            cov_reg: relative regulariser of the weight covariance (see :class:`~torchprim.ProMP`).
     """
+
+    _batched_buffers = ("mean", "scale_tril", "noise_var")
 
     def __init__(self, n_dof: int, n_basis: int, *, n_force: int = 0, n_control: Optional[int] = None,
                  n_basis_control: Optional[int] = None, width: Optional[float] = None, margin: float = 0.0,
                  ridge: float = 1e-8, cov_reg: float = 1e-8, dtype: Optional[torch.dtype] = None) -> None:
         super().__init__()
-        for name, v in (("n_dof", n_dof), ("n_basis", n_basis)):
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive int; given {v!r}")
-        if not isinstance(n_force, int) or n_force < 0:
-            raise ValueError(f"n_force must be an int >= 0; given {n_force!r}")
+        n_dof, n_basis = positive_int(n_dof, "n_dof"), positive_int(n_basis, "n_basis")
+        n_force = positive_int(n_force, "n_force", minimum=0)
         self.n_dof, self.n_force = n_dof, n_force
-        self.n_control = n_dof if n_control is None else int(n_control)
-        n_basis_control = n_basis if n_basis_control is None else int(n_basis_control)
+        self.n_control = n_dof if n_control is None else positive_int(n_control, "n_control")
+        n_basis_control = n_basis if n_basis_control is None else positive_int(n_basis_control, "n_basis_control")
         self.pos_basis = GaussianBasis(n_basis, width=width, margin=margin, dtype=dtype)
         self.ctrl_basis = GaussianBasis(n_basis_control, width=width if n_basis_control == n_basis else None,
                                         margin=margin, dtype=dtype)
-        self.ridge, self.cov_reg = float(ridge), float(cov_reg)
-        dtype = dtype or torch.get_default_dtype()
-        W = self.n_weights
-        self.register_buffer("mean", torch.zeros(W, dtype=dtype))
-        self.register_buffer("scale_tril", torch.eye(W, dtype=dtype))
+        self.ridge = real_number(ridge, "ridge", nonnegative=True)
+        self.cov_reg = real_number(cov_reg, "cov_reg", nonnegative=True)
+        self._init_gaussian(self.n_weights, dtype)
+        dtype = self.mean.dtype
         self.register_buffer("noise_var", torch.full((self.n_channels,), 1e-6, dtype=dtype))
         self.register_buffer("duration", torch.ones((), dtype=dtype))
 
@@ -103,22 +104,24 @@ class ModelFreeProMP(nn.Module):
     def n_weights(self) -> int:
         return self.n_dof * self.pos_basis.n_basis + (self.n_force + self.n_control) * self.ctrl_basis.n_basis
 
-    @property
-    def covariance(self) -> Tensor:
-        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
-
     def features(self, z: Tensor, phase_speed=None) -> Tensor:
         """``Phi_t`` for every phase: ``z (..., T)`` -> ``(..., T, Y, W)`` (paper 000's block-diagonal basis).
 
         Rows ``[q (D), qd (D), f (F), u (U)]``; columns ``[w_q, w_f, w_u]``.  Built by einsum with
         identity selectors (Kronecker structure), not by assembling blocks in a loop.
         """
-        z = torch.as_tensor(z, dtype=self.mean.dtype, device=self.mean.device)
-        speed = (1.0 / self.duration) if phase_speed is None else torch.as_tensor(phase_speed, dtype=z.dtype, device=z.device)
-        if not bool((torch.as_tensor(speed) > 0).all()):
-            raise ValueError("phase_speed must be > 0")
+        z = as_real(z, "z", like=self.mean)
+        if z.dim() < 1:
+            raise ValueError(f"phases z must be (..., T); given a scalar")
+        speed = (1.0 / self.duration) if phase_speed is None else as_real(phase_speed, "phase_speed", like=z)
+        if not bool((speed > 0).all() & torch.isfinite(speed).all()):
+            raise ValueError(f"phase_speed must be finite and > 0; given {speed.tolist() if speed.numel() < 10 else tuple(speed.shape)}")
+        return self._features(z, speed)
+
+    def _features(self, z: Tensor, speed: Tensor) -> Tensor:
+        """:meth:`features` for checked ``z (..., T)`` and ``speed``, in ``z``'s dtype."""
         phi = self.pos_basis(z)  # (..., T, Nq)
-        dphi = self.pos_basis.derivative(z, 1) * (speed[..., None, None] if torch.as_tensor(speed).dim() > 0 else speed)
+        dphi = self.pos_basis.derivative(z, 1) * (speed[..., None, None] if speed.dim() > 0 else speed)
         psi = self.ctrl_basis(z)  # (..., T, Nu)
         D, F, U = self.n_dof, self.n_force, self.n_control
         I_d = torch.eye(D, dtype=z.dtype, device=z.device)
@@ -135,9 +138,7 @@ class ModelFreeProMP(nn.Module):
 
     def _stack(self, q, qd, u, forces) -> Tensor:
         D, F, U = self.n_dof, self.n_force, self.n_control
-        q = torch.as_tensor(q)
-        if not q.is_floating_point():
-            q = q.to(self.mean.dtype)
+        q = as_real(q, "q") if torch.is_tensor(q) and q.is_floating_point() else as_real(q, "q", like=self.mean)
         parts = [("q", q, D), ("qd", qd, D)]
         if F:
             if forces is None:
@@ -148,44 +149,58 @@ class ModelFreeProMP(nn.Module):
         parts.append(("u", u, U))
         out = []
         for name, t, c in parts:
-            t = torch.as_tensor(t, dtype=q.dtype, device=q.device)
+            t = as_real(t, name, like=q)
             if t.dim() != 3 or t.shape[-1] != c or t.shape[:2] != q.shape[:2]:
                 raise ValueError(f"{name} must be (B, T, {c}) with the B, T of q {tuple(q.shape[:2])}; given {tuple(t.shape)}")
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"{name} contains NaN or inf")
+            check_finite(t, name)
             out.append(t)
         return torch.cat(out, -1)  # (B, T, Y)
 
-    def fit(self, q: Tensor, qd: Tensor, u: Tensor, forces: Optional[Tensor] = None, *, dt: float) -> "ModelFreeProMP":
-        """Learn ``p(w)`` and ``Sigma_y`` from demos ``(B, T, .)`` sampled at ``dt``; returns ``self``.
-
-        The per-demo least squares weighs every channel by the inverse of its standard deviation
-        over the data (positions, velocities, forces and controls have different units; position
-        and velocity rows share ``w_q``).
-        """
-        if not (dt > 0 and math.isfinite(dt)):
-            raise ValueError(f"dt must be finite and > 0; given {dt}")
+    def _least_squares(self, q, qd, u, forces, dt) -> Tuple[Tensor, Tensor, Tensor]:
+        """Per-demo weights ``(B, W)``, residual variances ``(Y,)`` and the duration ``()``."""
+        dt = real_number(dt, "dt", positive=True)
         Y = self._stack(q, qd, u, forces)  # (B, T, Y)
         b, T, nc = Y.shape
-        if b < 2 or T < 2:
-            raise ValueError(f"need >= 2 demos of >= 2 samples; given B = {b}, T = {T}")
-        with torch.no_grad():
-            self.duration = torch.tensor((T - 1) * float(dt), dtype=Y.dtype, device=Y.device)
-            z = phase_grid(T, dtype=Y.dtype, device=Y.device)
-            Phi = self.features(z)  # (T, Y, W)
-            scale = Y.flatten(0, 1).std(0).clamp_min(torch.finfo(Y.dtype).eps)  # (Y,) channel scales
-            A = (Phi / scale[:, None]).flatten(0, 1)  # (T*Y, W) scaled design
-            gram = A.T @ A + self.ridge * torch.eye(A.shape[-1], dtype=Y.dtype, device=Y.device)
-            L = G.psd_safe_cholesky(gram, name="model-free design Gram matrix")
-            rhs = A.T @ (Y / scale).flatten(1).T  # (W, B)
-            Wd = torch.cholesky_solve(rhs, L).T  # (B, W) one factorisation for all demos
-            resid = Y - torch.einsum("tyw,bw->bty", Phi, Wd)  # (B, T, Y)
-            self.noise_var = resid.pow(2).mean((0, 1)).clamp_min(torch.finfo(Y.dtype).eps)
-            mean = Wd.mean(0)
-            Wc = Wd - mean
-            cov = Wc.T @ Wc / (b - 1) + self.cov_reg * torch.eye(Wd.shape[-1], dtype=Y.dtype, device=Y.device)
-            self.mean, self.scale_tril = mean, G.psd_safe_cholesky(cov, name="weight covariance")
-            self.demo_weights_ = Wd
+        if b < 1 or T < 2:
+            raise ValueError(f"need demos of >= 2 samples; given B = {b}, T = {T}")
+        duration = torch.tensor((T - 1) * dt, dtype=Y.dtype, device=Y.device)
+        z = phase_grid(T, dtype=Y.dtype, device=Y.device)
+        Phi = self._features(z, 1.0 / duration)  # (T, Y, W), in the data's dtype
+        tiny = torch.finfo(Y.dtype).tiny
+        # every channel weighed by the inverse of its spread over the data (positions, velocities, forces and
+        # controls have different units; position and velocity rows share w_q); relative floor for flat channels
+        spread = Y.flatten(0, 1).std(0) if b * T > 1 else Y.flatten(0, 1).abs().max(0).values
+        scale = torch.maximum(spread, torch.finfo(Y.dtype).eps * Y.flatten(0, 1).abs().amax(0)).clamp_min(tiny)  # (Y,)
+        A = (Phi / scale[:, None]).flatten(0, 1)  # (T*Y, W) scaled design
+        rhs = A.T @ (Y / scale).flatten(1).T  # (W, B)
+        Wd = G.ridge_solve(A.T @ A, rhs, self.ridge, name="model-free design Gram matrix").T  # (B, W) one factorisation
+        resid = Y - torch.einsum("tyw,bw->bty", Phi, Wd)  # (B, T, Y)
+        floor = (torch.finfo(Y.dtype).eps * Y.pow(2).mean((0, 1))).clamp_min(tiny)  # relative to each channel's scale
+        return Wd, torch.maximum(resid.pow(2).mean((0, 1)), floor), duration
+
+    def demo_weights(self, q: Tensor, qd: Tensor, u: Tensor, forces: Optional[Tensor] = None, *, dt: float) -> Tensor:
+        """Per-demonstration weights ``(B, W)`` (arguments as :meth:`fit`)."""
+        return self._least_squares(q, qd, u, forces, dt)[0]
+
+    def fit(self, q: Tensor, qd: Tensor, u: Tensor, forces: Optional[Tensor] = None, *, dt: float,
+            differentiable: bool = False) -> "ModelFreeProMP":
+        """Learn ``p(w)`` and ``Sigma_y`` from demos ``(B, T, .)`` sampled at ``dt``; returns ``self``.
+
+        Args:
+            q, qd: ``(B, T, D)`` joint positions and velocities; u: ``(B, T, U)`` controls;
+            forces: ``(B, T, F)`` when ``n_force > 0``.
+            dt: sample period.
+            differentiable: keep the fit on the autograd tape.
+
+        The per-demo least squares weighs every channel by the inverse of its standard deviation
+        over the data.  The model takes the data's dtype and device; a fit that raises leaves it
+        unchanged.
+        """
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            Wd, noise_var, duration = self._least_squares(q, qd, u, forces, dt)
+            mean, L = self._gaussian_of(Wd)
+        self._adopt(Wd)
+        self.mean, self.scale_tril, self.noise_var, self.duration = mean, L, noise_var, duration
         return self
 
     # ------------------------------------------------------------------ read-outs
@@ -205,9 +220,42 @@ class ModelFreeProMP(nn.Module):
         mean, cov = self.joint(z, phase_speed, include_noise)
         return G.to_mvn(mean, cov)
 
+    def mean_trajectory(self, z: Tensor, phase_speed=None) -> Tensor:
+        """Mean of ``[q, qd, f, u]`` at phases ``z (..., T)``: ``(..., T, Y)``."""
+        return (self.features(z, phase_speed) @ self.mean.unsqueeze(-1)).squeeze(-1)
+
+    def sample(self, n: int, z: Tensor, phase_speed=None, *, include_noise: bool = False,
+               generator: Optional[torch.Generator] = None) -> Tensor:
+        """Trajectories of ``[q, qd, f, u]`` from sampled weights: ``(n, ...batch, T, Y)`` (reparameterised)."""
+        n = positive_int(n, "n")
+        check_generator(generator)
+        Phi = self.features(z, phase_speed)  # (..., T, Y, W)
+        batch = torch.broadcast_shapes(self.batch_shape, Phi.shape[:-3])
+        eps = torch.randn((n,) + batch + (self.n_weights,), dtype=self.mean.dtype, generator=generator).to(self.mean.device)
+        w = self.mean + (self.scale_tril @ eps.unsqueeze(-1)).squeeze(-1)  # (n, ..., W)
+        y = (Phi @ w.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)  # (n, ..., T, Y)
+        if include_noise:
+            e = torch.randn(y.shape, dtype=y.dtype, generator=generator).to(y.device)
+            y = y + e * self.noise_var.sqrt().unsqueeze(-2)
+        return y
+
+    def log_prob(self, trajectories: Tensor, z: Optional[Tensor] = None, phase_speed=None) -> Tensor:
+        """Joint log-density of whole trajectories ``[q, qd, f, u]`` ``(..., T, Y)`` (all steps together),
+        ``log N(vec(Y); Phi mu_w, Phi Sigma_w Phi^T + Sigma_y (x) I_T)``; ``z`` defaults to ``linspace(0, 1, T)``."""
+        y = as_real(trajectories, "trajectories", like=self.mean)
+        if y.dim() < 2 or y.shape[-1] != self.n_channels:
+            raise ValueError(f"trajectories must be (..., T, {self.n_channels}) = [q, qd, f, u]; given {tuple(y.shape)}")
+        T = y.shape[-2]
+        z = phase_grid(T, dtype=y.dtype, device=y.device) if z is None else as_real(z, "z", like=self.mean)
+        if z.shape[-1:] != (T,):
+            raise ValueError(f"z must hold T = {T} phases; given {tuple(z.shape)}")
+        H = self.features(z, phase_speed).flatten(-3, -2)  # (..., T*Y, W)
+        r = self.noise_var.unsqueeze(-2).expand(self.noise_var.shape[:-1] + (T, self.n_channels)).flatten(-2)
+        return G.lowrank_marginal_log_likelihood(self.mean, self.scale_tril, y.flatten(-2), H, r)
+
     def gains(self, z: Tensor, phase_speed=None) -> FeedbackGains:
         """The feedback law ``p(u | x)`` at phases ``z (...)``: see :class:`FeedbackGains`."""
-        z = torch.as_tensor(z, dtype=self.mean.dtype, device=self.mean.device)
+        z = as_real(z, "z", like=self.mean)
         mean, cov = self.joint(z.unsqueeze(-1), phase_speed)  # (..., 1, Y), (..., 1, Y, Y)
         mean, cov = mean.squeeze(-2), cov.squeeze(-3)
         X = self.n_state
@@ -265,7 +313,7 @@ class ModelFreeController(nn.Module):
         self.c_in, self.c_out = _chi2_quantile(p_in, X), _chi2_quantile(p_out, X)
         self.register_buffer("grid", None)
         if z_grid is not None:
-            zg = torch.as_tensor(z_grid, dtype=model.mean.dtype, device=model.mean.device)
+            zg = as_real(z_grid, "z_grid", like=model.mean)
             if zg.dim() != 1 or zg.numel() < 2 or not bool((zg[1:] > zg[:-1]).all()):
                 raise ValueError("z_grid must be increasing phases (G,) with G >= 2")
             g = model.gains(zg, phase_speed)
@@ -294,7 +342,7 @@ class ModelFreeController(nn.Module):
 
     def gains(self, z: Tensor) -> FeedbackGains:
         """Gains at ``z (...)``: exact, or interpolated on the precomputed grid."""
-        z = torch.as_tensor(z, dtype=self.model.mean.dtype, device=self.model.mean.device)
+        z = as_real(z, "z", like=self.model.mean)
         if self.grid is None:
             return self.model.gains(z, self.phase_speed)
         zc = z.clamp(self.grid[0], self.grid[-1])
@@ -312,13 +360,19 @@ class ModelFreeController(nn.Module):
 
     def _state(self, q, qd, f) -> Tensor:
         m = self.model
-        q = torch.as_tensor(q, dtype=m.mean.dtype, device=m.mean.device)
-        parts = [q, torch.as_tensor(qd, dtype=q.dtype, device=q.device)]
+        q = as_real(q, "q", like=m.mean)
+        parts = [q, as_real(qd, "qd", like=m.mean)]
         if m.n_force:
             if f is None:
                 raise ValueError(f"the model has n_force = {m.n_force}: pass f (..., {m.n_force})")
-            parts.append(torch.as_tensor(f, dtype=q.dtype, device=q.device))
-        batch = torch.broadcast_shapes(*[t.shape[:-1] for t in parts])
+            parts.append(as_real(f, "f", like=m.mean))
+        if any(t.dim() < 1 for t in parts):
+            raise ValueError(f"q, qd (and f) must be (..., D) vectors; given shapes {[tuple(t.shape) for t in parts]}")
+        try:
+            batch = torch.broadcast_shapes(*[t.shape[:-1] for t in parts])
+        except RuntimeError:
+            raise ValueError(f"the batch dims of q, qd (and f) do not broadcast; given shapes "
+                             f"{[tuple(t.shape) for t in parts]}") from None
         x = torch.cat([t.expand(batch + t.shape[-1:]) for t in parts], -1)  # (..., X)
         if x.shape[-1] != m.n_state:
             raise ValueError(f"state [q, qd, f] must have {m.n_state} entries; given {x.shape[-1]}")

@@ -25,12 +25,16 @@ variance ``r``; :func:`kalman_smooth` adds the Rauch-Tung-Striebel backward pass
 
 from __future__ import annotations
 
-import math
+import numbers
+import warnings
 from typing import Optional, Tuple
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from ._checks import as_real, check_finite, describe, real_number
+from .gaussian import NumericalWarning
 
 __all__ = [
     "MomentumObserver",
@@ -44,9 +48,37 @@ __all__ = [
 
 
 def _finite(x: Tensor, name: str) -> Tensor:
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or inf")
-    return x
+    return check_finite(x, name)
+
+
+def _vector(x, name: str, like: Optional[Tensor] = None) -> Tensor:
+    """A finite real tensor ``(..., n)`` with ``n >= 1`` (``like``'s dtype and device when given)."""
+    t = as_real(x, name, like=like)
+    if t.dim() < 1 or t.shape[-1] < 1:
+        raise ValueError(f"{name} must be (..., n) with n >= 1; given {describe(t)}")
+    return check_finite(t, name)
+
+
+def _observer_gain(gain, dt) -> Tuple[Tensor, float]:
+    """``K_e`` (a scalar or ``(n,)``, finite, ``> 0``) and ``dt``, checked against the stability of
+    the discrete observer ``r_k = r_{k-1} + k dt (tau_e - r_{k-1})``: its pole ``1 - k dt`` lies
+    inside the unit circle iff ``0 < k dt < 2``, and is negative (the estimate oscillates, each step
+    overshooting) for ``k dt > 1``."""
+    dt = real_number(dt, "dt", positive=True)
+    g = as_real(gain, "gain")
+    if g.dim() > 1 or g.numel() == 0 or not bool(torch.isfinite(g).all()) or not bool((g > 0).all()):
+        raise ValueError(f"gain must be a finite positive scalar or (n,); given "
+                         f"{g.tolist() if g.numel() < 10 else describe(g)}")
+    kdt = float(g.max()) * dt
+    if not kdt < 2.0:
+        raise ValueError(f"gain * dt must be < 2 for the discrete observer r_k = r_k-1 + k dt (tau_e - r_k-1) to be "
+                         f"stable (its pole is 1 - k dt); given max gain {float(g.max()):g} * dt {dt:g} = {kdt:g}: "
+                         f"use gain < {2.0 / dt:g}, at most {1.0 / dt:g} for a non-oscillating estimate")
+    if kdt > 1.0:
+        warnings.warn(f"gain * dt = {kdt:g} is in (1, 2): the discrete observer is stable but oscillates (its pole "
+                      f"1 - k dt = {1.0 - kdt:g} is negative); gain <= 1 / dt = {1.0 / dt:g} gives a monotone lag",
+                      NumericalWarning, stacklevel=3)
+    return g, dt
 
 
 class MomentumObserver:
@@ -59,24 +91,23 @@ class MomentumObserver:
     Call :meth:`reset` with the initial momentum, then :meth:`step` once per control period with
     ``p = M(q) q'``, ``Gamma = g(q) - C^T(q, q') q'`` and the commanded torque ``tau_c``
     (all ``(..., n)``); it returns the external-torque estimate ``r (..., n)``.
+
+    Raises:
+        TypeError: non-numeric ``gain`` / ``dt``.
+        ValueError: ``gain`` not finite and > 0, ``dt`` not finite and > 0, or ``gain * dt >= 2``
+            (the discrete observer diverges); a :class:`~torchprim.gaussian.NumericalWarning` for
+            ``1 < gain * dt < 2`` (stable, but the estimate oscillates).
     """
 
     def __init__(self, gain, dt: float) -> None:
-        g = torch.as_tensor(gain, dtype=torch.get_default_dtype() if not torch.is_tensor(gain) else None)
-        if g.dim() > 1 or not bool(torch.isfinite(g).all()) or not bool((g > 0).all()):
-            raise ValueError(f"gain must be a positive scalar or (n,); given {g.tolist()}")
-        if not (dt > 0 and math.isfinite(dt)):
-            raise ValueError(f"dt must be finite and > 0; given {dt}")
-        self.gain, self.dt = g, float(dt)
+        self.gain, self.dt = _observer_gain(gain, dt)
         self.p0: Optional[Tensor] = None
         self.integral: Optional[Tensor] = None
         self.r: Optional[Tensor] = None
 
     def reset(self, p0: Tensor) -> None:
         """Start at momentum ``p0 (..., n)`` with ``r = 0``."""
-        p0 = _finite(torch.as_tensor(p0), "p0")
-        if not p0.is_floating_point():
-            p0 = p0.to(torch.get_default_dtype())
+        p0 = _vector(p0, "p0")
         if self.gain.dim() == 1 and p0.shape[-1] != self.gain.shape[0]:
             raise ValueError(f"p0 must be (..., {self.gain.shape[0]}) to match the gain; given {tuple(p0.shape)}")
         self.gain = self.gain.to(p0)
@@ -88,26 +119,26 @@ class MomentumObserver:
         """One period: ``r = K_e (p - p0 - sum (tau_c - Gamma + r_prev) dt)`` (eq. 14); returns ``r``."""
         if self.r is None:
             raise ValueError("call reset(p0) before step()")
-        p = torch.as_tensor(p, dtype=self.r.dtype, device=self.r.device)
-        gamma = torch.as_tensor(gamma, dtype=self.r.dtype, device=self.r.device)
-        tau_c = torch.as_tensor(tau_c, dtype=self.r.dtype, device=self.r.device)
+        vals = []
         for name, t in (("p", p), ("gamma", gamma), ("tau_c", tau_c)):
+            t = as_real(t, name, like=self.r)
             if t.shape != self.r.shape:
                 raise ValueError(f"{name} must be {tuple(self.r.shape)}; given {tuple(t.shape)}")
-            _finite(t, name)
+            vals.append(_finite(t, name))
+        p, gamma, tau_c = vals
         self.integral = self.integral + (tau_c - gamma + self.r) * self.dt
         self.r = self.gain * (p - self.p0 - self.integral)
         return self.r
 
     def run(self, p: Tensor, gamma: Tensor, tau_c: Tensor) -> Tensor:
         """Whole trajectories ``(..., T, n)`` -> ``r (..., T, n)`` (``r_0 = 0``, reset at ``p[..., 0, :]``)."""
-        p = torch.as_tensor(p)
+        p = as_real(p, "p")
         if p.dim() < 2 or p.shape[-2] < 1:
             raise ValueError(f"p must be (..., T, n) with T >= 1; given {tuple(p.shape)}")
-        gamma, tau_c = torch.as_tensor(gamma), torch.as_tensor(tau_c)
+        gamma, tau_c = as_real(gamma, "gamma", like=p), as_real(tau_c, "tau_c", like=p)
         for name, t in (("gamma", gamma), ("tau_c", tau_c)):
-            if t.shape[-2:] != p.shape[-2:]:
-                raise ValueError(f"{name} must be (..., {p.shape[-2]}, {p.shape[-1]}) like p; given {tuple(t.shape)}")
+            if t.shape != p.shape:
+                raise ValueError(f"{name} must be {tuple(p.shape)} like p (..., T, n); given {tuple(t.shape)}")
         self.reset(p[..., 0, :])
         out = [self.r]
         for k in range(1, p.shape[-2]):  # the recursion is sequential in time, batched otherwise
@@ -124,68 +155,115 @@ class ModelMomentumObserver:
 
     Call :meth:`reset` with the initial state, then :meth:`update` once per period with the new
     state and the torque ``tau_c`` applied over the period that just ended (zero-order hold); it
-    returns ``r (..., n)``.
+    returns ``r (..., n)``.  ``gain`` and ``dt`` are checked as by :class:`MomentumObserver`.
     """
 
     def __init__(self, model, gain, dt: float) -> None:
-        if not hasattr(model, "mass_matrix"):
+        if not callable(getattr(model, "mass_matrix", None)):
             raise ValueError("model must provide mass_matrix(q)")
-        self.use_ct = hasattr(model, "coriolis_transpose") and hasattr(model, "gravity")
-        if not self.use_ct and not hasattr(model, "bias"):
+        self.use_ct = callable(getattr(model, "coriolis_transpose", None)) and callable(getattr(model, "gravity", None))
+        if not self.use_ct and not callable(getattr(model, "bias", None)):
             raise ValueError("model must provide gravity(q) and coriolis_transpose(q, qd), or bias(q, qd)")
-        self.model, self.dt = model, float(dt)
         self.obs = MomentumObserver(gain, dt)
+        self.model, self.dt = model, self.obs.dt
         self._prev = None
 
+    def _state(self, q, qd) -> Tuple[Tensor, Tensor]:
+        q = _vector(q, "q")
+        qd = _vector(qd, "qd")
+        if qd.shape != q.shape:
+            raise ValueError(f"qd must have the shape of q {tuple(q.shape)}; given {tuple(qd.shape)}")
+        return q, qd
+
     def _gamma_parts(self, q, qd):
-        M = torch.as_tensor(self.model.mass_matrix(q))
+        n = q.shape[-1]
+        M = as_real(self.model.mass_matrix(q), "model.mass_matrix(q)")
+        if M.dim() < 2 or M.shape[-2:] != (n, n):
+            raise ValueError(f"model.mass_matrix(q) must be (..., {n}, {n}) for q (..., {n}); given {describe(M)}")
+        _finite(M, "model.mass_matrix(q)")
+
+        def vec(x, name):
+            x = as_real(x, name, like=M)
+            if x.dim() < 1 or x.shape[-1] != n:
+                raise ValueError(f"{name} must be (..., {n}); given {describe(x)}")
+            return _finite(x, name)
+
         if self.use_ct:
-            gamma = torch.as_tensor(self.model.gravity(q)) - torch.as_tensor(self.model.coriolis_transpose(q, qd))
+            gamma = vec(self.model.gravity(q), "model.gravity(q)") - vec(self.model.coriolis_transpose(q, qd),
+                                                                          "model.coriolis_transpose(q, qd)")
             return M, gamma, None
-        return M, None, torch.as_tensor(self.model.bias(q, qd))
+        return M, None, vec(self.model.bias(q, qd), "model.bias(q, qd)")
+
+    def _momentum(self, M: Tensor, qd: Tensor) -> Tensor:
+        try:
+            return (M @ qd.to(M).unsqueeze(-1)).squeeze(-1)
+        except RuntimeError:
+            raise ValueError(f"the batch dims of model.mass_matrix(q) {tuple(M.shape[:-2])} and qd {tuple(qd.shape[:-1])} "
+                             f"do not broadcast") from None
 
     def reset(self, q: Tensor, qd: Tensor) -> None:
-        q, qd = torch.as_tensor(q), torch.as_tensor(qd)
+        """Start at the state ``q, qd (..., n)``."""
+        q, qd = self._state(q, qd)
         M, gamma, bias = self._gamma_parts(q, qd)
-        self.obs.reset((M @ qd.to(M).unsqueeze(-1)).squeeze(-1))
+        self.obs.reset(self._momentum(M, qd))
         self._prev = (M, gamma, bias)
 
     def update(self, q: Tensor, qd: Tensor, tau_c: Tensor) -> Tensor:
+        """Advance one period to the state ``q, qd (..., n)``; returns ``r (..., n)``."""
         if self._prev is None:
             raise ValueError("call reset(q, qd) before update()")
-        q, qd = torch.as_tensor(q), torch.as_tensor(qd)
+        q, qd = self._state(q, qd)
         M, gamma, bias = self._gamma_parts(q, qd)
         M_prev, gamma_prev, bias_prev = self._prev
+        if M.shape != M_prev.shape:
+            raise ValueError(f"model.mass_matrix(q) is {tuple(M.shape)}; it was {tuple(M_prev.shape)} at reset(): call reset()")
         qd_ = qd.to(M)
         if gamma_prev is None:  # Gamma_{k-1} = b_{k-1} - M' q' with M' from the finite difference
             gamma_prev = bias_prev - ((M - M_prev) @ qd_.unsqueeze(-1)).squeeze(-1) / self.dt
-        r = self.obs.step((M @ qd_.unsqueeze(-1)).squeeze(-1), gamma_prev, tau_c)
+        r = self.obs.step(self._momentum(M, qd), gamma_prev, tau_c)
         self._prev = (M, gamma, bias)
         return r
+
+
+def _pow2_scale(x: Tensor, dims) -> Tensor:
+    """The power of two nearest above ``max |x|`` over ``dims`` (kept), ``1`` where that is 0.
+
+    Dividing by a power of two is exact (outside the subnormal range), so a problem rescaled by it
+    has the same rounding as the original one, only without overflow / underflow."""
+    m = x.abs().amax(dim=dims, keepdim=True)
+    _, e = torch.frexp(torch.where(m > 0, m, torch.ones_like(m)))
+    return torch.ldexp(torch.ones_like(m), e)
 
 
 def contact_force(r: Tensor, jacobian: Tensor, damping: float = 1e-12) -> Tensor:
     """Wrench ``F`` with ``J^T F = r`` in the least-squares / minimum-norm sense (``F = (J^T)^+ r``).
 
     Solved as damped least squares ``(J J^T + lambda I) F = J r`` by Cholesky, with
-    ``lambda = damping * trace(J J^T) / m``: the pseudo-inverse solution for tiny ``damping``, and
-    well defined at kinematic singularities and for fewer joints than wrench components.
+    ``lambda = damping * trace(J J^T) / m`` (floored at ``10 eps`` relative): the pseudo-inverse
+    solution for tiny ``damping``, and well defined at kinematic singularities, for a zero Jacobian
+    (``F = 0``) and for fewer joints than wrench components.  ``J`` and ``r`` are rescaled by powers
+    of two before ``J J^T`` is formed, so entries up to the dtype's range neither overflow nor
+    underflow (and ordinary inputs round exactly as without the rescaling).
 
     Args:
         r: external joint torques ``(..., n)``.
-        jacobian: ``(..., m, n)`` (``m = 3`` for a force, 6 for a wrench).
+        jacobian: ``(..., m, n)`` (``m = 3`` for a force, 6 for a wrench); batch dims broadcast.
+        damping: relative damping ``> 0`` (finite).
 
     Returns:
         ``(..., m)``: the wrench the environment applies to the robot at the Jacobian's point.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: shapes, NaN / inf, ``damping`` not finite and > 0, or a wrench that does not fit
+            the dtype (``|r| / |J|`` beyond its range).
     """
-    r = torch.as_tensor(r)
-    if not r.is_floating_point():
-        r = r.to(torch.get_default_dtype())
-    J = torch.as_tensor(jacobian, dtype=r.dtype, device=r.device)
-    if J.dim() < 2 or r.dim() < 1 or J.shape[-1] != r.shape[-1]:
-        raise ValueError(f"jacobian must be (..., m, {r.shape[-1] if r.dim() else 'n'}); given {tuple(J.shape)}")
-    if not (damping > 0 and math.isfinite(damping)):
-        raise ValueError(f"damping must be finite and > 0; given {damping}")
+    r = as_real(r, "r")
+    J = as_real(jacobian, "jacobian", like=r)
+    if J.dim() < 2 or r.dim() < 1 or J.shape[-1] != r.shape[-1] or J.shape[-2] < 1:
+        raise ValueError(f"jacobian must be (..., m, {r.shape[-1] if r.dim() else 'n'}) with m >= 1 for r "
+                         f"{tuple(r.shape)}; given {tuple(J.shape)}")
+    damping = real_number(damping, "damping", positive=True)
     _finite(r, "r")
     _finite(J, "jacobian")
     try:
@@ -193,13 +271,26 @@ def contact_force(r: Tensor, jacobian: Tensor, damping: float = 1e-12) -> Tensor
     except RuntimeError:
         raise ValueError(f"batch dims of r {tuple(r.shape[:-1])} and jacobian {tuple(J.shape[:-2])} do not broadcast") from None
     m = J.shape[-2]
-    JJt = J @ J.transpose(-1, -2)  # (..., m, m)
-    # relative damping, floored at the dtype's resolution so rank-deficient J stays factorisable
+    # J^T F = r  <=>  (J / sj)^T (F sj / sr) = r / sr: solve the scaled system (|entries| <= 1)
+    sj = _pow2_scale(J, (-2, -1))  # (..., 1, 1)
+    sr = _pow2_scale(r, (-1,))  # (..., 1)
+    Js, rs = J / sj, r / sr
+    JJt = Js @ Js.transpose(-1, -2)  # (..., m, m)
+    # relative damping, floored at the dtype's resolution so rank-deficient J stays factorisable;
+    # trace >= 1 for a non-zero scaled J (its largest entry is in [0.5, 1]), 0 for J = 0 (then F = 0)
     rel = max(float(damping), 10.0 * torch.finfo(r.dtype).eps)
-    lam = rel * JJt.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(torch.finfo(r.dtype).tiny) / m
+    tr = JJt.diagonal(dim1=-2, dim2=-1).sum(-1)
+    lam = rel * torch.where(tr > 0, tr, torch.ones_like(tr)) / m
     A = JJt + lam[..., None, None] * torch.eye(m, dtype=r.dtype, device=r.device)
-    rhs = (J @ r.unsqueeze(-1))  # (..., m, 1)
-    return torch.cholesky_solve(rhs, torch.linalg.cholesky(A)).squeeze(-1)
+    L, info = torch.linalg.cholesky_ex(A)
+    if bool((info > 0).any()):  # not expected: A is J J^T plus a relative ridge
+        raise ValueError("contact_force: the damped normal equations are not positive definite; increase damping")
+    rhs = Js @ rs.unsqueeze(-1)  # (..., m, 1)
+    F = torch.cholesky_solve(rhs, L).squeeze(-1) * (sr / sj.squeeze(-1))  # undo the scaling
+    if not bool(torch.isfinite(F).all()):
+        raise ValueError(f"the contact wrench overflows {r.dtype}: |r| / |J| is beyond its range "
+                         f"(max |r| = {float(r.abs().max()):.3g}, max |J| = {float(J.abs().max()):.3g})")
+    return F
 
 
 class MujocoDynamics:
@@ -241,9 +332,12 @@ class MujocoDynamics:
         return self.data.qfrc_actuator + self.data.qfrc_passive
 
     def site_jacobian(self, site) -> np.ndarray:
-        sid = site if isinstance(site, int) else self.mj.mj_name2id(self.model, self.mj.mjtObj.mjOBJ_SITE, site)
-        if sid < 0:
-            raise ValueError(f"unknown site {site!r}")
+        if isinstance(site, bool) or not isinstance(site, (numbers.Integral, str)):
+            raise TypeError(f"site must be a site name (str) or index (int); given {describe(site)}")
+        sid = int(site) if isinstance(site, numbers.Integral) else self.mj.mj_name2id(self.model, self.mj.mjtObj.mjOBJ_SITE, site)
+        if not 0 <= sid < self.model.nsite:
+            names = [self.model.site(i).name for i in range(self.model.nsite)]
+            raise ValueError(f"unknown site {site!r}; the model has {self.model.nsite} site(s): {names}")
         jp = np.zeros((3, self.model.nv))
         jr = np.zeros((3, self.model.nv))
         self.mj.mj_jacSite(self.model, self.data, jp, jr, sid)
@@ -275,8 +369,10 @@ class MujocoMomentumObserver:
         import mujoco
 
         self.dyn = MujocoDynamics(model, data)
-        self.dt = float(model.opt.timestep)
-        self.obs = MomentumObserver(torch.as_tensor(gain, dtype=torch.float64), self.dt)
+        self.obs = MomentumObserver(as_real(gain, "gain", dtype=torch.float64), model.opt.timestep)
+        self.dt = self.obs.dt
+        if self.obs.gain.dim() == 1 and self.obs.gain.shape[0] != model.nv:
+            raise ValueError(f"gain must be a scalar or (nv,) = ({model.nv},); given {tuple(self.obs.gain.shape)}")
         self._M_prev: Optional[np.ndarray] = None
         self._qvel_prev: Optional[np.ndarray] = None
         if model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
@@ -316,34 +412,69 @@ class MujocoMomentumObserver:
         ``[f, m]`` ``(6,)`` about the site: use it when contacts can be off the site (a flat tool
         pressed off-centre), where a force-only fit would explain the moment by a wrong force.
         """
-        r = self.obs.r.numpy() if r is None else r
+        if not isinstance(wrench, bool):
+            raise TypeError(f"wrench must be a bool; given {describe(wrench)}")
+        if r is None:
+            if self.obs.r is None:
+                raise ValueError("call reset() (after mj_forward) before force()")
+            r = self.obs.r
+        r = as_real(r, "r", dtype=torch.float64)
+        if r.shape != (self.dyn.model.nv,):
+            raise ValueError(f"r must be (nv,) = ({self.dyn.model.nv},); given {tuple(r.shape)}")
         J = self.dyn.site_jacobian(site)
-        return contact_force(torch.as_tensor(r), torch.as_tensor(J if wrench else J[:3])).numpy()
+        return contact_force(r, torch.as_tensor(J if wrench else J[:3])).numpy()
 
 
-def _kalman_check(z: Tensor, q, r, x0, p0) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-    z = torch.as_tensor(z)
-    if not z.is_floating_point():
-        z = z.to(torch.get_default_dtype())
+def _kalman_check(z: Tensor, q, r, x0, p0) -> Tuple[Tensor, Tensor, Tensor, Tensor, float]:
+    z = as_real(z, "z")
     if z.dim() < 2 or z.shape[-2] < 1:
         raise ValueError(f"z must be (..., T, C) with T >= 1; given {tuple(z.shape)}")
-    if not (p0 > 0 and math.isfinite(p0)):
-        raise ValueError(f"p0 must be finite and > 0; given {p0}")
-    x0 = torch.as_tensor(x0, dtype=z.dtype, device=z.device)
+    p0 = real_number(p0, "p0", positive=True)
+    shape = z[..., 0, :].shape
+    x0 = as_real(x0, "x0", like=z)
     if not bool(torch.isfinite(x0).all()):
         raise ValueError("x0 contains NaN or inf")
     try:
-        x0 = x0.expand(z[..., 0, :].shape)
+        x0 = x0.expand(shape)
     except RuntimeError:
-        raise ValueError(f"x0 must broadcast to {tuple(z[..., 0, :].shape)}; given {tuple(x0.shape)}") from None
+        raise ValueError(f"x0 must broadcast to {tuple(shape)}; given {tuple(x0.shape)}") from None
     _finite(z, "z")
-    q = torch.as_tensor(q, dtype=z.dtype, device=z.device)
-    r = torch.as_tensor(r, dtype=z.dtype, device=z.device)
+    q = as_real(q, "process variance q", like=z)
+    r = as_real(r, "measurement variance r", like=z)
+    for name, v in (("process variance q", q), ("measurement variance r", r)):
+        try:
+            ok = torch.broadcast_shapes(v.shape, shape) == shape
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(f"{name} must be a scalar or (C,) = ({shape[-1]},) (broadcasting to {tuple(shape)}); "
+                             f"given {tuple(v.shape)}")
     if not bool(torch.isfinite(q).all()) or bool((q < 0).any()):
-        raise ValueError("process variance q must be finite and >= 0")
+        raise ValueError(f"process variance q must be finite and >= 0; given {q.tolist() if q.numel() < 10 else describe(q)}")
     if not bool(torch.isfinite(r).all()) or not bool((r > 0).all()):
-        raise ValueError("measurement variance r must be finite and > 0")
-    return z, q, r, x0
+        raise ValueError(f"measurement variance r must be finite and > 0; given {r.tolist() if r.numel() < 10 else describe(r)}")
+    return z, q, r, x0, p0
+
+
+def _filter(z: Tensor, q: Tensor, r: Tensor, x: Tensor, p0: float) -> Tuple[Tensor, Tensor]:
+    """The filter recursion on checked inputs.
+
+    Written so that it stays finite and accurate for any ``r > 0``, ``q >= 0`` and ``p0 > 0``
+    (``r = 1e-12`` against ``p0 = 1e6``, ``q = 0``): the gain is ``K = 1 / (1 + r / P)`` (``1`` for
+    ``P = inf``, ``0`` for ``P = 0``, never ``inf / inf``) and the posterior variance
+    ``K r = P r / (P + r)`` (instead of ``(1 - K) P``, whose ``1 - K`` cancels to 0 and then gives
+    the smoother ``0 / 0``).
+    """
+    P = torch.full_like(z[..., 0, :], p0)
+    xs, Ps = [], []
+    for k in range(z.shape[-2]):  # sequential in time, batched over channels
+        P = P + q  # predict
+        K = 1.0 / (1.0 + r / P)  # gain K = P / (P + r) with h = 1, in a form without overflow / cancellation
+        x = x + K * (z[..., k, :] - x)
+        P = K * r  # = (1 - K) P
+        xs.append(x)
+        Ps.append(P)
+    return torch.stack(xs, -2), torch.stack(Ps, -2)
 
 
 def kalman_filter(z: Tensor, q, r, x0=0.0, p0: float = 1e6) -> Tuple[Tensor, Tensor]:
@@ -353,35 +484,40 @@ def kalman_filter(z: Tensor, q, r, x0=0.0, p0: float = 1e6) -> Tuple[Tensor, Ten
     ``v ~ N(0, r)``.  Initialised with ``theta_0 = x0``, ``P_0 = p0`` (the paper's ``delta I``).
 
     Args:
-        z: measurements ``(..., T, C)``; q, r: scalars or ``(C,)``.
+        z: measurements ``(..., T, C)``; q (``>= 0``), r (``> 0``): scalars or ``(C,)``;
+        x0: scalar or broadcasting to ``(..., C)``; p0: ``> 0``.
 
     Returns:
         ``(estimates (..., T, C), variances (..., T, C))``.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: shapes, NaN / inf, ``q < 0``, ``r <= 0``, ``p0 <= 0``.
     """
-    z, q, r, x = _kalman_check(z, q, r, x0, p0)
-    P = torch.full_like(z[..., 0, :], float(p0))
-    xs, Ps = [], []
-    for k in range(z.shape[-2]):  # sequential in time, batched over channels
-        P = P + q  # predict
-        K = P / (P + r)  # gain K = P h^T R^-1 with h = 1, written in its stable form
-        x = x + K * (z[..., k, :] - x)
-        P = (1.0 - K) * P
-        xs.append(x)
-        Ps.append(P)
-    return torch.stack(xs, -2), torch.stack(Ps, -2)
+    z, q, r, x, p0 = _kalman_check(z, q, r, x0, p0)
+    return _filter(z, q, r, x, p0)
 
 
 def kalman_smooth(z: Tensor, q, r, x0=0.0, p0: float = 1e6) -> Tuple[Tensor, Tensor]:
     """Rauch-Tung-Striebel smoother on top of :func:`kalman_filter` (offline smoothing of a recorded force).
 
+    Arguments as :func:`kalman_filter`.  With ``q = 0`` every smoothed estimate is the posterior
+    mean of the constant given all measurements.
+
     Returns ``(smoothed (..., T, C), variances (..., T, C))``.
     """
-    xf, Pf = kalman_filter(z, q, r, x0, p0)
-    q = torch.as_tensor(q, dtype=xf.dtype, device=xf.device)
+    z, q, r, x, p0 = _kalman_check(z, q, r, x0, p0)
+    xf, Pf = _filter(z, q, r, x, p0)
+    one = torch.ones((), dtype=xf.dtype, device=xf.device)
     xs, Ps = [xf[..., -1, :]], [Pf[..., -1, :]]
     for k in range(xf.shape[-2] - 2, -1, -1):
-        Pp = Pf[..., k, :] + q  # predicted variance of step k + 1
-        C = Pf[..., k, :] / Pp
+        Pk = Pf[..., k, :]
+        Pp = Pk + q  # predicted variance of step k + 1
+        # smoother gain C = Pk / Pp, 1 where Pp = 0 (q = 0 and an exactly known state: no change)
+        pos = Pp > 0
+        C = torch.where(pos, Pk / torch.where(pos, Pp, one), one)
         xs.append(xf[..., k, :] + C * (xs[-1] - xf[..., k, :]))
-        Ps.append(Pf[..., k, :] + C**2 * (Ps[-1] - Pp))
+        # Pk + C^2 (Ps - Pp) = Pk (1 - C) + C^2 Ps with 1 - C = q / Pp: a sum of non-negative terms
+        # (the difference form cancels and can go negative for tiny r)
+        Ps.append(torch.where(pos, Pk * q / torch.where(pos, Pp, one), torch.zeros_like(Pk)) + C**2 * Ps[-1])
     return torch.stack(xs[::-1], -2), torch.stack(Ps[::-1], -2)

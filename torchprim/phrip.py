@@ -24,9 +24,11 @@ from typing import NamedTuple, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor, nn
+from torch.distributions import MultivariateNormal
 
 from . import gaussian as G
-from ._state import BatchedState
+from ._checks import as_real, check_finite, check_generator, positive_int, real_number
+from ._state import GaussianState
 from .dmp import DMP
 from .dtw import dtw
 
@@ -37,13 +39,11 @@ DemoList = Union[Tensor, Sequence[Tensor]]
 
 def resample(signal: Tensor, n: int) -> Tensor:
     """Linear resampling of ``(T, d)`` (or ``(..., T, d)``) onto ``n`` points over the same span."""
-    x = torch.as_tensor(signal)
-    if not x.is_floating_point():
-        x = x.to(torch.get_default_dtype())
+    x = as_real(signal, "signal")
     if x.dim() < 2 or x.shape[-2] < 2:
         raise ValueError(f"signal must be (..., T, d) with T >= 2; given {tuple(x.shape)}")
-    if not isinstance(n, int) or n < 2:
-        raise ValueError(f"n must be an int >= 2; given {n!r}")
+    check_finite(x, "signal")
+    n = positive_int(n, "n", minimum=2)
     T = x.shape[-2]
     pos = torch.linspace(0, T - 1, n, dtype=x.dtype, device=x.device)
     lo = pos.floor().long().clamp(0, T - 2)
@@ -53,23 +53,26 @@ def resample(signal: Tensor, n: int) -> Tensor:
 
 def _as_list(demos: DemoList, dims: int, name: str) -> list:
     if torch.is_tensor(demos) or hasattr(demos, "__array__"):
-        t = torch.as_tensor(demos)
+        t = as_real(demos, name)
         if t.dim() != 3:
             raise ValueError(f"{name} must be (B, T, {dims}) or a list of (T_i, {dims}); given {tuple(t.shape)}")
         demos = list(t)
-    if not isinstance(demos, (list, tuple)) or len(demos) < 2:
-        raise ValueError(f"{name}: need a list of >= 2 demonstrations")
+    if not isinstance(demos, (list, tuple)):
+        raise TypeError(f"{name} must be a (B, T, {dims}) tensor or a list of (T_i, {dims}) tensors; given a "
+                        f"{type(demos).__name__}")
+    if len(demos) < 2:
+        raise ValueError(f"{name}: need >= 2 demonstrations; given {len(demos)}")
     out = []
     for i, d in enumerate(demos):
-        d = torch.as_tensor(d)
-        if not d.is_floating_point():
-            d = d.to(torch.get_default_dtype())
+        d = as_real(d, f"{name}[{i}]")
         if d.dim() != 2 or d.shape[-1] != dims or d.shape[0] < 3:
             raise ValueError(f"{name}[{i}] must be (T_i >= 3, {dims}); given {tuple(d.shape)}")
-        if not bool(torch.isfinite(d).all()):
-            raise ValueError(f"{name}[{i}] contains NaN or inf")
+        check_finite(d, f"{name}[{i}]")
         out.append(d)
-    return out
+    dtype = out[0].dtype
+    for d in out[1:]:
+        dtype = torch.promote_types(dtype, d.dtype)
+    return [d.to(dtype) for d in out]
 
 
 def _phase_rows(dmp: DMP, s: Tensor, n_dof: int, dofs: Tensor) -> Tensor:
@@ -89,19 +92,11 @@ def _forcing_observation(dmp: DMP, y: Tensor, dt: float, tau: Tensor, s: Tensor,
     return (t2 * ydd + dmp.beta * t1 * yd) / dmp.alpha + y - x0.unsqueeze(-2) * s.unsqueeze(-1)
 
 
-def _scaled_velocity(v0, tau: Tensor, dtype) -> Tensor:
-    """The DMP's scaled velocity ``tau x'``: ``v0 (..., n)`` times ``tau`` (scalar or ``(...)``, one per
-    batch member -- hence the trailing DoF axis)."""
-    t = torch.as_tensor(tau, dtype=dtype)
-    return torch.as_tensor(v0, dtype=dtype) * (t.unsqueeze(-1) if t.dim() else t)
-
-
 def _check_dt_tau(dt, tau) -> None:
-    if dt is not None and not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
-        raise ValueError(f"dt must be a finite number > 0; given {dt!r}")
-    t = torch.as_tensor(tau)
+    real_number(dt, "dt", positive=True, allow_none=True)
+    t = as_real(tau, "tau")
     if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
-        raise ValueError("tau must be finite and > 0")
+        raise ValueError(f"tau must be finite and > 0; given {t.tolist() if t.numel() < 10 else tuple(t.shape)}")
 
 
 def _rho_from(rho, reference, observed, name: str) -> Tensor:
@@ -111,62 +106,142 @@ def _rho_from(rho, reference, observed, name: str) -> Tensor:
         if reference is None:
             raise ValueError(f"give the phase rho (..., v) or a reference ({name}) to align the observation with DTW")
         return dtw(reference, observed, open_end=True, return_path=False).phase
-    rho = torch.as_tensor(rho, dtype=observed.dtype, device=observed.device)
+    rho = as_real(rho, "rho", like=observed)
     if rho.dim() < 1:
         raise ValueError(f"rho must be (..., {observed.shape[-2]}); given a scalar")
     if not bool(torch.isfinite(rho).all()) or bool((rho < 0).any()) or bool((rho > 1).any()):
         raise ValueError("phase rho must lie in [0, 1]")
     if rho.shape[-1] != observed.shape[-2]:
-        raise ValueError(f"rho must be (..., {observed.shape[-2]}) to match the observation; given {tuple(rho.shape)}")
+        raise ValueError(f"rho must be (..., {observed.shape[-2]}) to match the {name} observed (..., "
+                         f"{observed.shape[-2]}, {observed.shape[-1]}); given rho {tuple(rho.shape)}")
     return rho
 
 
-class _DMPGaussian(BatchedState):
-    """Shared state of IP and pHRIP: a DMP (for bases and generation) and a Gaussian over theta."""
+class _DMPGaussian(GaussianState):
+    """Shared state and read-outs of IP and pHRIP: a Pastor DMP (bases and generation) and a Gaussian
+    over ``theta``, whose block ``[off, off + n M)`` holds the DMP weights (DoF-major) and, for IP, the
+    last ``n`` entries the goals.
 
-    _batched_buffers = ("mean", "scale_tril")
+    Every read-out of a movement rolls the DMP out.  With ``x0``, ``tau``, ``start``, ``v0`` and the
+    phase fixed, the Pastor rollout is *affine* in the weights and the goal (paper 004 eq. 1 is linear
+    in ``w`` and ``g``, and so is its discretisation), so the positions are ``x = J theta + c`` and
+    :meth:`marginal` is exact: ``N(J mu + c, J Sigma J^T)`` per step.
+    """
 
     def _init_state(self, n: int, dtype) -> None:
-        self.register_buffer("mean", torch.zeros(n, dtype=dtype))
-        self.register_buffer("scale_tril", torch.eye(n, dtype=dtype))
+        self._init_gaussian(n, dtype)
+        dtype = self.mean.dtype
         self.register_buffer("tau", torch.ones((), dtype=dtype))  # mean demo duration
         self.register_buffer("x0", torch.zeros(self.n_dof, dtype=dtype))
         self.register_buffer("goal", torch.zeros(self.n_dof, dtype=dtype))
+        self.phase: Optional[Tensor] = None  # the observation's phase rho (..., v) on a conditioned model
 
-    @property
-    def covariance(self) -> Tensor:
-        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
-
-    @property
-    def batch_shape(self) -> torch.Size:
-        return torch.broadcast_shapes(self.mean.shape[:-1], self.scale_tril.shape[:-2])
-
-    def _gaussian_from(self, theta: Tensor) -> None:
-        b = theta.shape[0]
-        mean = theta.mean(0)
-        c = theta - mean
-        cov = c.T @ c / (b - 1) + self.cov_reg * torch.eye(theta.shape[1], dtype=theta.dtype, device=theta.device)
-        self.mean, self.scale_tril = mean, G.psd_safe_cholesky(cov, name="parameter covariance")
-
-    def _derived(self, mean: Tensor, cov: Tensor):
-        p = type(self).__new__(type(self))
-        nn.Module.__init__(p)
-        p.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_buffers", "_parameters", "_modules")})
-        p._modules = dict(self._modules)
-        p._parameters = dict(self._parameters)
-        p._buffers = dict(self._buffers)
-        p.mean = mean
-        p.scale_tril = G.psd_safe_cholesky(cov, name="posterior parameter covariance")
+    def _posterior(self, mean: Tensor, cov: Tensor, rho: Tensor) -> "_DMPGaussian":
+        p = self._derived(mean, G.psd_safe_cholesky(cov, name="posterior parameter covariance"))
+        p.phase = rho
         return p
 
     @property
     def n_weights(self) -> int:
+        """``n M``: the DMP weights in ``theta``."""
         return self.n_dof * self.dmp.n_basis
 
-    def weights(self) -> Tensor:
+    def dmp_weights(self) -> Tensor:
         """Mean DMP weights ``(..., n, M)`` of the (posterior) distribution."""
+        return self._weights_of(self.mean)
+
+    def _weights_of(self, theta: Tensor) -> Tensor:
         off = self._weight_offset
-        return self.mean[..., off: off + self.n_weights].reshape(self.mean.shape[:-1] + (self.n_dof, self.dmp.n_basis))
+        return theta[..., off: off + self.n_weights].reshape(theta.shape[:-1] + (self.n_dof, self.dmp.n_basis))
+
+    def _goal_of(self, theta: Tensor, goal) -> Tensor:
+        """The goal of a rollout: the given one, else theta's goal (IP) or the demos' mean goal (pHRIP)."""
+        if goal is not None:
+            return as_real(goal, "goal", like=self.mean)
+        return self.goal
+
+    def _rollout(self, theta: Tensor, x0, goal, tau, steps, dt, start, v0, rho_last, integrator):
+        tau = self.tau if tau is None else as_real(tau, "tau", like=self.mean)
+        _check_dt_tau(dt, tau)
+        x0 = self.x0 if x0 is None else as_real(x0, "x0", like=self.mean)
+        t0 = 0.0
+        if rho_last is not None:
+            rl = as_real(rho_last, "rho_last", like=self.mean)
+            if not bool(torch.isfinite(rl).all()) or bool((rl < 0).any()) or bool((rl > 1).any()):
+                raise ValueError(f"rho_last (a time fraction) must lie in [0, 1]; given {rl.tolist() if rl.numel() < 10 else tuple(rl.shape)}")
+            t0 = rl * tau
+        return self.dmp.rollout(x0, self._goal_of(theta, goal), tau, steps, dt, weights=self._weights_of(theta),
+                                t0=t0, start=start, v0=v0, integrator=integrator)
+
+    def generate(self, x0=None, goal=None, tau=None, steps: Optional[int] = None, dt: Optional[float] = None, *,
+                 start=None, v0=None, rho_last=None, integrator: str = "euler"):
+        """Roll the mean DMP out: ``(x, xd, xdd)``, each ``(..., steps, n)`` (the signature of :meth:`DMP.rollout`).
+
+        Args:
+            x0: the movement's start ``(..., n)`` (default the demos' mean start); the Pastor term
+                ``-K (g - x0) s`` needs it, so pass the observed start when continuing.
+            goal: ``(..., n)``; default the (posterior) mean goal for IP, the demos' mean goal for pHRIP
+                (paper 004 takes the goal from the reference).
+            tau: duration ``(...)``; default the demos' mean.  steps, dt: as :meth:`DMP.rollout`.
+            start: the robot's current position ``(..., n)`` when it differs from ``x0``.
+            v0: the robot's current velocity ``x'`` ``(..., n)`` (default 0).
+            rho_last: continue from the phase (a time fraction in ``[0, 1]``, ``(...)``) of the last
+                observed sample, e.g. ``posterior.phase[..., -1]``; default the movement's start.
+        """
+        return self._rollout(self.mean, x0, goal, tau, steps, dt, start, v0, rho_last, integrator)
+
+    def mean_trajectory(self, x0=None, goal=None, tau=None, steps: Optional[int] = None, dt: Optional[float] = None,
+                        **kwargs) -> Tensor:
+        """Positions of :meth:`generate`: ``(..., steps, n)``."""
+        return self.generate(x0, goal, tau, steps, dt, **kwargs)[0]
+
+    def sample(self, n: int, x0=None, goal=None, tau=None, steps: Optional[int] = None, dt: Optional[float] = None, *,
+               generator: Optional[torch.Generator] = None, **kwargs) -> Tensor:
+        """Positions of rollouts of sampled parameters: ``(n, ...batch, steps, n_dof)`` (reparameterised)."""
+        n = positive_int(n, "n")
+        check_generator(generator)
+        eps = torch.randn((n,) + self.batch_shape + (self.n_params,), dtype=self.mean.dtype, generator=generator)
+        theta = self.mean + (self.scale_tril @ eps.to(self.mean.device).unsqueeze(-1)).squeeze(-1)  # (n, ..., P)
+        return self._rollout(theta, x0, goal, tau, steps, dt, kwargs.get("start"), kwargs.get("v0"),
+                             kwargs.get("rho_last"), kwargs.get("integrator", "euler"))[0]
+
+    def marginal(self, x0=None, goal=None, tau=None, steps: Optional[int] = None, dt: Optional[float] = None,
+                 **kwargs) -> MultivariateNormal:
+        """Per-step distribution of the generated positions: batch ``batch_shape + (steps,)``, event ``(n,)``.
+
+        Exact (see the class docstring): ``J`` comes from rollouts of the unit directions of ``theta``
+        (the rollout is affine, so ``x(mu + e_i) - x(mu)`` is column ``i`` of ``J``).  The DMP
+        dynamics have no noise term, so the covariance is singular where the movement is pinned (at
+        the start); every step gets ``eps`` (of the dtype) times the largest variance on its diagonal.
+        """
+        P = self.n_params
+        eye = torch.eye(P, dtype=self.mean.dtype, device=self.mean.device)
+        theta = torch.cat([self.mean.unsqueeze(-2), self.mean.unsqueeze(-2) + eye], -2)  # (..., 1 + P, P)
+        rest = {k: kwargs.get(k) for k in ("start", "v0", "rho_last")}
+        rest = {k: (v if v is None else as_real(v, k, like=self.mean).unsqueeze(-2 if k != "rho_last" else -1))
+                for k, v in rest.items()}  # a singleton axis against the 1 + P directions
+        x0_ = None if x0 is None else as_real(x0, "x0", like=self.mean).unsqueeze(-2)
+        goal_ = None if goal is None else as_real(goal, "goal", like=self.mean).unsqueeze(-2)
+        tau_ = None if tau is None else as_real(tau, "tau", like=self.mean)
+        tau_ = tau_ if tau_ is None or tau_.dim() == 0 else tau_.unsqueeze(-1)
+        x = self._rollout(theta, x0_, goal_, tau_, steps, dt, rest["start"], rest["v0"], rest["rho_last"],
+                          kwargs.get("integrator", "euler"))[0]  # (..., 1 + P, S, n)
+        mean = x[..., 0, :, :]  # (..., S, n)
+        J = (x[..., 1:, :, :] - mean.unsqueeze(-3)).movedim(-3, -1)  # (..., S, n, P)
+        JL = J @ self.scale_tril.unsqueeze(-3)  # (..., S, n, P)
+        cov = JL @ JL.transpose(-1, -2)  # (..., S, n, n)
+        # the start is pinned (x(0) = x0 or start whatever theta is), so its covariance is exactly 0; a floor of
+        # eps times the largest variance keeps every step a proper Gaussian without a jitter warning per call
+        var = cov.diagonal(dim1=-2, dim2=-1)  # (..., S, n)
+        floor = torch.finfo(cov.dtype).eps * var.amax((-2, -1), keepdim=True).clamp_min(torch.finfo(cov.dtype).tiny)
+        cov = cov + torch.diag_embed(floor.expand(var.shape))
+        return G.to_mvn(mean, cov, name="generated position covariance")
+
+    def _check_theta(self, theta: Tensor) -> Tensor:
+        t = as_real(theta, "theta", like=self.mean)
+        if t.dim() < 1 or t.shape[-1] != self.n_params:
+            raise ValueError(f"theta must be (..., {self.n_params}); given {tuple(t.shape)}")
+        return check_finite(t, "theta")
 
 
 class InteractionPrimitive(_DMPGaussian):
@@ -177,7 +252,7 @@ class InteractionPrimitive(_DMPGaussian):
     Args:
         n_dof: DoFs (of all agents stacked, e.g. human and robot).
         n_basis, alpha, beta, alpha_s, width_scale: the DMP (paper 004: 20 bases, K = 80, D = 20, alpha = 1).
-        cov_reg: added to the covariance diagonal.
+        cov_reg: relative regulariser of the covariance (:func:`torchprim.gaussian.from_samples`).
     """
 
     _weight_offset = 0
@@ -185,39 +260,61 @@ class InteractionPrimitive(_DMPGaussian):
     def __init__(self, n_dof: int, n_basis: int = 20, *, alpha: float = 80.0, beta: float = 20.0, alpha_s: float = 1.0,
                  width_scale: float = 1.0, cov_reg: float = 1e-6, dtype: Optional[torch.dtype] = None) -> None:
         super().__init__()
-        self.n_dof, self.cov_reg = n_dof, float(cov_reg)
+        self.n_dof = positive_int(n_dof, "n_dof")
+        self.cov_reg = real_number(cov_reg, "cov_reg", nonnegative=True)
         self.dmp = DMP(n_dof, n_basis, "pastor", alpha=alpha, beta=beta, alpha_s=alpha_s, width_scale=width_scale, dtype=dtype)
-        self._init_state(n_dof * n_basis + n_dof, dtype or torch.get_default_dtype())
+        self._init_state(n_dof * n_basis + n_dof, dtype)
 
-    def fit(self, trajectories: DemoList, dt: float) -> "InteractionPrimitive":
-        """``p(theta)`` from demos ``(B, T, n)`` or a list of ``(T_i, n)``; returns ``self``."""
+    def _goal_of(self, theta: Tensor, goal) -> Tensor:
+        return theta[..., self.n_weights:] if goal is None else as_real(goal, "goal", like=self.mean)
+
+    def demo_weights(self, trajectories: DemoList, *, dt: float) -> Tensor:
+        """Per-demo parameter vectors ``theta = [w (n M), g (n)]``: ``(B, n M + n)`` (each demo at its own length)."""
         demos = _as_list(trajectories, self.n_dof, "trajectories")
-        with torch.no_grad():
-            W = torch.stack([self.dmp.demo_weights(d, dt)[0].flatten() for d in demos])  # per demo (own length)
-            goals = torch.stack([d[-1] for d in demos])
-            self._gaussian_from(torch.cat([W, goals.to(W)], -1))
-            self.tau = torch.tensor(sum((d.shape[0] - 1) * dt for d in demos) / len(demos), dtype=W.dtype)
-            self.x0 = torch.stack([d[0] for d in demos]).mean(0).to(W)
-            self.goal = goals.mean(0).to(W)
-            self.dmp.tau, self.dmp.x0, self.dmp.goal = self.tau, self.x0, self.goal
+        dt = real_number(dt, "dt", positive=True)
+        W = torch.stack([self.dmp.demo_weights(d, dt=dt)[0].flatten() for d in demos])  # per demo (own length)
+        return torch.cat([W, torch.stack([d[-1] for d in demos]).to(W)], -1)
+
+    def log_prob(self, trajectories: DemoList, *, dt: float) -> Tensor:
+        """``log N(theta_i; mu, Sigma)`` of each demonstration's parameters ``(B,)`` (a DMP has no
+        observation noise, so the density of a whole trajectory is that of its parameters)."""
+        return self.distribution().log_prob(self.demo_weights(trajectories, dt=dt))
+
+    def fit(self, trajectories: DemoList, *, dt: float, differentiable: bool = False) -> "InteractionPrimitive":
+        """``p(theta)`` from demos ``(B, T, n)`` or a list of ``(T_i, n)`` sampled at ``dt``; returns ``self``.
+
+        The model takes the demos' dtype and device; a fit that raises leaves it unchanged.
+        """
+        demos = _as_list(trajectories, self.n_dof, "trajectories")
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            theta = self.demo_weights(demos, dt=dt)
+            mean, L = self._gaussian_of(theta, "parameter covariance")
+        self._adopt(theta)
+        self.mean, self.scale_tril = mean, L
+        self.tau = torch.tensor(sum((d.shape[0] - 1) * dt for d in demos) / len(demos), dtype=theta.dtype, device=theta.device)
+        self.x0 = torch.stack([d[0] for d in demos]).mean(0).to(theta)
+        self.goal = theta[:, self.n_weights:].mean(0).detach()
+        self.dmp.tau, self.dmp.x0, self.dmp.goal = self.tau, self.x0, self.goal
         return self
 
-    def condition(self, observed: Tensor, dt: float, *, rho: Optional[Tensor] = None, reference: Optional[Tensor] = None,
+    def condition(self, observed: Tensor, *, dt: float, rho: Optional[Tensor] = None, reference: Optional[Tensor] = None,
                   dofs=None, tau=None, noise: float = 1e-4) -> "InteractionPrimitive":
         """Condition on a partial trajectory ``(..., v, |dofs|)`` (its start is the movement's start).
 
         The phase ``rho (..., v)`` of each sample is given or found by open-end DTW against a
         ``reference (r, |dofs|)``; ``s = exp(-alpha_s rho)``.  Observation rows are the
         forcing-term likelihood (module docstring).  Batched over leading dims.
+
+        Returns:
+            the posterior :class:`InteractionPrimitive`; its ``phase`` attribute holds ``rho (..., v)``.
         """
         d = torch.arange(self.n_dof, device=self.mean.device) if dofs is None else G._as_index(dofs, self.n_dof, "dofs", self.mean.device)
-        y = torch.as_tensor(observed, dtype=self.mean.dtype, device=self.mean.device)
+        y = as_real(observed, "observed", like=self.mean)
         if y.dim() < 2 or y.shape[-1] != d.numel() or y.shape[-2] < 3:
             raise ValueError(f"observed must be (..., v >= 3, {d.numel()}); given {tuple(y.shape)}")
-        if not bool(torch.isfinite(y).all()):
-            raise ValueError("observed contains NaN or inf")
+        check_finite(y, "observed")
         rho = _rho_from(rho, reference, y, "trajectory")
-        tau = self.tau if tau is None else torch.as_tensor(tau, dtype=y.dtype)
+        tau = self.tau if tau is None else as_real(tau, "tau", like=self.mean)
         _check_dt_tau(dt, tau)
         s = torch.exp(-self.dmp.alpha_s * rho)  # phase of each observed sample
         x0 = y[..., 0, :]
@@ -227,35 +324,11 @@ class InteractionPrimitive(_DMPGaussian):
         H = torch.cat([Hw, Hg.reshape(Hg.shape[:-3] + (-1, self.n_dof))], -1)
         obs = chi.movedim(-1, -2).flatten(-2)  # DoF-major like the rows
         mean, cov = G.condition(self.mean, self.covariance, obs, H=H, noise=noise)
-        return self._derived(mean, cov)
+        return self._posterior(mean, cov, rho)
 
     def goal_mean(self) -> Tensor:
         """Mean goals ``(..., n)``."""
         return self.mean[..., self.n_weights:]
-
-    def generate(self, steps: int, dt: float, *, x0=None, tau=None, rho_last=None, current=None, v0=None, goal=None):
-        """Roll the mean DMP out: ``(x, xd, xdd)`` ``(..., steps, n)`` towards the (posterior) mean goal
-        (or a given ``goal (..., n)``, e.g. a reference's end point as pHRIP uses).
-
-        From the movement's start ``x0`` (default the demos' mean start) at phase 0; or, to continue
-        after a partial observation as :meth:`PHRIP.generate` does, from the robot's ``current``
-        position ``(..., n)`` and velocity ``v0`` (default 0) at the phase ``rho_last (...)`` (a time
-        fraction) of the last observed sample.
-        """
-        tau = self.tau if tau is None else torch.as_tensor(tau, dtype=self.mean.dtype)
-        _check_dt_tau(dt, tau)
-        x0 = self.x0 if x0 is None else torch.as_tensor(x0, dtype=self.mean.dtype)
-        g = self.goal_mean() if goal is None else torch.as_tensor(goal, dtype=self.mean.dtype)
-        if rho_last is None:
-            if current is not None or v0 is not None:
-                raise ValueError("current / v0 continue a movement: give rho_last, the phase of the last observation")
-            return self.dmp.rollout(x0, g, tau, steps, dt, weights=self.weights())
-        rl = torch.as_tensor(rho_last, dtype=self.mean.dtype, device=self.mean.device)
-        if not bool(torch.isfinite(rl).all()) or bool((rl < 0).any()) or bool((rl > 1).any()):
-            raise ValueError("rho_last must lie in [0, 1]")
-        start = None if current is None else torch.as_tensor(current, dtype=self.mean.dtype)
-        vv = None if v0 is None else _scaled_velocity(v0, tau, self.mean.dtype)
-        return self.dmp.rollout(x0, g, tau, steps, dt, weights=self.weights(), t0=rl * tau, start=start, v0=vv)
 
 
 class PHRIP(_DMPGaussian):
@@ -268,40 +341,57 @@ class PHRIP(_DMPGaussian):
         n_force: force channels ``d``.
         n_basis: DMP bases ``M``; force_samples: ``z``.
         alpha, beta, alpha_s, width_scale: the Pastor DMP (paper 004: K = 80, D = 20, alpha = 1, 20 bases).
-        cov_reg: added to the covariance diagonal (the paper's eq. 8 has none; with few demos the
-            ``dz + nM``-dimensional covariance needs it).
+        cov_reg: relative regulariser of the covariance (the paper's eq. 8 has none; with few demos
+            the ``dz + nM``-dimensional covariance needs it).
+
+    ``force_samples`` is ``z`` of the paper (the resampled force samples per channel).
     """
 
     def __init__(self, n_dof: int, n_force: int, n_basis: int = 20, force_samples: int = 50, *, alpha: float = 80.0,
                  beta: float = 20.0, alpha_s: float = 1.0, width_scale: float = 1.0, cov_reg: float = 1e-6,
                  dtype: Optional[torch.dtype] = None) -> None:
         super().__init__()
-        if not isinstance(n_force, int) or n_force < 1:
-            raise ValueError(f"n_force must be a positive int; given {n_force!r}")
-        if not isinstance(force_samples, int) or force_samples < 2:
-            raise ValueError(f"force_samples must be an int >= 2; given {force_samples!r}")
-        self.n_dof, self.n_force, self.z, self.cov_reg = n_dof, n_force, force_samples, float(cov_reg)
+        self.n_dof = positive_int(n_dof, "n_dof")
+        self.n_force = positive_int(n_force, "n_force")
+        self.force_samples = positive_int(force_samples, "force_samples", minimum=2)
+        self.cov_reg = real_number(cov_reg, "cov_reg", nonnegative=True)
         self.dmp = DMP(n_dof, n_basis, "pastor", alpha=alpha, beta=beta, alpha_s=alpha_s, width_scale=width_scale, dtype=dtype)
-        self._init_state(n_force * force_samples + n_dof * n_basis, dtype or torch.get_default_dtype())
+        self._init_state(n_force * force_samples + n_dof * n_basis, dtype)
 
     @property
     def _weight_offset(self) -> int:
-        return self.n_force * self.z
+        return self.n_force * self.force_samples
 
-    def fit(self, trajectories: DemoList, forces: DemoList, dt: float) -> "PHRIP":
-        """``p(theta)`` (eqs. 6-8) from paired demos: trajectories ``(T_i, n)``, forces ``(T'_i, d)`` (any rate)."""
+    def demo_weights(self, trajectories: DemoList, forces: DemoList, *, dt: float) -> Tensor:
+        """Per-demo ``theta = [F (d z), w (n M)]`` (eq. 5): ``(B, d z + n M)``."""
         trajs = _as_list(trajectories, self.n_dof, "trajectories")
         frcs = _as_list(forces, self.n_force, "forces")
         if len(trajs) != len(frcs):
             raise ValueError(f"need one force record per trajectory; given {len(trajs)} and {len(frcs)}")
-        with torch.no_grad():
-            W = torch.stack([self.dmp.demo_weights(d, dt)[0].flatten() for d in trajs])  # (B, n M)
-            F = torch.stack([resample(f, self.z).T.flatten() for f in frcs]).to(W)  # (B, d z) DoF-major, eq. 5
-            self._gaussian_from(torch.cat([F, W], -1))
-            self.tau = torch.tensor(sum((d.shape[0] - 1) * dt for d in trajs) / len(trajs), dtype=W.dtype)
-            self.x0 = torch.stack([d[0] for d in trajs]).mean(0).to(W)
-            self.goal = torch.stack([d[-1] for d in trajs]).mean(0).to(W)
-            self.dmp.tau, self.dmp.x0, self.dmp.goal = self.tau, self.x0, self.goal
+        dt = real_number(dt, "dt", positive=True)
+        W = torch.stack([self.dmp.demo_weights(d, dt=dt)[0].flatten() for d in trajs])  # (B, n M)
+        F = torch.stack([resample(f, self.force_samples).T.flatten() for f in frcs]).to(W)  # (B, d z) DoF-major, eq. 5
+        return torch.cat([F, W], -1)
+
+    def log_prob(self, trajectories: DemoList, forces: DemoList, *, dt: float) -> Tensor:
+        """``log N(theta_i; mu, Sigma)`` of each demonstration's parameters ``(B,)`` (see
+        :meth:`InteractionPrimitive.log_prob`)."""
+        return self.distribution().log_prob(self.demo_weights(trajectories, forces, dt=dt))
+
+    def fit(self, trajectories: DemoList, forces: DemoList, *, dt: float, differentiable: bool = False) -> "PHRIP":
+        """``p(theta)`` (eqs. 6-8) from paired demos: trajectories ``(T_i, n)`` at ``dt``, forces ``(T'_i, d)``
+        (any rate); returns ``self``.  The model takes the demos' dtype and device; a fit that raises
+        leaves it unchanged."""
+        trajs = _as_list(trajectories, self.n_dof, "trajectories")
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            theta = self.demo_weights(trajs, forces, dt=dt)
+            mean, L = self._gaussian_of(theta, "parameter covariance")
+        self._adopt(theta)
+        self.mean, self.scale_tril = mean, L
+        self.tau = torch.tensor(sum((d.shape[0] - 1) * dt for d in trajs) / len(trajs), dtype=theta.dtype, device=theta.device)
+        self.x0 = torch.stack([d[0] for d in trajs]).mean(0).to(theta)
+        self.goal = torch.stack([d[-1] for d in trajs]).mean(0).to(theta)
+        self.dmp.tau, self.dmp.x0, self.dmp.goal = self.tau, self.x0, self.goal
         return self
 
     def observation_matrix(self, rho: Tensor, with_trajectory: bool = False) -> Tensor:
@@ -311,24 +401,24 @@ class PHRIP(_DMPGaussian):
         ``round((z - 1) rho_x)`` (eq. 12 with 0-based samples on the same time grid as the resampled
         forces); trajectory rows are the forcing-term rows ``s phi(s)^T`` (eq. 13).
         """
-        rho = torch.as_tensor(rho, dtype=self.mean.dtype, device=self.mean.device)
+        rho = as_real(rho, "rho", like=self.mean)
         # eq. 12: the force sample at the observation's phase; rho is a time fraction and sample k
         # of the z resampled forces sits at k / (z - 1)
-        idx = (rho * (self.z - 1)).round().long().clamp(0, self.z - 1)
-        lam = nn.functional.one_hot(idx, self.z).to(rho.dtype)  # (..., v, z)
+        idx = (rho * (self.force_samples - 1)).round().long().clamp(0, self.force_samples - 1)
+        lam = nn.functional.one_hot(idx, self.force_samples).to(rho.dtype)  # (..., v, z)
         eye_d = torch.eye(self.n_force, dtype=rho.dtype, device=rho.device)
         Lf = torch.einsum("...vz,ke->...kvez", lam, eye_d)  # (..., d, v, d, z) block-diagonal lambda_k
-        Lf = Lf.reshape(Lf.shape[:-4] + (self.n_force * rho.shape[-1], self.n_force * self.z))
+        Lf = Lf.reshape(Lf.shape[:-4] + (self.n_force * rho.shape[-1], self.n_force * self.force_samples))
         rows = [torch.cat([Lf, torch.zeros(Lf.shape[:-1] + (self.n_weights,), dtype=rho.dtype, device=rho.device)], -1)]
         if with_trajectory:
             s = torch.exp(-self.dmp.alpha_s * rho)
             Hw = _phase_rows(self.dmp, s, self.n_dof, torch.arange(self.n_dof, device=rho.device))
-            rows.append(torch.cat([torch.zeros(Hw.shape[:-1] + (self.n_force * self.z,), dtype=rho.dtype, device=rho.device), Hw], -1))
+            rows.append(torch.cat([torch.zeros(Hw.shape[:-1] + (self.n_force * self.force_samples,), dtype=rho.dtype, device=rho.device), Hw], -1))
         return torch.cat(rows, -2)
 
     def condition(self, forces: Tensor, *, rho: Optional[Tensor] = None, reference: Optional[Tensor] = None,
                   trajectory: Optional[Tensor] = None, dt: Optional[float] = None, goal: Optional[Tensor] = None,
-                  tau=None, noise: float = 1e-4) -> Tuple["PHRIP", Tensor]:
+                  tau=None, noise: float = 1e-4) -> "PHRIP":
         """``p(theta | chi)`` (eqs. 14-15) from observed forces ``(..., v, d)`` (and optionally the trajectory).
 
         Args:
@@ -340,15 +430,15 @@ class PHRIP(_DMPGaussian):
             noise: observation variance ``sigma^2`` (eq. 10).
 
         Returns:
-            ``(posterior PHRIP, rho (..., v))``.
+            the posterior :class:`PHRIP`; its ``phase`` attribute holds ``rho (..., v)`` (continue the
+            movement from ``posterior.phase[..., -1]``).
         """
-        F = torch.as_tensor(forces, dtype=self.mean.dtype, device=self.mean.device)
+        F = as_real(forces, "forces", like=self.mean)
         if F.dim() < 2 or F.shape[-1] != self.n_force:
             raise ValueError(f"forces must be (..., v, {self.n_force}); given {tuple(F.shape)}")
         if F.shape[-2] < 1:
             raise ValueError("empty observation: forces must hold at least one sample")
-        if not bool(torch.isfinite(F).all()):
-            raise ValueError("forces contain NaN or inf")
+        check_finite(F, "forces")
         rho = _rho_from(rho, reference, F, "forces")
         with_traj = trajectory is not None
         H = self.observation_matrix(rho, with_traj)
@@ -356,46 +446,25 @@ class PHRIP(_DMPGaussian):
         if with_traj:
             if dt is None or goal is None:
                 raise ValueError("trajectory observations need dt and the goal (from the reference)")
-            y = torch.as_tensor(trajectory, dtype=F.dtype, device=F.device)
+            y = as_real(trajectory, "trajectory", like=F)
             if y.shape[-1] != self.n_dof or y.shape[-2] != F.shape[-2] or y.shape[-2] < 3:
                 raise ValueError(f"trajectory must be (..., {F.shape[-2]} >= 3, {self.n_dof}) like forces; given {tuple(y.shape)}")
-            g = torch.as_tensor(goal, dtype=F.dtype, device=F.device)
+            g = as_real(goal, "goal", like=F)
             if g.dim() < 1 or g.shape[-1] != self.n_dof or not bool(torch.isfinite(g).all()):
                 raise ValueError(f"goal must be finite (..., {self.n_dof}); given {tuple(g.shape)}")
-            tau_ = self.tau if tau is None else torch.as_tensor(tau, dtype=F.dtype)
+            tau_ = self.tau if tau is None else as_real(tau, "tau", like=F)
             _check_dt_tau(dt, tau_)
             s = torch.exp(-self.dmp.alpha_s * rho)
             x0 = y[..., 0, :]
             f_obs = _forcing_observation(self.dmp, y, dt, tau_, s, x0) - (g.unsqueeze(-2) * (1 - s.unsqueeze(-1)))  # = s phi^T w
             chi = torch.cat([chi, f_obs.movedim(-1, -2).flatten(-2)], -1)
         mean, cov = G.condition(self.mean, self.covariance, chi, H=H, noise=noise)
-        return self._derived(mean, cov), rho
+        return self._posterior(mean, cov, rho)
 
     def forces(self) -> Tensor:
         """Mean resampled forces ``(..., z, d)`` of the (posterior) distribution."""
-        F = self.mean[..., : self.n_force * self.z].reshape(self.mean.shape[:-1] + (self.n_force, self.z))
+        F = self.mean[..., : self.n_force * self.force_samples].reshape(self.mean.shape[:-1] + (self.n_force, self.force_samples))
         return F.movedim(-1, -2)
-
-    def generate(self, current: Tensor, rho_last: Tensor, goal: Tensor, steps: int, dt: float, *, x0=None, v0=None,
-                 tau=None):
-        """Continue the movement with the mean DMP of this (posterior) pHRIP.
-
-        Starts at ``current`` (the robot's position ``(..., n)``), at the phase of the last
-        observation (``t0 = rho_last tau``, ``rho_last (...)`` a time fraction), towards ``goal``
-        (from the reference).  ``x0`` is the movement's start, which the Pastor DMP's
-        ``-K (g - x0) s`` term needs (default: the demos' mean start; pass the observed start when
-        known); ``v0`` the robot's current velocity (default 0).  Batched over observation sets.
-        Returns ``(x, xd, xdd)`` ``(..., steps, n)``.
-        """
-        tau = self.tau if tau is None else torch.as_tensor(tau, dtype=self.mean.dtype)
-        _check_dt_tau(dt, tau)
-        rl = torch.as_tensor(rho_last, dtype=self.mean.dtype, device=self.mean.device)
-        if not bool(torch.isfinite(rl).all()) or bool((rl < 0).any()) or bool((rl > 1).any()):
-            raise ValueError("rho_last must lie in [0, 1]")
-        current = torch.as_tensor(current, dtype=self.mean.dtype)
-        x0 = self.x0 if x0 is None else torch.as_tensor(x0, dtype=self.mean.dtype)
-        vv = None if v0 is None else _scaled_velocity(v0, tau, self.mean.dtype)
-        return self.dmp.rollout(x0, goal, tau, steps, dt, weights=self.weights(), t0=rl * tau, start=current, v0=vv)
 
 
 class PHRIPq(PHRIP):
@@ -430,7 +499,7 @@ class TauModel(nn.Module):
 
     def forward(self, gamma: Tensor) -> Tensor:
         """``tau (...)`` for lengths ``gamma (...)``."""
-        g = torch.as_tensor(gamma, dtype=self.a.dtype, device=self.a.device)
+        g = as_real(gamma, "gamma", like=self.a)
         if not bool(torch.isfinite(g).all()) or bool((g < 0).any()):
             raise ValueError("trajectory lengths gamma must be finite and >= 0")
         return self.a * torch.exp(self.b * g) + self.c * torch.exp(self.d * g)

@@ -24,7 +24,8 @@ from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
 from . import gaussian as G
-from ._state import BatchedState
+from ._checks import as_real, check_finite, check_generator, positive_int, real_number
+from ._state import GaussianState
 from .basis import GaussianBasis
 from .phase import phase_grid
 
@@ -33,41 +34,40 @@ __all__ = ["ProMP", "ViaPointConditioner", "blend"]
 DemoInput = Union[Tensor, Sequence[Tensor]]
 
 
-def _as_float(x, like: Optional[Tensor] = None) -> Tensor:
-    """A float tensor; Python numbers / lists take ``like``'s dtype (never a float32 detour)."""
-    dtype = like.dtype if like is not None else torch.get_default_dtype()
-    if not torch.is_tensor(x):
-        x = torch.as_tensor(x, dtype=dtype if not hasattr(x, "dtype") else None)
-    if not x.is_floating_point():
-        x = x.to(dtype)
-    return x
+def _as_float(x, like: Optional[Tensor] = None, name: str = "input") -> Tensor:
+    """A real float tensor: floating tensors keep their dtype, anything else takes ``like``'s
+    (or the default) dtype; complex / half / strings are refused (``torchprim._checks``)."""
+    if torch.is_tensor(x) and x.is_floating_point():
+        return as_real(x, name)
+    return as_real(x, name, dtype=like.dtype if like is not None else None)
 
 
 def _pad_demos(demos: DemoInput, n_dof: int, name: str) -> Tuple[Tensor, Tensor, Tensor]:
     """Validate demonstrations and pad them: returns ``Y (B, T_max, D)``, ``mask (B, T_max)``, ``lengths (B,)``."""
     if torch.is_tensor(demos) or hasattr(demos, "__array__"):
-        y = _as_float(demos)
+        y = _as_float(demos, name=name)
         if y.dim() != 3 or y.shape[-1] != n_dof:
             raise ValueError(
                 f"{name} must be (B, T, {n_dof}) or a list of (T_i, {n_dof}); given {tuple(y.shape)}"
             )
         if y.shape[1] < 2:
             raise ValueError(f"{name}: every demonstration needs >= 2 samples; given T = {y.shape[1]}")
-        if not bool(torch.isfinite(y).all()):
-            raise ValueError(f"{name} contains NaN or inf")
+        check_finite(y, name)
         b, t = y.shape[:2]
         lengths = torch.full((b,), t, dtype=torch.long, device=y.device)
         return y, torch.ones(b, t, dtype=y.dtype, device=y.device), lengths
-    if not isinstance(demos, (list, tuple)) or len(demos) == 0:
+    if not isinstance(demos, (list, tuple)):
+        raise TypeError(f"{name} must be a (B, T, {n_dof}) tensor or a list of (T_i, {n_dof}) tensors; "
+                        f"given a {type(demos).__name__}")
+    if len(demos) == 0:
         raise ValueError(f"{name} must be a (B, T, {n_dof}) tensor or a non-empty list of (T_i, {n_dof})")
-    items = [_as_float(d) for d in demos]
+    items = [_as_float(d, name=f"{name}[{i}]") for i, d in enumerate(demos)]
     for i, d in enumerate(items):
         if d.dim() != 2 or d.shape[-1] != n_dof:
             raise ValueError(f"{name}[{i}] must be (T_i, {n_dof}); given {tuple(d.shape)}")
         if d.shape[0] < 2:
             raise ValueError(f"{name}[{i}] needs >= 2 samples; given {d.shape[0]}")
-        if not bool(torch.isfinite(d).all()):
-            raise ValueError(f"{name}[{i}] contains NaN or inf")
+        check_finite(d, f"{name}[{i}]")
     dtype = items[0].dtype
     for d in items[1:]:
         dtype = torch.promote_types(dtype, d.dtype)
@@ -82,6 +82,18 @@ def _pad_demos(demos: DemoInput, n_dof: int, name: str) -> Tuple[Tensor, Tensor,
     return y, mask, lengths
 
 
+def _check_dt(dt, b: int, like: Tensor) -> Tensor:
+    """A sample period: a positive number or ``(B,)`` positive values, as a tensor of ``like``'s dtype."""
+    if isinstance(dt, (int, float)) and not isinstance(dt, bool):
+        return torch.as_tensor(real_number(dt, "dt", positive=True), dtype=like.dtype, device=like.device)
+    dt = as_real(dt, "dt", like=like)
+    if dt.dim() > 1 or (dt.dim() == 1 and dt.shape[0] != b):
+        raise ValueError(f"dt must be a positive number or ({b},) values; given shape {tuple(dt.shape)}")
+    if not bool(torch.isfinite(dt).all()) or not bool((dt > 0).all()):
+        raise ValueError(f"dt must be finite and > 0; given {dt.tolist()}")
+    return dt
+
+
 def _check_broadcast(a: torch.Size, b: torch.Size, what: str) -> torch.Size:
     try:
         return torch.broadcast_shapes(a, b)
@@ -89,7 +101,7 @@ def _check_broadcast(a: torch.Size, b: torch.Size, what: str) -> torch.Size:
         raise ValueError(f"{what}: batch dims {tuple(b)} do not broadcast against {tuple(a)}") from None
 
 
-class ProMP(BatchedState):
+class ProMP(GaussianState):
     """A ProMP over ``n_dof`` DoFs with ``n_basis`` basis functions per DoF.
 
     Learned state (buffers, so ``state_dict`` round-trips, including batched posteriors):
@@ -107,12 +119,14 @@ class ProMP(BatchedState):
         n_basis: number of basis functions ``N`` per DoF.
         width, margin: passed to :class:`~torchprim.basis.GaussianBasis` when ``basis`` is None.
         basis: a basis module to use (shared, e.g. with a conditioned copy).
-        ridge: ridge ``lambda`` of the per-demo least squares ``(Phi^T Phi + lambda I) w = Phi^T y``.
-        cov_reg: regulariser added to the weight covariance, ``Sigma_w = S + cov_reg I`` with
-            ``S`` the unbiased sample covariance of the per-demo weights.  It makes
-            ``Sigma_w`` positive definite when there are fewer demos than weights; with
-            ``cov_reg = 0`` at least ``D*N + 1`` demos are required.
-        dtype: dtype of the initial buffers (fitting follows the demos' dtype).
+        ridge: ridge ``lambda`` of the per-demo least squares ``(Phi^T Phi + lambda I) w = Phi^T y``
+            (absolute: ``Phi`` is a normalised basis, so it does not depend on the data's units).
+        cov_reg: *relative* regulariser of the weight covariance, ``Sigma_w = S + cov_reg s I`` with
+            ``S`` the unbiased sample covariance of the per-demo weights and ``s`` the mean of its
+            diagonal (:func:`torchprim.gaussian.from_samples`).  It makes ``Sigma_w`` positive
+            definite when there are fewer demos than weights; with ``cov_reg = 0`` at least
+            ``D*N + 1`` demos are required.
+        dtype: dtype of the initial buffers (a fit converts the model to the demos' dtype).
     """
 
     _batched_buffers = ("mean", "scale_tril", "noise_var")
@@ -130,24 +144,20 @@ class ProMP(BatchedState):
         dtype: Optional[torch.dtype] = None,
     ) -> None:
         super().__init__()
-        if not isinstance(n_dof, int) or n_dof < 1:
-            raise ValueError(f"n_dof must be a positive int; given {n_dof!r}")
+        n_dof, n_basis = positive_int(n_dof, "n_dof"), positive_int(n_basis, "n_basis")
+        ridge = real_number(ridge, "ridge", nonnegative=True)
+        cov_reg = real_number(cov_reg, "cov_reg", nonnegative=True)
         if basis is None:
             basis = GaussianBasis(n_basis, width=width, margin=margin, dtype=dtype)
         elif basis.n_basis != n_basis:
             raise ValueError(f"basis has {basis.n_basis} functions; expected n_basis = {n_basis}")
-        if not (ridge >= 0 and math.isfinite(ridge)) or not (cov_reg >= 0 and math.isfinite(cov_reg)):
-            raise ValueError(f"ridge and cov_reg must be finite and >= 0; given ridge={ridge}, cov_reg={cov_reg}")
         self.n_dof = n_dof
         self.n_basis = n_basis
         self.ridge = float(ridge)
         self.cov_reg = float(cov_reg)
         self.basis = basis
-        dtype = dtype or torch.get_default_dtype()
-        n = n_dof * n_basis
-        self.register_buffer("mean", torch.zeros(n, dtype=dtype))
-        self.register_buffer("scale_tril", torch.eye(n, dtype=dtype))
-        self.register_buffer("noise_var", torch.full((n_dof,), 1e-6, dtype=dtype))
+        self._init_gaussian(n_dof * n_basis, dtype)
+        self.register_buffer("noise_var", torch.full((n_dof,), 1e-6, dtype=self.mean.dtype))
 
     # ------------------------------------------------------------------ construction / state
 
@@ -167,7 +177,8 @@ class ProMP(BatchedState):
         Differentiable: the stored factor is ``psd_safe_cholesky(cov)``, so gradients flow from
         any read-out back to ``mean`` and ``cov``.
         """
-        mean = _as_float(mean)
+        mean = _as_float(mean, name="mean")
+        cov = _as_float(cov, mean, name="cov")
         n = n_dof * n_basis
         if mean.shape[-1:] != (n,) or cov.shape[-2:] != (n, n):
             raise ValueError(
@@ -175,28 +186,11 @@ class ProMP(BatchedState):
                 f"given {tuple(mean.shape)} and {tuple(cov.shape)}"
             )
         p = cls(n_dof, n_basis, dtype=mean.dtype, **kwargs)
-        p._set_state(mean, G.psd_safe_cholesky(cov, name="weight covariance"), noise_var)
+        L = G.psd_safe_cholesky(cov, name="weight covariance")
+        nv = p.noise_var if noise_var is None else _as_float(noise_var, mean, name="noise_var")
+        p._adopt(mean)
+        p.mean, p.scale_tril, p.noise_var = mean, L, nv.to(mean)
         return p
-
-    def _set_state(self, mean: Tensor, scale_tril: Tensor, noise_var: Optional[Tensor]) -> None:
-        self.mean = mean
-        self.scale_tril = scale_tril
-        if noise_var is not None:
-            self.noise_var = noise_var
-        else:
-            self.noise_var = self.noise_var.to(mean)
-
-    def _derived(self, mean: Tensor, scale_tril: Tensor) -> "ProMP":
-        """A new ProMP sharing this one's basis and settings, with a new weight distribution."""
-        p = type(self).__new__(type(self))
-        nn.Module.__init__(p)
-        p.n_dof, p.n_basis, p.ridge, p.cov_reg = self.n_dof, self.n_basis, self.ridge, self.cov_reg
-        p.basis = self.basis
-        p.register_buffer("mean", mean)
-        p.register_buffer("scale_tril", scale_tril)
-        p.register_buffer("noise_var", self.noise_var)
-        return p
-
 
     # ------------------------------------------------------------------ properties
 
@@ -204,21 +198,6 @@ class ProMP(BatchedState):
     def n_weights(self) -> int:
         """``D * N``."""
         return self.n_dof * self.n_basis
-
-    @property
-    def batch_shape(self) -> torch.Size:
-        """Leading batch dims of the weight distribution."""
-        return torch.broadcast_shapes(self.mean.shape[:-1], self.scale_tril.shape[:-2], self.noise_var.shape[:-1])
-
-    @property
-    def covariance(self) -> Tensor:
-        """``Sigma_w = L L^T``: ``(..., D*N, D*N)``."""
-        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
-
-    def weight_distribution(self) -> MultivariateNormal:
-        """``N(mu_w, Sigma_w)`` as a ``MultivariateNormal``, batch ``batch_shape``, event ``(D*N,)``."""
-        mean, L = G._broadcast_mean_tril(self.mean, self.scale_tril)
-        return MultivariateNormal(mean, scale_tril=L, validate_args=False)
 
     def unflatten_weights(self, w: Tensor) -> Tensor:
         """DoF-major weights ``(..., D*N) -> (..., D, N)``."""
@@ -241,14 +220,14 @@ class ProMP(BatchedState):
 
     def _channel_features(self, z: Tensor, with_velocity: bool, phase_speed) -> Tensor:
         """``psi (..., T, A, N)``: ``A = 1`` (positions) or 2 (positions, velocities)."""
-        z = torch.as_tensor(z, dtype=self.mean.dtype, device=self.mean.device)
+        z = as_real(z, "z", like=self.mean)
         if z.dim() < 1:
             raise ValueError("phase z must be (T,) or (..., T); given a scalar")
         batch = _check_broadcast(self.batch_shape, z.shape[:-1], "phase z (..., T) against the ProMP's batch_shape")
         phi = self.basis(z)  # (..., T, N)
         if not with_velocity:
             return phi.unsqueeze(-2)  # (..., T, 1, N)
-        speed = torch.as_tensor(phase_speed, dtype=phi.dtype, device=phi.device)
+        speed = as_real(phase_speed, "phase_speed", like=phi)
         if not bool((speed > 0).all()) or not bool(torch.isfinite(speed).all()):
             raise ValueError("phase_speed (dz/dt) must be finite and > 0")
         _check_broadcast(batch, speed.shape, "phase_speed (...)")
@@ -353,10 +332,10 @@ class ProMP(BatchedState):
         Reparameterised (``w = mu + L eps``), so differentiable w.r.t. the weight distribution.
         ``include_noise`` adds ``N(0, sigma_y^2)`` to the position channels.
         """
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(f"n must be a positive int; given {n!r}")
+        n = positive_int(n, "n")
+        check_generator(generator)
         d = self._check_dofs(dofs)
-        z = torch.as_tensor(z)
+        z = as_real(z, "z", like=self.mean)
         if z.dim() < 1:
             raise ValueError("phase z must be (T,) or (..., T); given a scalar")
         batch = _check_broadcast(self.batch_shape, z.shape[:-1], "phase z (..., T) against the ProMP's batch_shape")
@@ -382,13 +361,16 @@ class ProMP(BatchedState):
         Returns:
             ``(...)`` log-densities (batch broadcast with ``batch_shape``).
         """
-        y = torch.as_tensor(trajectories, dtype=self.mean.dtype, device=self.mean.device)
+        y = as_real(trajectories, "trajectories", like=self.mean)
         if y.dim() < 2 or y.shape[-1] != self.n_dof:
             raise ValueError(f"trajectories must be (..., T, {self.n_dof}); given {tuple(y.shape)}")
+        check_finite(y, "trajectories")
         t = y.shape[-2]
         if z is None:
+            if t < 2:
+                raise ValueError(f"trajectories of T = {t} sample have no default phase (linspace(0, 1, T)); pass z")
             z = phase_grid(t, dtype=self.mean.dtype, device=self.mean.device)
-        z = torch.as_tensor(z, dtype=self.mean.dtype, device=self.mean.device)
+        z = as_real(z, "z", like=self.mean)
         if z.dim() < 1 or z.shape[-1] != t:
             raise ValueError(f"z must have T = {t} phases to match trajectories; given {tuple(z.shape)}")
         _check_broadcast(_check_broadcast(self.batch_shape, z.shape[:-1], "z"), y.shape[:-2], "trajectories (..., T, D)")
@@ -422,22 +404,21 @@ class ProMP(BatchedState):
                 raise ValueError(
                     f"velocities must have the same lengths as demos; given {lengths_d.tolist()} vs {lengths.tolist()}"
                 )
-            dt = _as_float(dt, y).to(y.device)
-            if dt.dim() > 1 or (dt.dim() == 1 and dt.shape[0] != b) or not bool((dt > 0).all()) or not bool(torch.isfinite(dt).all()):
-                raise ValueError(f"dt must be a positive scalar or (B,) = ({b},); given {tuple(dt.shape)}")
+            dt = _check_dt(dt, b, y)
             speed = 1.0 / ((lengths.to(y.dtype) - 1.0) * dt)  # (B,) dz/dt per demo
             dphi = self.basis.derivative(z, 1) * speed[:, None, None] * mask.unsqueeze(-1)  # (B, T_max, N)
             gram = gram + torch.einsum("btn,btm->bnm", dphi, dphi)
             rhs = rhs + torch.einsum("btn,btd->bnd", dphi, yd.to(y.dtype))
-        eye = torch.eye(self.n_basis, dtype=y.dtype, device=y.device)
-        Lg = G.psd_safe_cholesky(gram + self.ridge * eye, name="basis Gram matrix")  # (B, N, N)
-        Wn = torch.cholesky_solve(rhs, Lg)  # (B, N, D)
+        Wn = G.ridge_solve(gram, rhs, self.ridge, name="basis Gram matrix")  # (B, N, D)
         resid = (y - torch.einsum("btn,bnd->btd", phi, Wn)) * mask.unsqueeze(-1)  # (B, T_max, D)
         noise_var = resid.pow(2).sum((0, 1)) / mask.sum()  # (D,)
+        # a perfect fit must not give a zero noise variance; the floor is relative to the data's scale
+        floor = torch.finfo(y.dtype).eps * (y.pow(2) * mask.unsqueeze(-1)).sum((0, 1)) / mask.sum()
+        noise_var = torch.maximum(noise_var, floor.clamp_min(torch.finfo(y.dtype).tiny))
         W = Wn.transpose(-1, -2).reshape(b, self.n_weights)  # (B, D*N) DoF-major
         return W, noise_var
 
-    def demo_weights(self, demos: DemoInput, velocities: Optional[DemoInput] = None, dt=None) -> Tensor:
+    def demo_weights(self, demos: DemoInput, velocities: Optional[DemoInput] = None, *, dt=None) -> Tensor:
         """Per-demonstration ridge least-squares weights, ``(B, D*N)`` DoF-major.
 
         Args:
@@ -453,36 +434,34 @@ class ProMP(BatchedState):
         self,
         demos: DemoInput,
         velocities: Optional[DemoInput] = None,
-        dt=None,
         *,
+        dt=None,
         differentiable: bool = False,
     ) -> "ProMP":
         """Learn ``N(mu_w, Sigma_w)`` and ``sigma_y^2`` from demonstrations; returns ``self``.
 
         Per-demo ridge least squares (batched, no loop over demos), then the sample mean and
-        unbiased sample covariance of the weights plus ``cov_reg I``; ``sigma_y^2`` is the mean
-        squared position residual per DoF.  Runs under ``no_grad`` unless ``differentiable``.
+        unbiased sample covariance of the weights plus the relative ``cov_reg``
+        (:func:`torchprim.gaussian.from_samples`); ``sigma_y^2`` is the mean squared position
+        residual per DoF.  Each demo is mapped onto ``z in [0, 1]`` by its sample index.  Runs under
+        ``no_grad`` unless ``differentiable``.  The model takes the demos' dtype and device; a fit
+        that raises leaves it unchanged.
+
+        Args:
+            demos: ``(B, T, D)`` or a list of ``(T_i, D)``.
+            velocities: optional velocities of the same shapes (needs ``dt``).
+            dt: sample period, a number or ``(B,)``, for the velocity features.
 
         Raises:
             ValueError: bad shapes, NaN/inf, fewer than 2 demos, or ``cov_reg == 0`` with fewer
                 than ``D*N + 1`` demos (the sample covariance would be singular).
+            TypeError: complex / half / non-numeric demos.
         """
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
             W, noise_var = self._least_squares(demos, velocities, dt)
-            b = W.shape[0]
-            if b < 2:
-                raise ValueError(f"fit needs >= 2 demonstrations for a covariance; given {b}")
-            if self.cov_reg == 0 and b <= self.n_weights:
-                raise ValueError(
-                    f"a full covariance of {self.n_weights} weights without regularisation needs >= "
-                    f"{self.n_weights + 1} demonstrations; given {b}. Set cov_reg > 0."
-                )
-            mean = W.mean(0)  # (D*N,)
-            Wc = W - mean  # (B, D*N)
-            cov = Wc.transpose(0, 1) @ Wc / (b - 1)  # (D*N, D*N)
-            cov = cov + self.cov_reg * torch.eye(self.n_weights, dtype=W.dtype, device=W.device)
-            floor = torch.finfo(W.dtype).eps  # a perfect fit must not give a zero noise variance
-            self._set_state(mean, G.psd_safe_cholesky(cov, name="weight covariance"), noise_var.clamp_min(floor))
+            mean, L = self._gaussian_of(W)  # (D*N,), (D*N, D*N)
+        self._adopt(W)
+        self.mean, self.scale_tril, self.noise_var = mean, L, noise_var
         return self
 
     def condition(
@@ -513,15 +492,15 @@ class ProMP(BatchedState):
         """
         d = self._check_dofs(dofs)
         c = d.numel() * (2 if with_velocity else 1)
-        y = torch.as_tensor(y_obs, dtype=self.mean.dtype, device=self.mean.device)
+        y = as_real(y_obs, "y_obs", like=self.mean)
         if y.dim() < 2 or y.shape[-1] != c:
             raise ValueError(f"y_obs must be (..., T_obs, {c}) for dofs {d.tolist()}; given {tuple(y.shape)}")
-        z = torch.as_tensor(z_obs, dtype=self.mean.dtype, device=self.mean.device)
+        z = as_real(z_obs, "z_obs", like=self.mean)
         if z.dim() < 1 or z.shape[-1] != y.shape[-2]:
             raise ValueError(f"z_obs must be (..., {y.shape[-2]}) to match y_obs; given {tuple(z.shape)}")
         batch = _check_broadcast(self.batch_shape, y.shape[:-2], "y_obs (..., T_obs, C)")
         batch = _check_broadcast(batch, z.shape[:-1], "z_obs (..., T_obs)")
-        noise = torch.as_tensor(noise, dtype=self.mean.dtype, device=self.mean.device)
+        noise = as_real(noise, "noise", like=self.mean)
         _check_broadcast(batch, noise.shape[:-2], "noise (..., T_obs, C)")
         try:
             noise = noise.expand(noise.shape[:-2] + y.shape[-2:]) if noise.dim() >= 2 else noise.expand(y.shape[-2:])
@@ -573,7 +552,7 @@ class ViaPointConditioner:
         # rows of Sigma_w that belong to the observed DoFs, per basis function
         self.rows = self.cov.reshape(self.cov.shape[:-2] + (D, N, D * N))[..., self.d, :, :]  # (..., K, N, D*N)
         self.w_obs = promp.unflatten_weights(self.mean)[..., self.d, :]  # (..., K, N)
-        r = torch.as_tensor(noise, dtype=self.mean.dtype, device=self.mean.device)
+        r = as_real(noise, "noise", like=self.mean)
         if r.dim() > 1 or (r.dim() == 1 and r.shape[0] != self.n_channels):
             raise ValueError(f"noise must be a scalar or ({self.n_channels},); given shape {tuple(r.shape)}")
         if not bool(torch.isfinite(r).all()) or not bool((r > 0).all()):
@@ -597,8 +576,8 @@ class ViaPointConditioner:
             ``mean`` / ``covariance``; differentiable w.r.t. ``y_obs`` and the prior.
         """
         dt, dev = self.mean.dtype, self.mean.device
-        z = torch.as_tensor(z_obs, dtype=dt, device=dev)
-        y = torch.as_tensor(y_obs, dtype=dt, device=dev)
+        z = as_real(z_obs, "z_obs", like=self.mean)
+        y = as_real(y_obs, "y_obs", like=self.mean)
         if z.dim() != 1:
             raise ValueError(f"z_obs must be (T_obs,) (use ProMP.condition for batched phases); given {tuple(z.shape)}")
         T, C, N, K = z.shape[0], self.n_channels, self.n_basis, self.d.numel()
@@ -609,8 +588,7 @@ class ViaPointConditioner:
             raise ValueError("y_obs contains NaN or inf")
         phi = self.basis(z)  # (T, N)
         if self.with_velocity:
-            if not (phase_speed > 0 and math.isfinite(phase_speed)):
-                raise ValueError(f"phase_speed must be finite and > 0; given {phase_speed!r}")
+            phase_speed = real_number(phase_speed, "phase_speed", positive=True)
             phi = torch.stack([phi, self.basis.derivative(z, 1) * phase_speed], -2).reshape(2 * T, N)  # (T*A, N)
         m, n, batch = T * C, self.mean.shape[-1], self.rows.shape[:-3]  # batch: the covariance's
         HS = (phi @ self.rows).transpose(-3, -2).reshape(batch + (m, n))  # (..., K, TA, n) -> (..., m, n), rows (t, a, k)
@@ -659,19 +637,26 @@ def blend(
     Returns:
         ``MultivariateNormal`` with batch ``(..., T)`` and event ``(C,)``.
     """
+    if isinstance(promps, ProMP) or not isinstance(promps, (list, tuple)):
+        raise TypeError(f"promps must be a list of ProMPs; given a {type(promps).__name__}")
     if len(promps) == 0:
         raise ValueError("blend needs at least one ProMP")
+    bad = [type(p).__name__ for p in promps if not isinstance(p, ProMP)]
+    if bad:
+        raise TypeError(f"promps must all be ProMPs; given {bad}")
     n_dof = promps[0].n_dof
     if any(p.n_dof != n_dof for p in promps):
         raise ValueError(f"all ProMPs must have the same n_dof; given {[p.n_dof for p in promps]}")
     moments = [p._moments(z, dofs, with_velocity, phase_speed, True) for p in promps]
     means = torch.stack(torch.broadcast_tensors(*[m for m, _ in moments]), dim=-2)  # (..., T, P, C)
     covs = torch.stack(torch.broadcast_tensors(*[c for _, c in moments]), dim=-3)  # (..., T, P, C, C)
-    a = _as_float(activations, means).to(means.device)
+    a = check_finite(_as_float(activations, means, name="activations").to(means), "activations")
     t = means.shape[-3]
     if a.dim() == 1:
         a = a.unsqueeze(-1).expand(a.shape[0], t)
     if a.dim() != 2 or a.shape != (len(promps), t):
         raise ValueError(f"activations must be ({len(promps)},) or ({len(promps)}, {t}); given {tuple(a.shape)}")
+    if bool((a < 0).any()) or bool((a.sum(0) <= 0).any()):
+        raise ValueError("activations must be >= 0 with at least one positive activation at every step")
     mean, cov = G.product(means, covs, weights=a.transpose(0, 1))  # weights (T, P)
     return G.to_mvn(mean, cov, name="blended covariance")

@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from . import gaussian as G
+from ._checks import as_real, check_finite, positive_int, real_number
 
 __all__ = [
     "attractor",
@@ -54,15 +55,28 @@ SOLVERS = ("cvxpy", "torch")
 
 
 def _vec(x, name: str, n: Optional[int] = None, d: Optional[int] = None, like: Optional[Tensor] = None) -> Tensor:
-    x = torch.as_tensor(x, dtype=like.dtype if like is not None else None,
-                        device=like.device if like is not None else None)
-    if not x.is_floating_point():
-        x = x.to(torch.get_default_dtype())
+    x = as_real(x, name, like=like)
     if x.dim() != 2 or (n is not None and x.shape[0] != n) or (d is not None and x.shape[1] != d):
         raise ValueError(f"{name} must be ({n if n is not None else 'n'}, {d if d is not None else 'D'}); given {tuple(x.shape)}")
+    if n is None and (x.shape[0] < 1 or x.shape[1] < 1):
+        raise ValueError(f"{name} must be (n, D) with at least one sample and one dimension; given {tuple(x.shape)}")
     if not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or inf")
     return x
+
+
+def _pow2(m: Tensor) -> Tensor:
+    """The power of two just above ``m >= 0`` (elementwise), ``1`` where ``m = 0``: a scale that
+    divides exactly (no rounding) and brings the data into ``[0.5, 1)``."""
+    _, e = torch.frexp(torch.where(m > 0, m, torch.ones_like(m)))
+    return torch.ldexp(torch.ones_like(m), e)
+
+
+def _matrix(x, name: str, d: int, like: Tensor) -> Tensor:
+    t = as_real(x, name, like=like)
+    if t.dim() < 2 or t.shape[-2:] != (d, d):
+        raise ValueError(f"{name} must be (..., {d}, {d}); given {tuple(t.shape)}")
+    return check_finite(t, name)
 
 
 def attractor(x: Tensor, xd: Tensor, xdd: Tensor, f_ext: Tensor, stiffness: Tensor, damping: Tensor) -> Tensor:
@@ -80,39 +94,68 @@ def attractor(x: Tensor, xd: Tensor, xdd: Tensor, f_ext: Tensor, stiffness: Tens
     Raises:
         ValueError: shape mismatch, NaN/inf, or a ``K^P`` that is not symmetric positive definite.
     """
-    x = torch.as_tensor(x)
-    if not x.is_floating_point():
-        x = x.to(torch.get_default_dtype())
+    x = as_real(x, "x")
+    if x.dim() < 1 or x.shape[-1] < 1:
+        raise ValueError(f"x must be (..., D) with D >= 1; given {tuple(x.shape)}")
     d = x.shape[-1]
     tensors = {}
     for name, v in (("x", x), ("xd", xd), ("xdd", xdd), ("f_ext", f_ext)):
-        v = torch.as_tensor(v, dtype=x.dtype, device=x.device)
+        v = as_real(v, name, like=x)
         if v.shape != x.shape:
             raise ValueError(f"{name} must have the shape of x {tuple(x.shape)}; given {tuple(v.shape)}")
         if not bool(torch.isfinite(v).all()):
             raise ValueError(f"{name} contains NaN or inf")
         tensors[name] = v
-    K = torch.as_tensor(stiffness, dtype=x.dtype, device=x.device)
-    Kv = torch.as_tensor(damping, dtype=x.dtype, device=x.device)
-    if K.shape[-2:] != (d, d) or Kv.shape[-2:] != (d, d):
+    K = as_real(stiffness, "stiffness", like=x)
+    Kv = as_real(damping, "damping", like=x)
+    if K.dim() < 2 or Kv.dim() < 2 or K.shape[-2:] != (d, d) or Kv.shape[-2:] != (d, d):
         raise ValueError(f"stiffness and damping must be (..., {d}, {d}); given {tuple(K.shape)}, {tuple(Kv.shape)}")
     if not bool(torch.isfinite(K).all()) or not bool(torch.isfinite(Kv).all()):
         raise ValueError("stiffness / damping contain NaN or inf")
+    try:
+        torch.broadcast_shapes(x.shape[:-1], K.shape[:-2], Kv.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"batch dims of x {tuple(x.shape[:-1])}, stiffness {tuple(K.shape[:-2])} and damping "
+                         f"{tuple(Kv.shape[:-2])} do not broadcast") from None
+    if K.numel() == 0:
+        raise ValueError(f"stiffness is empty: {tuple(K.shape)}")
     if float((K - K.transpose(-1, -2)).abs().max()) > 1e-8 * float(K.abs().max()):
         raise ValueError("stiffness K^P must be symmetric")
     L, info = torch.linalg.cholesky_ex(K)
     if bool((info > 0).any()):
         raise ValueError("stiffness K^P must be symmetric positive definite to invert it in eq. 3")
     rhs = (Kv @ tensors["xd"].unsqueeze(-1)).squeeze(-1) + tensors["xdd"] - tensors["f_ext"]  # (..., D)
-    return x + torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+    y = x + torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+    if not bool(torch.isfinite(y.detach()).all()):  # e.g. a K^P near the smallest normal number
+        raise ValueError(f"the attractor overflows {x.dtype}: (K^P)^-1 (K^V x' + x'' - f^e) is beyond its range")
+    return y
 
 
 def blend_stiffness(h: Tensor, stiffness: Tensor) -> Tensor:
-    """``K^P_t = sum_i h_i K^P_i``: ``h (..., K)``, ``stiffness (K, D, D)`` -> ``(..., D, D)``."""
-    h = torch.as_tensor(h)
-    if stiffness.dim() < 3 or h.shape[-1] != stiffness.shape[-3]:
-        raise ValueError(f"h must be (..., K) with K = {stiffness.shape[-3] if stiffness.dim() >= 3 else '?'}; given {tuple(h.shape)}")
-    return torch.einsum("...k,...kij->...ij", h.to(stiffness), stiffness)  # (..., D, D)
+    """``K^P_t = sum_i h_i K^P_i``: ``h (..., K)``, ``stiffness (K, D, D)`` -> ``(..., D, D)``.
+
+    ``h`` are activations (``>= 0``, e.g. GMM responsibilities), so that the blend of PSD
+    stiffnesses stays PSD.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: shapes, NaN / inf, negative ``h``.
+    """
+    stiffness = as_real(stiffness, "stiffness")
+    if stiffness.dim() < 3 or stiffness.shape[-1] != stiffness.shape[-2]:
+        raise ValueError(f"stiffness must be (K, D, D); given {tuple(stiffness.shape)}")
+    check_finite(stiffness, "stiffness")
+    h = as_real(h, "h", like=stiffness)
+    if h.dim() < 1 or h.shape[-1] != stiffness.shape[-3]:
+        raise ValueError(f"h must be (..., K) with K = {stiffness.shape[-3]}; given {tuple(h.shape)}")
+    check_finite(h, "h")
+    if bool((h < 0).any()):
+        raise ValueError("h (activations) must be >= 0: a negative weight can make the blended stiffness indefinite")
+    try:
+        torch.broadcast_shapes(h.shape[:-1], stiffness.shape[:-3])
+    except RuntimeError:
+        raise ValueError(f"batch dims of h {tuple(h.shape[:-1])} and stiffness {tuple(stiffness.shape[:-3])} do not broadcast") from None
+    return torch.einsum("...k,...kij->...ij", h, stiffness)  # (..., D, D)
 
 
 def stiffness_statistics(x, xd, xdd, f_ext, attractors, responsibilities, damping) -> Tuple[Tensor, Tensor, Tensor]:
@@ -123,20 +166,37 @@ def stiffness_statistics(x, xd, xdd, f_ext, attractors, responsibilities, dampin
     Returns:
         ``M (K, D, D) = sum_t g^2 e e^T``, ``Q (K, D, D) = sum_t g^2 e c^T``, ``c2 (K,) = sum_t g^2 |c|^2``
         with ``e = mu^y_{t,i} - x_t`` and ``c = x''_t + K^V x'_t - f^e_t``.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: shapes, NaN / inf, negative responsibilities, a component without any.
+    """
+    M, Q, c2, _ = _statistics(x, xd, xdd, f_ext, attractors, responsibilities, damping, normalise=False)
+    return M, Q, c2
+
+
+def _statistics(x, xd, xdd, f_ext, attractors, responsibilities, damping, normalise: bool):
+    """:func:`stiffness_statistics`; with ``normalise`` of exactly rescaled data.
+
+    ``e``, ``c`` and ``g`` are divided by powers of two (per component for ``e`` and ``g``) that
+    bring each into ``[0.5, 1)``, so the statistics are ``O(n)`` whatever the units (``1e-30`` or
+    ``1e30``; float32 data near ``1e30`` would overflow ``M`` otherwise) and the SDP is well
+    conditioned.  The minimiser of ``tr(K M K) - 2 tr(K Q) + ridge tr(M) / D |K|^2`` is then
+    ``K / unscale`` with ``unscale (K,) = sc / se`` (``g``'s factor cancels); the last value returned.
     """
     x = _vec(x, "x")
     n, d = x.shape
     xd = _vec(xd, "xd", n, d, x)
     xdd = _vec(xdd, "xdd", n, d, x)
     f = _vec(f_ext, "f_ext", n, d, x)
-    mu = torch.as_tensor(attractors, dtype=x.dtype, device=x.device)
-    if mu.dim() != 3 or mu.shape[1:] != (n, d):
-        raise ValueError(f"attractors must be (K, {n}, {d}); given {tuple(mu.shape)}")
+    mu = as_real(attractors, "attractors", like=x)
+    if mu.dim() != 3 or mu.shape[1:] != (n, d) or mu.shape[0] < 1:
+        raise ValueError(f"attractors must be (K, {n}, {d}) with K >= 1; given {tuple(mu.shape)}")
     k = mu.shape[0]
-    g = torch.as_tensor(responsibilities, dtype=x.dtype, device=x.device)
+    g = as_real(responsibilities, "responsibilities", like=x)
     if g.shape != (k, n):
         raise ValueError(f"responsibilities must be ({k}, {n}); given {tuple(g.shape)}")
-    Kv = torch.as_tensor(damping, dtype=x.dtype, device=x.device)
+    Kv = as_real(damping, "damping", like=x)
     if Kv.shape != (d, d):
         raise ValueError(f"damping must be ({d}, {d}); given {tuple(Kv.shape)}")
     for name, t in (("attractors", mu), ("responsibilities", g), ("damping", Kv)):
@@ -146,14 +206,22 @@ def stiffness_statistics(x, xd, xdd, f_ext, attractors, responsibilities, dampin
         raise ValueError("responsibilities must be >= 0")
     if bool((g.sum(-1) <= 0).any()):
         raise ValueError("every component needs some positive responsibility")
-    w = g.pow(2)  # (K, n)  the weight inside the norm, squared
     e = mu - x  # (K, n, D)
     c = xdd + xd @ Kv.T - f  # (n, D)
+    me, mc = e.detach().abs().amax((-2, -1)), c.detach().abs().amax()  # (K,), (): inf where they overflow
+    if not bool(torch.isfinite(torch.cat([me, mc[None]])).all()):
+        raise ValueError(f"mu - x or x'' + K^V x' - f^e overflows {x.dtype}; rescale the data")
+    unscale = None
+    if normalise:  # exact power-of-two scales, detached: piecewise constant, so gradients are unchanged
+        se, sc, sg = _pow2(me), _pow2(mc), _pow2(g.detach().amax(-1))  # (K,), (), (K,)
+        e, c, g = e / se[:, None, None], c / sc, g / sg[:, None]
+        unscale = sc / se  # (K,)
+    w = g.pow(2)  # (K, n)  the weight inside the norm, squared
     we = w.unsqueeze(-1) * e  # (K, n, D)
     M = we.transpose(-1, -2) @ e  # (K, D, D)
     Q = we.transpose(-1, -2) @ c  # (K, D, D)
     c2 = w @ c.pow(2).sum(-1)  # (K,)
-    return M, Q, c2
+    return M, Q, c2, unscale
 
 
 class _ProjectPSD(torch.autograd.Function):
@@ -178,7 +246,10 @@ class _ProjectPSD(torch.autograd.Function):
         dl = lam.unsqueeze(-1) - lam.unsqueeze(-2)  # (..., D, D)
         df = f.unsqueeze(-1) - f.unsqueeze(-2)
         step = (lam > 0).to(lam.dtype)
-        close = dl.abs() <= 1e3 * torch.finfo(lam.dtype).eps * lam.abs().amax(-1, keepdim=True).unsqueeze(-1).clamp_min(1.0)
+        # "repeated" relative to the spectrum's scale (an absolute floor would call every eigenvalue
+        # of a 1e-30-scaled matrix repeated and return the wrong derivative)
+        close = dl.abs() <= 1e3 * torch.finfo(lam.dtype).eps * lam.abs().amax(-1, keepdim=True).unsqueeze(-1).clamp_min(
+            torch.finfo(lam.dtype).tiny)
         gamma = torch.where(close, 0.5 * (step.unsqueeze(-1) + step.unsqueeze(-2)), df / torch.where(close, torch.ones_like(dl), dl))
         Gs = G.symmetrize(grad)
         inner = U.transpose(-1, -2) @ Gs @ U
@@ -189,7 +260,15 @@ def project_psd(S: Tensor) -> Tensor:
     """Nearest PSD matrix in Frobenius norm: ``U max(Lambda, 0) U^T`` of ``sym(S)`` ``(..., D, D)``.
 
     Differentiable, with a finite gradient at repeated eigenvalues.
+
+    Raises:
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: not square ``(..., D, D)``, NaN / inf.
     """
+    S = as_real(S, "S")
+    if S.dim() < 2 or S.shape[-1] != S.shape[-2] or S.shape[-1] < 1:
+        raise ValueError(f"S must be square (..., D, D) with D >= 1; given {tuple(S.shape)}")
+    check_finite(S, "S")
     return _ProjectPSD.apply(G.symmetrize(S))
 
 
@@ -273,7 +352,17 @@ def _solve_torch(M: Tensor, Q: Tensor, ridge: float, tol: float, max_iter: int) 
             dK = K - K0d  # gradient of f through dK: K0 already satisfies the stationarity equation
             grad = t[..., None, None] * (dK @ Ms + Ms @ dK + c0[..., None, None] * dK) - Kinv
             H = t[..., None, None] * quad + torch.einsum("...ij,...kl->...ikjl", Kinv, Kinv).reshape(quad.shape)
-            step = -torch.cholesky_solve(grad.reshape(grad.shape[:-2] + (d * d, 1)), torch.linalg.cholesky(H))
+            # Jacobi-equilibrated Newton system: near the cone's boundary in a direction the data do
+            # not excite, K^-1 (x) K^-1 dwarfs t * quad and the plain Cholesky of H fails in float64
+            # (rank-deficient M); D^-1/2 H D^-1/2 has a unit diagonal and factorises
+            dh = H.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(M.dtype).tiny).rsqrt()  # (K, D^2)
+            LH, info = torch.linalg.cholesky_ex(dh.unsqueeze(-1) * H * dh.unsqueeze(-2))
+            if bool((info > 0).any()):
+                raise ValueError(f"estimate_stiffness (torch): the barrier method's Newton system is singular in {M.dtype} "
+                                 f"for {int((info > 0).sum())} component(s): the data leave a direction unexcited (M is "
+                                 f"rank-deficient) where the PSD constraint binds; use a ridge > 0 (e.g. 1e-6)"
+                                 + (" or float64" if M.dtype == torch.float32 else ""))
+            step = -dh.unsqueeze(-1) * torch.cholesky_solve((dh * grad.reshape(grad.shape[:-2] + (d * d,))).unsqueeze(-1), LH)
             step = step.reshape(K.shape)  # Newton direction (symmetric: H maps symmetric to symmetric)
             slope = (grad * step).sum((-1, -2))  # (K,) minus the squared Newton decrement
             # the decrement is scale free; centring need only be loose until the last round
@@ -300,37 +389,59 @@ def _solve_torch(M: Tensor, Q: Tensor, ridge: float, tol: float, max_iter: int) 
 
 @functools.lru_cache(maxsize=8)
 def _cvxpy_problem(d: int):
-    """The eq. 10-12 SDP for dimension ``d`` in residual form, built once (re-solved per component).
+    """The eq. 10-12 SDP for dimension ``d``, relative to the unconstrained minimiser, built once
+    (re-solved per component).
 
-    ``min_{K ⪰ 0} |K Lm - B|_F^2 + ridge |K|_F^2`` with ``M = Lm Lm^T`` and ``Lm B^T = Q``: equal to
-    the paper's objective up to a constant, but without the cancellation of ``tr(KMK) - 2 tr(KQ)``
-    that would make a relative duality gap meaningless when some directions are weakly excited.
+    ``min_{K ⪰ 0} |K Lm - B|_F^2 + h |K - K0|_F^2`` with ``M = Lm Lm^T`` and ``B = K0 Lm``, posed as
+    ``|K [Lm, sqrt(h) I] - K0 [Lm, sqrt(h) I]|_F^2`` (one parameter per product: DPP): for the
+    symmetric stationary point ``K0`` of ``f(K) = tr(K M K) - 2 tr(K Q) + (c0 / 2) |K|^2`` this is
+    ``f(K) - f(K0)`` (``h = c0 / 2``), i.e. the paper's objective up to a constant, without the
+    cancellation of ``tr(KMK) - 2 tr(KQ)``; and the caller weights it so that the projected ``K0``
+    costs 1, so the solver's duality-gap tolerances are relative to what the constraint costs (as
+    in the torch solver).  An objective of tiny absolute size (a good fit of normalised data,
+    ``~1e-10``) would otherwise stop the solver at once, wrong in weakly excited directions.
     """
     import cvxpy as cp
 
     K = cp.Variable((d, d), PSD=True)
-    Lm = cp.Parameter((d, d))
-    B = cp.Parameter((d, d))
-    ridge = cp.Parameter(nonneg=True)
-    objective = cp.sum_squares(K @ Lm - B) + ridge * cp.sum_squares(K)
-    return cp.Problem(cp.Minimize(objective)), K, Lm, B, ridge
+    L2 = cp.Parameter((d, 2 * d))  # [Lm, sqrt(h) I]
+    B2 = cp.Parameter((d, 2 * d))  # K0 [Lm, sqrt(h) I]
+    return cp.Problem(cp.Minimize(cp.sum_squares(K @ L2 - B2))), K, L2, B2
 
 
 def _solve_cvxpy(M: Tensor, Q: Tensor, ridge: float, tol: float) -> Tensor:
+    """The PSD minimiser by a conic solver (float64 on the CPU), from normalised statistics.
+
+    Where the unconstrained symmetric minimiser ``K0`` is PSD it is the answer (computed in closed
+    form, as in :func:`_solve_torch`); otherwise the SDP of :func:`_cvxpy_problem` in units of
+    ``|K0|``, weighted by the cost of projecting ``K0`` onto the cone."""
     import cvxpy as cp
     import numpy as np
 
     d = M.shape[-1]
-    problem, K, Lm, Bp, rp = _cvxpy_problem(d)
-    out = []
-    for Mi, Qi in zip(M.detach().cpu().double().numpy(), Q.detach().cpu().double().numpy()):  # a few components
-        lam, U = np.linalg.eigh(0.5 * (Mi + Mi.T))
-        keep = lam > 1e-14 * max(lam.max(), 1e-300)
-        root = np.sqrt(np.where(keep, lam, 0.0))
-        Lm.value = U * root  # M = Lm Lm^T
-        inv_root = np.where(keep, 1.0 / np.where(keep, root, 1.0), 0.0)
-        Bp.value = Qi.T @ (U * inv_root)  # B = Q^T Lm^+T, so that Lm B^T = Q on the range of M
-        rp.value = ridge * max(float(np.trace(Mi)) / d, 1e-300)
+    Md = G.symmetrize(M.detach().cpu().double())
+    Qd = G.symmetrize(Q.detach().cpu().double())
+    eps = torch.finfo(torch.float64).eps
+    scale = Md.diagonal(dim1=-2, dim2=-1).sum(-1) / d  # (K,) typical eigenvalue of M
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    c0 = 2.0 * ridge * scale + eps**0.75 * scale  # ridge and the floor of _solve_torch, relative to M
+    K0 = _lyapunov_solve(_lyapunov_factor(Md, c0), 2.0 * Qd)  # (K, D, D)
+    out = K0.clone()
+    need = torch.linalg.eigvalsh(K0).min(-1).values < 0  # (K,) the constraint binds
+    if bool(need.any()):
+        problem, K, L2, B2 = _cvxpy_problem(d)
+    for i in torch.nonzero(need).flatten().tolist():
+        Mi, K0i, ci = Md[i].numpy(), K0[i].numpy(), float(c0[i])
+        lam, U = np.linalg.eigh(Mi)
+        lk, Uk = np.linalg.eigh(K0i)
+        dK = (Uk * np.maximum(lk, 0.0)) @ Uk.T - K0i  # projection of K0 onto the cone, minus K0
+        ks = max(float(np.linalg.norm(K0i)), np.finfo(np.float64).tiny)  # the size of K
+        excess = float(np.sum((dK @ Mi) * dK.T)) + 0.5 * ci * float(np.sum(dK * dK))  # f(P(K0)) - f(K0)
+        excess = max(excess, eps * float(scale[i]) * ks**2)
+        w = ks**2 / excess  # in units of |K0|, the projected K0 costs 1
+        Lm = U * np.sqrt(np.maximum(lam, 0.0) * w)  # M w = Lm Lm^T
+        L2.value = np.concatenate([Lm, math.sqrt(0.5 * ci * w) * np.eye(d)], 1)
+        B2.value = (K0i / ks) @ L2.value
         last = None
         for name in CVXPY_SOLVERS:
             if name not in cp.installed_solvers():
@@ -347,8 +458,8 @@ def _solve_cvxpy(M: Tensor, Q: Tensor, ridge: float, tol: float) -> Tensor:
                 break
         else:
             raise ValueError(f"the stiffness SDP could not be solved ({problem.status}; {last})")
-        out.append(0.5 * (K.value + K.value.T))
-    return torch.as_tensor(np.stack(out), dtype=M.dtype, device=M.device)
+        out[i] = torch.as_tensor(0.5 * (K.value + K.value.T) * ks)
+    return out.to(dtype=M.dtype, device=M.device)
 
 
 def estimate_stiffness(
@@ -377,12 +488,16 @@ def estimate_stiffness(
             differentiable).
         ridge: optional ``ridge * mean eig(M) * |K|_F^2`` added to the objective (makes the
             solution unique when the data do not excite every direction).
-        tol: solver tolerance (relative); default 1e-9 (float64) / 1e-5 (float32).
+        tol: solver tolerance (relative: the statistics are normalised first, see below); default
+            1e-9 (float64) / 1e-5 (float32).
         max_iter: barrier rounds (``t`` grows a hundredfold per round) of the torch solver; a
             ``RuntimeWarning`` says when they ran out.
 
     The torch solver agrees with cvxpy to about ``1e-6`` relative (tested, including active PSD
-    constraints and weakly excited directions).
+    constraints and weakly excited directions).  Both solve the problem for data rescaled exactly
+    (by powers of two) so that ``mu - x``, ``c`` and the responsibilities are ``O(1)``, and scale the
+    stiffness back: the answer does not depend on the data's units (tested at scales 1e-30 to 1e30),
+    and every tolerance and regulariser is relative to the data.
 
     Returns:
         ``(K, D, D)`` symmetric PSD stiffness matrices.
@@ -390,15 +505,15 @@ def estimate_stiffness(
     Raises:
         ValueError: bad shapes, NaN/inf, negative responsibilities, unknown solver.
     """
-    if solver not in SOLVERS:
+    if not isinstance(solver, str) or solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}; given {solver!r}")
-    if not (ridge >= 0 and math.isfinite(ridge)):
-        raise ValueError(f"ridge must be finite and >= 0; given {ridge}")
-    if tol is not None and not (tol > 0 and math.isfinite(tol)):
-        raise ValueError(f"tol must be finite and > 0; given {tol}")
-    if not isinstance(max_iter, int) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive int; given {max_iter!r}")
-    M, Q, _ = stiffness_statistics(x, xd, xdd, f_ext, attractors, responsibilities, damping)
+    ridge = real_number(ridge, "ridge", nonnegative=True)
+    tol = real_number(tol, "tol", positive=True, allow_none=True)
+    max_iter = positive_int(max_iter, "max_iter")
+    # both solvers see the statistics of exactly rescaled data (O(1) entries, a solution of O(1)):
+    # an interior-point solver's absolute tolerances would otherwise decide the answer for data in
+    # units of 1e-30 (cvxpy returned ~1.06 I for [[40, 5], [5, 20]]), and float32 M would overflow at 1e30
+    M, Q, _, unscale = _statistics(x, xd, xdd, f_ext, attractors, responsibilities, damping, normalise=True)
     if tol is None:
         tol = 1e-9 if M.dtype == torch.float64 else 1e-5
     if solver == "torch":
@@ -406,5 +521,9 @@ def estimate_stiffness(
         if not bool(converged.all()):
             warnings.warn(f"estimate_stiffness: the barrier method did not reach tol = {tol:g} in {max_iter} rounds for "
                           f"{int((~converged).sum())} component(s)", RuntimeWarning, stacklevel=2)
-        return K
-    return _solve_cvxpy(M, Q, ridge, tol)
+    else:
+        K = _solve_cvxpy(M, Q, ridge, tol)
+    K = K * unscale.to(K)[:, None, None]  # back to the data's units
+    if not bool(torch.isfinite(K.detach()).all()):
+        raise ValueError(f"the stiffness overflows {K.dtype} (|c| / |mu - x| is beyond its range); rescale the data")
+    return K

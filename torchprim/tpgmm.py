@@ -17,21 +17,30 @@ it (see :func:`frames_from_poses`).
 from __future__ import annotations
 
 import math
-from typing import Optional, Tuple
+from typing import Optional, Tuple, Union
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from . import gaussian as G
+from ._checks import as_real, check_finite, check_flag, positive_int
 from ._state import BatchedState
 from .mixture import (
-    COVARIANCE_TYPES,
     EMResult,
     GaussianMixture,
     ModelSelection,
+    _as_float,
+    _check_data,
+    _check_generator,
+    _check_init_means,
+    _em_options,
+    _frame_read_out,
     _log,
-    _select,
+    _model_dtype,
+    _prepare_fit,
     _sample_weights,
+    _select,
+    _unstandardise_result,
     _warn_not_converged,
     component_log_prob,
     m_step,
@@ -44,22 +53,28 @@ __all__ = ["TPGMM", "frames_from_poses", "to_frames", "check_frames", "frame_dat
 def check_frames(A: Tensor, b: Tensor, dim: Optional[int] = None) -> Tuple[Tensor, Tensor]:
     """Validate frames ``A (..., P, D, D)``, ``b (..., P, D)``: finite and invertible ``A``.
 
+    ``A`` keeps a floating dtype (integers take torch's default); ``b`` takes ``A``'s.
+
     Raises:
-        ValueError: shape mismatch, NaN/inf, or an ``A`` that is singular (condition number above
-            ``1 / (100 eps)`` of the dtype).
+        TypeError: non-numeric, complex or half-precision input.
+        ValueError: shape mismatch (also of the batch dims), NaN/inf, or an ``A`` that is singular
+            (condition number above ``1 / (100 eps)`` of the dtype).
     """
-    A = torch.as_tensor(A)
-    if not A.is_floating_point():
-        A = A.to(torch.get_default_dtype())
-    b = torch.as_tensor(b, dtype=A.dtype, device=A.device)
-    d = A.shape[-1] if dim is None else dim
+    A = _as_float(A, "A", None)
+    b = as_real(b, "b", like=A)
+    d = positive_int(dim, "dim") if dim is not None else (A.shape[-1] if A.dim() > 0 else 0)
     if A.dim() < 3 or A.shape[-2:] != (d, d) or b.dim() < 2 or b.shape[-1] != d or b.shape[-2] != A.shape[-3]:
         raise ValueError(f"frames must be A (..., P, {d}, {d}) and b (..., P, {d}); given {tuple(A.shape)}, {tuple(b.shape)}")
+    try:
+        torch.broadcast_shapes(A.shape[:-3], b.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"frame batch dims of A {tuple(A.shape[:-3])} and b {tuple(b.shape[:-2])} do not broadcast") from None
     if not bool(torch.isfinite(A).all()) or not bool(torch.isfinite(b).all()):
         raise ValueError("frames contain NaN or inf")
-    cond = torch.linalg.cond(A)
-    if not bool((cond < 1.0 / (100 * torch.finfo(A.dtype).eps)).all()):
-        raise ValueError(f"frame matrices A must be invertible; the worst condition number is {float(cond.max()):.3g}")
+    if A.numel() > 0:
+        cond = torch.linalg.cond(A)
+        if not bool((cond < 1.0 / (100 * torch.finfo(A.dtype).eps)).all()):
+            raise ValueError(f"frame matrices A must be invertible; the worst condition number is {float(cond.max()):.3g}")
     return A, b
 
 
@@ -73,10 +88,19 @@ def frames_from_poses(rotations: Tensor, origins: Tensor, with_time: bool = True
     Returns:
         ``A (..., P, D, D)``, ``b (..., P, D)`` with ``D = d + 1`` if ``with_time`` else ``d``.
     """
-    R = torch.as_tensor(rotations)
-    p = torch.as_tensor(origins, dtype=R.dtype, device=R.device)
+    check_flag(with_time, "with_time")
+    R = _as_float(rotations, "rotations", None)
+    p = as_real(origins, "origins", like=R)
+    if R.dim() < 3 or R.shape[-1] != R.shape[-2] or p.dim() < 2 or p.shape[-1] != R.shape[-1] or p.shape[-2] != R.shape[-3]:
+        raise ValueError(f"poses must be rotations (..., P, d, d) and origins (..., P, d); given {tuple(R.shape)}, "
+                         f"{tuple(p.shape)}")
     if not with_time:
         return check_frames(R, p)
+    try:
+        batch = torch.broadcast_shapes(R.shape[:-3], p.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"batch dims of rotations {tuple(R.shape[:-3])} and origins {tuple(p.shape[:-2])} do not "
+                         f"broadcast") from None
     d = R.shape[-1]
     A = torch.zeros(R.shape[:-2] + (d + 1, d + 1), dtype=R.dtype, device=R.device)
     A[..., 0, 0] = 1.0
@@ -89,16 +113,22 @@ def to_frames(x: Tensor, A: Tensor, b: Tensor) -> Tensor:
     """Project global data into every frame: ``X^(j) = A_j^-1 (x - b_j)`` (a solve, not an inverse).
 
     Args:
-        x: ``(..., D)`` global data (e.g. ``(B, T, D)``).
+        x: ``(..., D)`` global data (e.g. ``(B, T, D)``), finite.
         A: ``(..., P, D, D)`` and b: ``(..., P, D)``, broadcast against ``x``'s leading dims.
 
     Returns:
         ``(..., P, D)``.
     """
     A, b = check_frames(A, b)
-    x = torch.as_tensor(x, dtype=A.dtype, device=A.device)
-    if x.shape[-1] != A.shape[-1]:
+    x = as_real(x, "x", like=A)
+    if x.dim() < 1 or x.shape[-1] != A.shape[-1]:
         raise ValueError(f"x must be (..., {A.shape[-1]}) to match the frames; given {tuple(x.shape)}")
+    check_finite(x, "x")
+    try:
+        torch.broadcast_shapes(x.shape[:-1], A.shape[:-3], b.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"x batch dims {tuple(x.shape[:-1])} do not broadcast against the frames' "
+                         f"{tuple(A.shape[:-3])}") from None
     rhs = (x.unsqueeze(-2) - b).unsqueeze(-1)  # (..., P, D, 1)
     return torch.linalg.solve(A, rhs).squeeze(-1)  # (..., P, D)
 
@@ -108,6 +138,9 @@ def frame_data_covariance(x: Tensor, sw: Tensor) -> Tensor:
 
     Used to re-seed empty components (each frame gets its own spread).
     """
+    if x.dim() < 3 or sw.shape[-1:] != x.shape[-3:-2]:
+        raise ValueError(f"frame_data_covariance: expected x (..., n, P, D) and sw (..., n); given {tuple(x.shape)}, "
+                         f"{tuple(sw.shape)}")
     xf = x.movedim(-2, -3)  # (..., P, n, D)
     w = (sw / sw.sum(-1, keepdim=True)).unsqueeze(-2)  # (..., 1, n)
     mu = (w.unsqueeze(-1) * xf).sum(-2, keepdim=True)  # (..., P, 1, D)
@@ -118,8 +151,16 @@ def frame_data_covariance(x: Tensor, sw: Tensor) -> Tensor:
 class TPGMM(BatchedState):
     """A task-parameterised GMM with ``K`` components, ``P`` frames, ``D`` dimensions per frame.
 
-    State (buffers): ``mixing (..., K)``, ``loc (..., P, K, D)``, ``scale_tril (..., P, K, D, D)``.
-    EM options as :class:`~torchprim.mixture.GaussianMixture`.
+    State (buffers): ``mixing (..., K)``, ``loc (..., P, K, D)``, ``scale_tril (..., P, K, D, D)``;
+    read them as :attr:`mixing_weights`, :attr:`means`, :attr:`covariances`.  EM options as
+    :class:`~torchprim.mixture.GaussianMixture`.  ``reg_covar`` is **relative**: each local
+    covariance gets ``reg_covar * s`` on its diagonal, ``s`` the mean over all ``P * D`` frame
+    coordinates of the data's per-coordinate variance (one scale per batch member, so frames keep
+    their relative spreads; weighted, biased).  Fits are scale-invariant (EM runs on data centred
+    per frame coordinate and divided by ``sqrt(s)``).
+
+    Raises:
+        TypeError / ValueError: arguments of the wrong type / out of range, naming the argument.
     """
 
     _batched_buffers = ("mixing", "loc", "scale_tril")
@@ -139,27 +180,22 @@ class TPGMM(BatchedState):
         dtype: Optional[torch.dtype] = None,
     ) -> None:
         super().__init__()
-        for name, v in (("n_components", n_components), ("n_frames", n_frames), ("dim", dim)):
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive int; given {v!r}")
-        if covariance_type not in COVARIANCE_TYPES:
-            raise ValueError(f"covariance_type must be one of {COVARIANCE_TYPES}; given {covariance_type!r}")
-        if reg_covar < 0 or tol < 0 or max_iter < 1 or n_init < 1 or kmeans_iter < 0:
-            raise ValueError("need reg_covar >= 0, tol >= 0, max_iter >= 1, n_init >= 1, kmeans_iter >= 0")
-        self.n_components, self.n_frames, self.dim = n_components, n_frames, dim
-        self.covariance_type = covariance_type
-        self.reg_covar, self.tol, self.max_iter = float(reg_covar), float(tol), int(max_iter)
-        self.n_init, self.kmeans_iter = int(n_init), int(kmeans_iter)
+        k, p, d = (positive_int(v, name) for name, v in
+                   (("n_components", n_components), ("n_frames", n_frames), ("dim", dim)))
+        opts = _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter)
+        dtype = _model_dtype(dtype)
+        self.n_components, self.n_frames, self.dim = k, p, d
+        self.covariance_type = opts["covariance_type"]
+        self.reg_covar, self.tol, self.max_iter = opts["reg_covar"], opts["tol"], opts["max_iter"]
+        self.n_init, self.kmeans_iter = opts["n_init"], opts["kmeans_iter"]
         self.fit_result: Optional[EMResult] = None
-        dtype = dtype or torch.get_default_dtype()
-        k, p, d = n_components, n_frames, dim
         self.register_buffer("mixing", torch.full((k,), 1.0 / k, dtype=dtype))
         self.register_buffer("loc", torch.zeros(p, k, d, dtype=dtype))
         self.register_buffer("scale_tril", torch.eye(d, dtype=dtype).expand(p, k, d, d).clone())
 
     @property
-    def weights(self) -> Tensor:
-        """``(..., K)``."""
+    def mixing_weights(self) -> Tensor:
+        """Mixing proportions ``pi_k`` shared by all frames ``(..., K)``."""
         return self.mixing
 
     @property
@@ -178,16 +214,13 @@ class TPGMM(BatchedState):
         cov = d * (d + 1) // 2 if self.covariance_type == "full" else d
         return (k - 1) + p * k * (d + cov)
 
-
-    def _check_x(self, x) -> Tensor:
-        x = torch.as_tensor(x)
-        if not x.is_floating_point():
-            x = x.to(self.loc.dtype)
-        if x.dim() < 3 or x.shape[-2:] != (self.n_frames, self.dim):
-            raise ValueError(f"x must be (..., n, {self.n_frames}, {self.dim}) (samples seen from each frame); given {tuple(x.shape)}")
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError("x contains NaN or inf")
-        return x
+    def _check_x(self, x, *, fit: bool = False) -> Tensor:
+        """Samples seen from each frame ``(..., n, P, D)``; a fit keeps a floating dtype, read-outs
+        convert to the model's dtype and device."""
+        if fit:
+            return _check_data(x, "x", (self.n_frames, self.dim), self.loc.dtype)
+        batch = torch.broadcast_shapes(self.mixing.shape[:-1], self.loc.shape[:-3], self.scale_tril.shape[:-4])
+        return _check_data(x, "x", (self.n_frames, self.dim), None, like=self.loc, batch=batch)
 
     # ------------------------------------------------------------------ EM
 
@@ -202,11 +235,12 @@ class TPGMM(BatchedState):
     def fit(
         self,
         x: Tensor,
-        weights: Optional[Tensor] = None,
         *,
+        sample_weight: Optional[Tensor] = None,
         init_means: Optional[Tensor] = None,
         init_labels: Optional[Tensor] = None,
         generator: Optional[torch.Generator] = None,
+        reg_scale: Optional[Union[float, Tensor]] = None,
         differentiable: bool = False,
         warn_not_converged: bool = True,
     ) -> "TPGMM":
@@ -214,68 +248,102 @@ class TPGMM(BatchedState):
 
         Args:
             x: ``(..., n, P, D)`` samples seen from each frame (see :func:`to_frames`).
-            weights: optional sample weights ``(..., n)``.
+            sample_weight: optional sample weights ``(..., n)``.
             init_means: optional initial means in the concatenated frame space ``(..., K, P*D)``;
                 otherwise k-means++ with ``n_init`` restarts on the concatenated data.
             init_labels: optional initial hard assignment ``(..., n)``, e.g.
                 ``time_bins(x[..., 0, 0], K)`` for time-ordered components (recommended when the
                 frames vary a lot between demos, where k-means clusters by frame spread).
+            reg_scale: the variance ``reg_covar`` is relative to (``None``: the data's ``s``;
+                ``1.0``: absolute).
             generator, differentiable, warn_not_converged: as :meth:`GaussianMixture.fit`.
+
+        Raises:
+            TypeError / ValueError: as :meth:`GaussianMixture.fit`; a fit that raises leaves the
+            model unchanged.
         """
-        x = self._check_x(x)
-        sw = _sample_weights(x.shape[:-2], weights, x)
-        p = self.n_frames
-        reg, ctype = self.reg_covar, self.covariance_type
-
-        def e_fn(x, params):
-            w_, mu, L = params
-            return self._log_joint(x, mu, L, w_)
-
-        def m_fn(x, sw, resp, ll_n, data_cov):
-            xf = x.movedim(-2, -3)  # (..., P, n, D): frames as a batch dim, responsibilities shared
-            r = resp.unsqueeze(-3).expand(resp.shape[:-2] + (p,) + resp.shape[-2:])
-            w_, mu, L, _ = m_step(xf, r, sw.unsqueeze(-2), reg, ctype, ll_n.unsqueeze(-2), data_cov)
-            return w_[..., 0, :], mu, L  # the mixing weights are the same in every frame
+        x = self._check_x(x, fit=True)
+        check_flag(differentiable, "differentiable")
+        check_flag(warn_not_converged, "warn_not_converged")
+        generator = _check_generator(generator, x.device)
+        k, p, d, n = self.n_components, self.n_frames, self.dim, x.shape[-3]
+        if k > n:
+            raise ValueError(f"n_components = {k} exceeds the number of samples n = {n}")
+        sw = _sample_weights(x.shape[:-2], sample_weight, x)
+        if init_means is not None:
+            init_means = _check_init_means(init_means, k, p * d, x.shape[:-3], x)
+        ctype = self.covariance_type
 
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            params, res = run_em(x, sw, x.flatten(-2), self.n_components, e_fn, m_fn, frame_data_covariance,
-                                 n_init=self.n_init, kmeans_iter=self.kmeans_iter, tol=self.tol,
-                                 max_iter=self.max_iter, init_means=init_means, init_labels=init_labels,
-                                 generator=generator)
-            self.mixing, self.loc, self.scale_tril = params
-            self.fit_result = res
+            xs, centre, s, reg = _prepare_fit(x, sw, self.reg_covar, reg_scale)  # centre (..., P, D), s (...)
+            if torch.is_tensor(reg):
+                reg = reg.unsqueeze(-1)  # (..., 1): the same in every frame
+            if init_means is not None:
+                init_means = (init_means - centre.flatten(-2).unsqueeze(-2)) / s[..., None, None]
+
+            def e_fn(x, params):
+                w_, mu, L = params
+                return self._log_joint(x, mu, L, w_)
+
+            def m_fn(x, sw, resp, ll_n, data_cov):
+                xf = x.movedim(-2, -3)  # (..., P, n, D): frames as a batch dim, responsibilities shared
+                r = resp.unsqueeze(-3).expand(resp.shape[:-2] + (p,) + resp.shape[-2:])
+                w_, mu, L, _ = m_step(xf, r, sw.unsqueeze(-2), reg, ctype, ll_n.unsqueeze(-2), data_cov)
+                return w_[..., 0, :], mu, L  # the mixing weights are the same in every frame
+
+            (w_, mu, L), res = run_em(xs, sw, xs.flatten(-2), k, e_fn, m_fn, frame_data_covariance,
+                                      n_init=self.n_init, kmeans_iter=self.kmeans_iter, tol=self.tol,
+                                      max_iter=self.max_iter, init_means=init_means, init_labels=init_labels,
+                                      generator=generator)
+            sc = s[..., None, None, None]  # (..., 1, 1, 1) back to the data's units
+            params = (w_, centre.unsqueeze(-2) + sc * mu, sc.unsqueeze(-1) * L)
+            res = _unstandardise_result(res, sw, s, p * d)
+        # warn before assigning: with warnings as errors a fit that raises leaves the model as it was
         _warn_not_converged(res, warn_not_converged, self.max_iter, self.tol, type(self).__name__)
+        self.mixing, self.loc, self.scale_tril = params
+        self.fit_result = res
         return self
 
     def fit_demos(self, x: Tensor, **kwargs) -> "TPGMM":
         """Fit on demonstrations ``(B, T, P, D)``: all ``B * T`` samples of one dataset."""
-        x = torch.as_tensor(x)
+        x = _as_float(x, "x", self.loc.dtype)
         if x.dim() != 4:
             raise ValueError(f"demos must be (B, T, P, D); given {tuple(x.shape)}")
         return self.fit(x.reshape((-1,) + x.shape[-2:]), **kwargs)
 
     # ------------------------------------------------------------------ read-outs
 
+    def _read_out(self, x, posterior: bool) -> Tensor:
+        """Overflow-safe log joint or posterior logits ``(..., K, n)`` of ``x (..., n, P, D)``."""
+        x = self._check_x(x)
+        return _frame_read_out(x.movedim(-2, -3), self.loc, self.scale_tril, self.mixing, posterior=posterior)
+
     def log_prob(self, x: Tensor) -> Tensor:
         """``log p(x_j) = log sum_k pi_k prod_j N(X^(j) | k)``: ``(..., n, P, D) -> (..., n)``."""
-        return torch.logsumexp(self._log_joint(self._check_x(x)), dim=-2)
+        return torch.logsumexp(self._read_out(x, False), dim=-2)
 
     def responsibilities(self, x: Tensor) -> Tensor:
-        """``(..., n, P, D) -> (..., n, K)`` (eq. 4, normalised in log space)."""
-        return torch.softmax(self._log_joint(self._check_x(x)), dim=-2).transpose(-1, -2)
+        """``(..., n, P, D) -> (..., n, K)`` (eq. 4, normalised in log space; finite far from the data)."""
+        return G.softmax(self._read_out(x, True).transpose(-1, -2))
 
     def bic(self, x: Tensor) -> Tensor:
         """``-2 log L + p log n`` (paper 003 model selection), ``(...)``."""
         x = self._check_x(x)
+        if x.shape[-3] == 0:
+            raise ValueError(f"x must hold at least one sample; given {tuple(x.shape)}")
         return -2.0 * self.log_prob(x).sum(-1) + self.n_parameters() * math.log(x.shape[-3])
 
     def aic(self, x: Tensor) -> Tensor:
         """``-2 log L + 2 p``, ``(...)``."""
+        x = self._check_x(x)
+        if x.shape[-3] == 0:
+            raise ValueError(f"x must hold at least one sample; given {tuple(x.shape)}")
         return -2.0 * self.log_prob(x).sum(-1) + 2.0 * self.n_parameters()
 
     def frame_mixture(self, j: int) -> GaussianMixture:
-        """The local mixture of frame ``j`` as a :class:`GaussianMixture`."""
-        if not 0 <= j < self.n_frames:
+        """The local mixture of frame ``j`` in ``[0, P)`` as a :class:`GaussianMixture`."""
+        j = positive_int(j, "j", minimum=0)
+        if j >= self.n_frames:
             raise ValueError(f"frame index must be in [0, {self.n_frames}); given {j}")
         g = GaussianMixture(self.n_components, self.dim, covariance_type=self.covariance_type, dtype=self.loc.dtype)
         g.mixing, g.loc, g.scale_tril = self.mixing, self.loc[..., j, :, :], self.scale_tril[..., j, :, :, :]
@@ -288,16 +356,16 @@ class TPGMM(BatchedState):
 
         Args:
             A: ``(..., P, D, D)``, b: ``(..., P, D)``; leading dims (e.g. ``(T,)`` for time-varying
-                frames) broadcast against the model's batch dims.
+                frames) broadcast against the model's batch dims.  Converted to the model's dtype.
 
         Returns:
             :class:`GaussianMixture` with batch dims ``broadcast(A.shape[:-3], batch)``.
         """
+        A = as_real(A, "A", like=self.loc)
+        b = as_real(b, "b", like=self.loc)
         A, b = check_frames(A, b, self.dim)
         if A.shape[-3] != self.n_frames:
             raise ValueError(f"expected {self.n_frames} frames; given {A.shape[-3]}")
-        A = A.to(self.loc.dtype)
-        b = b.to(self.loc.dtype)
         try:
             torch.broadcast_shapes(A.shape[:-3], b.shape[:-2], self.loc.shape[:-3])
         except RuntimeError:
@@ -321,21 +389,26 @@ class TPGMM(BatchedState):
         *,
         generator: Optional[torch.Generator] = None,
         init_labels=None,
+        reg_scale: Optional[Union[float, Tensor]] = None,
         **kwargs,
     ) -> ModelSelection:
         """Choose ``K`` by BIC (paper 003), AIC or leave-one-out; ``x (..., n, P, D)``.
 
         ``init_labels``: optional ``K -> (..., n)`` initial assignment, e.g.
-        ``lambda k: time_bins(x[..., 0, 0], k)``.  Returns a :class:`~torchprim.mixture.ModelSelection`.
+        ``lambda k: time_bins(x[..., 0, 0], k)``.  Candidates, criterion and errors as
+        :func:`~torchprim.mixture.select_n_components`.  Returns a :class:`~torchprim.mixture.ModelSelection`.
         """
-        x = torch.as_tensor(x)
-        if not x.is_floating_point():
-            x = x.to(torch.get_default_dtype())
+        dtype = kwargs.pop("dtype", None)
+        x = _as_float(x, "x", _model_dtype(dtype))
+        if dtype is not None:
+            x = x.to(dtype)
         if x.dim() < 3:
             raise ValueError(f"x must be (..., n, P, D); given {tuple(x.shape)}")
+        check_finite(x, "x")
         p, d = x.shape[-2:]
+        cls(1, p, d, dtype=x.dtype, **kwargs)  # the options are checked before any fit
         return _select(lambda k: cls(k, p, d, dtype=x.dtype, **kwargs), x, -3, candidates, criterion,
-                       generator, init_labels)
+                       generator, init_labels, reg_scale)
 
     def extra_repr(self) -> str:
         return f"n_components={self.n_components}, n_frames={self.n_frames}, dim={self.dim}"

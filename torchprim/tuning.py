@@ -173,16 +173,10 @@ class DMPTuner(L.LightningModule):
             else:  # weights
                 self.raw[name] = nn.Parameter(self.dmp.weights.detach().clone())
         self.register_buffer("tau0", tau0.clone())
-        for name in ("weights", "alpha", "beta", "alpha_s"):  # learnable DMP parameters become plain values here
-            if isinstance(getattr(self.dmp, name), nn.Parameter):
-                value = getattr(self.dmp, name).detach().clone()
-                delattr(self.dmp, name)
-                self.dmp.register_buffer(name, value)
-        for name in ("width", "centers"):
-            if isinstance(getattr(self.dmp.basis, name), nn.Parameter):
-                value = getattr(self.dmp.basis, name).detach().clone()
-                delattr(self.dmp.basis, name)
-                self.dmp.basis.register_buffer(name, value)
+        # the DMP's own tensors hold the last settled values; the tuned ones enter each rollout through
+        # torch.func.functional_call (no change to the module), so only self.raw is optimised
+        self._grad_flags = {n: p.requires_grad for n, p in self.dmp.named_parameters()}
+        self.dmp.requires_grad_(False)
 
     # ------------------------------------------------------------------ constrained values
 
@@ -203,23 +197,18 @@ class DMPTuner(L.LightningModule):
             out["beta"] = 2.0 * torch.sqrt(a) if self.dmp.formulation == "pastor" else a / 4.0
         return out
 
-    def _install(self) -> Tensor:
-        """Write the constrained values into the DMP (its buffers); returns ``tau``."""
+    def _substitutes(self):
+        """``({dmp tensor name: constrained value}, tau)``: what a rollout uses in place of the DMP's tensors."""
         v = self.values()
-        for name in ("alpha", "beta", "alpha_s", "weights"):
-            if name in v:
-                self.dmp._buffers[name] = v[name]
-        for name in ("width", "centers"):
-            if name in v:
-                self.dmp.basis._buffers[name] = v[name]
-        return v.get("tau", self.tau0)
+        subs = {("basis." + n if n in ("width", "centers") else n): t for n, t in v.items() if n != "tau"}
+        return subs, v.get("tau", self.tau0)
 
     # ------------------------------------------------------------------ model
 
     def forward(self, x0: Tensor, goal: Tensor, steps: int) -> Tensor:
         """Rollout positions ``(B, steps, D)`` from ``x0, goal (B, D)`` with the current values."""
-        tau = self._install()
-        x, _, _ = self.dmp.rollout(x0, goal, tau=tau, steps=steps, dt=self.dt)
+        subs, tau = self._substitutes()
+        x, _, _ = torch.func.functional_call(self.dmp, subs, (x0, goal), dict(tau=tau, steps=steps, dt=self.dt))
         return x
 
     def loss(self, demos: Tensor, goals: Optional[Tensor] = None) -> Tensor:
@@ -259,11 +248,15 @@ class DMPTuner(L.LightningModule):
         _check_world(self)
         return _make_optimizer(self.raw.parameters(), self.optimizer_name, self.lr, self.weight_decay)
 
-    def _settle(self) -> None:
-        """Write plain (no-grad, non-inference) copies of the values into the DMP's buffers, so the
-        tuner can be deep-copied and ``tuner.dmp`` used elsewhere after a step."""
+    def _settle(self) -> Tensor:
+        """Copy the current values into the DMP's own tensors (in place, no grad), so ``tuner.dmp`` is
+        the tuned DMP after each step; returns ``tau``."""
         with torch.inference_mode(False), torch.no_grad():
-            self._install()
+            subs, tau = self._substitutes()
+            named = dict(self.dmp.named_parameters()) | dict(self.dmp.named_buffers())
+            for name, value in subs.items():
+                named[name].copy_(value)
+            return tau
 
     def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
         self._settle()
@@ -283,14 +276,11 @@ class DMPTuner(L.LightningModule):
 
     def to_dmp(self) -> DMP:
         """A fresh :class:`~torchprim.DMP` with the tuned values (``tau`` as its default)."""
-        with torch.no_grad():
-            tau = self._install()
-            out = copy.deepcopy(self.dmp)
-            for name in ("alpha", "beta", "alpha_s", "weights"):
-                out._buffers[name] = getattr(self.dmp, name).detach().clone()
-            for name in ("width", "centers"):
-                out.basis._buffers[name] = getattr(self.dmp.basis, name).detach().clone()
-            out.tau = tau.detach().clone()
+        tau = self._settle()
+        out = copy.deepcopy(self.dmp)
+        for name, p in out.named_parameters():  # learnable as the DMP the tuner was given
+            p.requires_grad_(self._grad_flags.get(name, False))
+        out.tau = tau.detach().clone()
         return out
 
 
@@ -377,16 +367,16 @@ class PHRIPTauTuner(_TupleLossSteps):
         v = max(2, int(round(fraction * T)))
         own = self.protocol == "reference"
         with torch.no_grad():
-            post, rho = self.model.condition(forces[:v], reference=forces if own else self.model.forces(), noise=self.noise)
-        rho_last = rho[-1].clamp(1.0 / T, 1.0)
+            post = self.model.condition(forces[:v], reference=forces if own else self.model.forces(), noise=self.noise)
+        rho_last = post.phase[-1].clamp(1.0 / T, 1.0)
         if own:  # the reference's length, as eq. 16 uses it
             gamma = torch.as_tensor(float(T), dtype=trajectory.dtype)
         else:
             gamma = torch.as_tensor(v - 1, dtype=trajectory.dtype) / rho_last + 1.0  # samples: (v - 1) / rho + 1
         goal = trajectory[-1] if own else self.model.goal
         v0 = (trajectory[v - 1] - trajectory[v - 2]) / self.dt
-        x, _, _ = post.generate(trajectory[v - 1], rho_last, goal, T - v + 1, self.dt,
-                                x0=trajectory[0], v0=v0, tau=self.tau(gamma))
+        x, _, _ = post.generate(trajectory[0], goal, self.tau(gamma), T - v + 1, self.dt,
+                                start=trajectory[v - 1], v0=v0, rho_last=rho_last)
         return x, trajectory[v - 1:], gamma
 
     def loss(self, trajectories: Tensor, forces: Tensor) -> Tensor:
@@ -674,10 +664,7 @@ def apply_tuned(dmp: DMP, values: Dict[str, object]) -> DMP:
             old = getattr(target, name)
             if t.shape != old.shape:
                 raise ValueError(f"tuned {name} has shape {tuple(t.shape)}; the DMP's is {tuple(old.shape)}")
-            if isinstance(old, nn.Parameter):
-                old.copy_(t)
-            else:
-                target._buffers[name] = t.clone()
+            old.copy_(t)  # in place: a parameter stays the same parameter, a buffer the same buffer
     return dmp
 
 

@@ -373,7 +373,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         except (OSError, ValueError, AttributeError):
             pass
         return 1
-    except Exception as e:  # noqa: BLE001 -- a runner's (or torch's) unexpected error: one line, exit 1
+    except Exception as e:  # a runner's (or torch's) unexpected error: one line, exit 1
         if os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
             traceback.print_exc()
         kept = getattr(e, "_torchprim_discarded", None)

@@ -86,7 +86,7 @@ _Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_RE, list("-+0123
 
 
 def _yaml_load(text: str) -> Any:
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 -- a SafeLoader subclass
+    return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass
 
 
 def _yaml_problem(e: yaml.YAMLError) -> Tuple[str, Optional[Any]]:
@@ -293,7 +293,7 @@ def _default_of(f: dataclasses.Field) -> Any:
     if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
         try:
             return f.default_factory()  # type: ignore[misc]
-        except Exception:  # noqa: BLE001 -- only used to learn whether the default is non-finite
+        except Exception:  # only used to learn whether the default is non-finite
             return None
     return None
 

@@ -426,7 +426,7 @@ def test_bad_inputs_raise_value_error(fitted):
     post3 = p.condition(z_obs, torch.zeros(3, 1, 2))
     with pytest.raises(ValueError, match="do not broadcast"):
         post3.marginal(torch.rand(4, 5))
-    with pytest.raises(ValueError, match="velocities need dt"):
+    with pytest.raises(ValueError, match="velocities need times= .stamps. or dt="):
         q.fit(Y, velocities=Y)
     with pytest.raises(ValueError, match="trajectories must be"):
         p.log_prob(torch.zeros(10, 3))

@@ -4,7 +4,10 @@ The public API, grouped by concept.  Submodules hold the details; everything her
 explicitly (no harvested ``__all__``).
 """
 
-from . import gaussian
+import importlib as _importlib
+
+from . import data, gaussian
+from .data import Demonstrations
 from .basis import GaussianBasis
 from .gaussian import (
     NumericalWarning,
@@ -112,4 +115,15 @@ __all__ = [
     "CartesianImpedance",
     "HybridForceMotion",
     "selection_matrix",
+    # recorded demonstrations (torchprim.data) and plots (torchprim.plot, imported on first use)
+    "data",
+    "Demonstrations",
+    "plot",
 ]
+
+
+def __getattr__(name: str):
+    # torchprim.plot imports matplotlib: only when a user asks for it
+    if name == "plot":
+        return _importlib.import_module(".plot", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

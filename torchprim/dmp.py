@@ -24,7 +24,7 @@ DMP on one canonical system with one ``tau`` so they stay synchronised (paper 00
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -32,6 +32,7 @@ from torch import Tensor, nn
 from . import gaussian as G
 from ._checks import as_real, check_finite, positive_int, real_number
 from .basis import GaussianBasis
+from .data.demonstrations import check_times, unpack, unpack_groups
 from .phase import canonical_phase
 
 __all__ = ["DMP", "CoupledDMP", "canonical_basis", "spatial_scale", "FORMULATIONS"]
@@ -179,66 +180,138 @@ class DMP(nn.Module):
             raise ValueError(f"{name} must be (T, {self.n_dof}) or (B, T, {self.n_dof}) with T >= 3; given {tuple(y.shape)}")
         return check_finite(y, name)
 
-    def target_forcing(self, demo: Tensor, *, dt: float, velocities=None, accelerations=None) -> Tuple[Tensor, Tensor]:
+    def _demo_list(self, demo, name: str) -> List[Tensor]:
+        """``(T, D)``, ``(B, T, D)`` or a list of ``(T_i, D)`` -> a list of checked ``(T_i, D)``."""
+        if isinstance(demo, (list, tuple)):
+            if len(demo) == 0:
+                raise ValueError(f"{name}: need at least one demonstration; given an empty list")
+            return [self._check_demo(d, f"{name}[{i}]")[0] for i, d in enumerate(demo)]
+        out = list(self._check_demo(demo, name))
+        if not out:
+            raise ValueError(f"{name}: need at least one demonstration; given an empty batch")
+        return out
+
+    def _targets(self, demo, dt, times, velocities, accelerations):
+        """Forcing targets of every demo, each with its own duration: ``f (B, T_max, D)``,
+        ``s (B, T_max)``, ``mask (B, T_max)``, ``taus (B,)`` and the checked demos (a list)."""
+        demo, times = unpack(demo, self.n_dof, times, name="demo")
+        ys = self._demo_list(demo, "demo")
+        if times is not None and dt is not None:
+            raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+        if times is None:
+            dt = real_number(dt, "dt", positive=True)
+        lengths = [y.shape[0] for y in ys]
+        ts = check_times(times, lengths) if times is not None else None
+        vs = [None] * len(ys) if velocities is None else self._demo_list(velocities, "velocities")
+        accs = [None] * len(ys) if accelerations is None else self._demo_list(accelerations, "accelerations")
+        if len(vs) != len(ys) or len(accs) != len(ys):
+            raise ValueError(f"velocities/accelerations need one entry per demo ({len(ys)})")
+        dtype = ys[0].dtype
+        for y in ys[1:]:
+            dtype = torch.promote_types(dtype, y.dtype)
+        b, t_max = len(ys), max(lengths)
+        f = torch.zeros(b, t_max, self.n_dof, dtype=dtype, device=ys[0].device)
+        s = torch.ones(b, t_max, dtype=dtype, device=ys[0].device)
+        mask = torch.zeros(b, t_max, dtype=dtype, device=ys[0].device)
+        taus = torch.empty(b, dtype=dtype, device=ys[0].device)
+        a, bb = self.alpha.to(dtype), self.beta.to(dtype)  # the data's dtype (a fit adopts it afterwards)
+        for i, y in enumerate(ys):  # per demo: its own length, clock and tau (the solve is batched below)
+            y = y.to(dtype)
+            if ts is None:
+                t = torch.arange(y.shape[0], dtype=dtype, device=y.device) * dt  # (T_i,)
+                spacing = dt
+            else:  # relative to the first stamp in float64 (stamps may be ~1e9 s), then the data's dtype
+                t = (ts[i] - ts[i][0]).to(device=y.device, dtype=dtype)
+                spacing = (t,)  # torch.gradient's second-order differences on uneven coordinates
+            tau = t[-1]
+            yd = torch.gradient(y, spacing=spacing, dim=0)[0] if vs[i] is None else vs[i].to(dtype)
+            ydd = torch.gradient(yd, spacing=spacing, dim=0)[0] if accs[i] is None else accs[i].to(dtype)
+            if yd.shape != y.shape or ydd.shape != y.shape:
+                raise ValueError(f"velocities/accelerations of demo {i} must match it {tuple(y.shape)}; "
+                                 f"given {tuple(yd.shape)} and {tuple(ydd.shape)}")
+            si = canonical_phase(t, tau, self.alpha_s.to(y))  # (T_i,)
+            g, y0 = y[-1:], y[:1]  # (1, D)
+            if self.formulation == "pastor":
+                fi = (tau**2 * ydd + bb * tau * yd) / a - (g - y) + (g - y0) * si.unsqueeze(-1)  # paper 004 eq. 3
+            else:
+                fi = (tau**2 * ydd - a * (bb * (g - y) - tau * yd)) / _amplitude(g, y0)
+            n = y.shape[0]
+            f[i, :n], s[i, :n], mask[i, :n], taus[i] = fi, si, 1.0, tau
+        return f, s, mask, taus, ys
+
+    def target_forcing(self, demo, *, dt: Optional[float] = None, times=None, velocities=None,
+                       accelerations=None) -> Tuple[Tensor, Tensor]:
         """Forcing-term targets from demonstrations (paper 004 eq. 3, paper 002 eq. 6).
 
         Args:
-            demo: ``(T, D)`` or ``(B, T, D)`` positions sampled at ``dt``.
-            velocities, accelerations: optional, same shape; otherwise central finite differences.
+            demo: ``(T, D)``, ``(B, T, D)``, a list of ``(T_i, D)`` or a ``Demonstrations``.
+            dt: sample period (uniform sampling), or
+            times: per-sample timestamps ``(B, T)`` / a list of ``(T_i,)`` seconds; each demo has its
+                own ``tau = t_end - t_0``.
+            velocities, accelerations: optional, same shapes; otherwise second-order finite
+                differences on the (possibly uneven) sample times (pass filtered estimates, e.g.
+                :func:`torchprim.data.derivatives`, for noisy recordings).
 
         Returns:
-            ``(f_target (B, T, D), s (T,))``.
+            ``(f_target (B, T, D), s (T,))`` for demos of one length and period; ``(f_target
+            (B, T_max, D), s (B, T_max))`` (zero-padded targets, ``s = 1`` padding) otherwise.
         """
-        y = self._check_demo(demo)
-        dt = real_number(dt, "dt", positive=True)
-        yd = torch.gradient(y, spacing=dt, dim=-2)[0] if velocities is None else self._check_demo(velocities, "velocities")
-        ydd = torch.gradient(yd, spacing=dt, dim=-2)[0] if accelerations is None else self._check_demo(accelerations, "accelerations")
-        if yd.shape != y.shape or ydd.shape != y.shape:
-            raise ValueError(f"velocities/accelerations must match demo {tuple(y.shape)}")
-        T = y.shape[1]
-        tau = (T - 1) * dt
-        t = torch.arange(T, dtype=y.dtype, device=y.device) * dt
-        s = canonical_phase(t, tau, self.alpha_s.to(y))  # (T,)
-        g, y0 = y[:, -1:], y[:, :1]  # (B, 1, D)
-        a, b = self.alpha.to(y), self.beta.to(y)  # the data's dtype (a fit adopts it afterwards)
-        if self.formulation == "pastor":
-            f = (tau**2 * ydd + b * tau * yd) / a - (g - y) + (g - y0) * s.unsqueeze(-1)  # paper 004 eq. 3
-        else:
-            f = (tau**2 * ydd - a * (b * (g - y) - tau * yd)) / _amplitude(g, y0)
+        f, s, mask, _, _ = self._targets(demo, dt, times, velocities, accelerations)
+        if bool(mask.all()) and times is None:
+            return f, s[0]
         return f, s
 
-    def demo_weights(self, demo: Tensor, *, dt: float, velocities=None, accelerations=None) -> Tensor:
-        """Per-demonstration least-squares weights ``(B, D, N)`` (batched, one solve for all DoFs)."""
-        f, s = self.target_forcing(demo, dt=dt, velocities=velocities, accelerations=accelerations)
-        X = self._design(s)  # (T, N)
-        return G.ridge_solve(X.transpose(-1, -2) @ X, X.transpose(-1, -2) @ f, self.ridge,
+    def _weights(self, f: Tensor, s: Tensor, mask: Tensor) -> Tensor:
+        X = self._design(s) * mask.unsqueeze(-1)  # (B, T, N), padded rows zeroed
+        XT = X.transpose(-1, -2)  # (B, N, T)
+        return G.ridge_solve(XT @ X, XT @ (f * mask.unsqueeze(-1)), self.ridge,
                              name="DMP design Gram matrix").transpose(-1, -2)  # (B, N, D) -> (B, D, N)
 
-    def fit(self, demo: Tensor, *, dt: float, velocities=None, accelerations=None,
-            differentiable: bool = False) -> "DMP":
-        """Imitate one demo ``(T, D)`` or a batch ``(B, T, D)`` sampled at ``dt``; returns ``self``.
+    def demo_weights(self, demo, *, dt: Optional[float] = None, times=None, velocities=None,
+                     accelerations=None) -> Tensor:
+        """Per-demonstration least-squares weights ``(B, D, N)`` (batched, one solve for all DoFs);
+        arguments as :meth:`target_forcing`."""
+        f, s, mask, _, _ = self._targets(demo, dt, times, velocities, accelerations)
+        return self._weights(f, s, mask)
 
-        Sets ``weights`` to the mean of the per-demo weights (:meth:`demo_weights` gives them), and
-        the defaults ``x0``, ``goal`` (means over demos) and ``tau = (T - 1) dt``.  The module takes
-        the demos' dtype and device; a fit that raises leaves it unchanged.  ``differentiable``
-        keeps the weights on the autograd tape (they become a non-leaf tensor).
+    def demo_taus(self, demo, *, dt: Optional[float] = None, times=None) -> Tensor:
+        """Each demonstration's own duration ``tau_i = t_end - t_0`` (or ``(T_i - 1) dt``): ``(B,)``."""
+        demo, times = unpack(demo, self.n_dof, times, name="demo")
+        ys = self._demo_list(demo, "demo")
+        if times is not None:
+            ts = check_times(times, [y.shape[0] for y in ys])
+            return torch.stack([t[-1] - t[0] for t in ts]).to(ys[0])
+        dt = real_number(dt, "dt", positive=True)
+        return torch.tensor([(y.shape[0] - 1) * dt for y in ys], dtype=ys[0].dtype, device=ys[0].device)
+
+    def fit(self, demo, *, dt: Optional[float] = None, times=None, velocities=None, accelerations=None,
+            differentiable: bool = False) -> "DMP":
+        """Imitate one demo ``(T, D)``, a batch ``(B, T, D)``, a list of ``(T_i, D)`` of different
+        lengths, or a ``Demonstrations``; returns ``self``.
+
+        Each demo keeps its own duration: ``tau_i = (T_i - 1) dt`` with ``dt``, ``t_end - t_0`` with
+        ``times`` (per-sample stamps ``(B, T)`` / a list of ``(T_i,)``, uneven sampling allowed),
+        and its own phase ``s(t) = exp(-alpha_s (t - t_0) / tau_i)``.  Sets ``weights`` to the mean
+        of the per-demo weights (:meth:`demo_weights`), ``x0`` and ``goal`` to the mean start and
+        end, and ``tau`` to the mean of the ``tau_i`` (:meth:`demo_taus`).  The module takes the
+        demos' dtype and device; a fit that raises leaves it unchanged.  ``differentiable`` keeps
+        the weights on the autograd tape (they become a non-leaf tensor).
         """
-        y = self._check_demo(demo)
-        if y.shape[0] < 1:
-            raise ValueError("fit needs at least one demonstration; given an empty batch")
         if differentiable and isinstance(self.weights, nn.Parameter):
             raise ValueError("differentiable=True would replace the learnable weights parameter; fit without it")
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            W = self.demo_weights(y, dt=dt, velocities=velocities, accelerations=accelerations).mean(0)  # (D, N)
-        self.to(dtype=y.dtype, device=y.device)
+            f, s, mask, taus, ys = self._targets(demo, dt, times, velocities, accelerations)
+            W = self._weights(f, s, mask).mean(0)  # (D, N)
+        ref = f
+        self.to(dtype=ref.dtype, device=ref.device)
         if differentiable:
             self.weights = W
         else:
             with torch.no_grad():
                 self.weights.copy_(W)
-        self.x0 = y[:, 0].mean(0).detach()
-        self.goal = y[:, -1].mean(0).detach()
-        self.tau = torch.tensor((y.shape[1] - 1) * float(dt), dtype=y.dtype, device=y.device)
+        self.x0 = torch.stack([y[0] for y in ys]).to(ref).mean(0).detach()
+        self.goal = torch.stack([y[-1] for y in ys]).to(ref).mean(0).detach()
+        self.tau = taus.mean().detach()
         return self
 
     def forward(self, *args, **kwargs) -> Tuple[Tensor, Tensor, Tensor]:
@@ -474,16 +547,29 @@ class CoupledDMP(nn.Module):
             raise ValueError(f"motion and force DMPs must share alpha_s; given {float(motion.alpha_s)} and {float(force.alpha_s)}")
         self.motion, self.force = motion, force
 
-    def fit(self, motion_demo: Tensor, force_demo: Tensor, *, dt: float, differentiable: bool = False) -> "CoupledDMP":
-        """Fit both on demonstrations sampled together (same ``T`` and ``dt``); a fit that raises
-        leaves both DMPs unchanged."""
-        m = self.motion._check_demo(motion_demo, "motion_demo")
-        f = self.force._check_demo(force_demo, "force_demo")
-        if m.shape[:-1] != f.shape[:-1]:
-            raise ValueError(f"motion and force demos must have the same length; given {tuple(m.shape)} and {tuple(f.shape)}")
-        real_number(dt, "dt", positive=True)  # everything is checked before either DMP changes
-        self.motion.fit(m, dt=dt, differentiable=differentiable)
-        self.force.fit(f, dt=dt, differentiable=differentiable)
+    def fit(self, motion_demo, force_demo=None, *, dt: Optional[float] = None, times=None, channels=None,
+            differentiable: bool = False) -> "CoupledDMP":
+        """Fit both on demonstrations sampled together (each pair of the same length and clock);
+        returns ``self``.
+
+        ``motion_demo`` / ``force_demo``: ``(T, D)``, ``(B, T, D)``, lists of ``(T_i, D)`` (different
+        durations allowed, each its own ``tau_i``; the shared ``tau`` is their mean) or
+        ``Demonstrations``; or one ``Demonstrations`` with ``channels={"motion": [...], "force": [...]}``.
+        ``dt`` (uniform) or ``times`` (per-sample stamps) as :meth:`DMP.fit`.  A fit that raises
+        leaves both DMPs unchanged.
+        """
+        g, times = unpack_groups({"motion": motion_demo, "force": force_demo},
+                                 {"motion": self.motion.n_dof, "force": self.force.n_dof}, times, channels=channels)
+        if g["force"] is None:
+            raise ValueError("force_demo is missing: pass it, or one Demonstrations with channels={'motion': ..., 'force': ...}")
+        # everything is checked before either DMP changes
+        fm = self.motion._targets(g["motion"], dt, times, None, None)
+        ff = self.force._targets(g["force"], dt, times, None, None)
+        if [y.shape[0] for y in fm[4]] != [y.shape[0] for y in ff[4]]:
+            raise ValueError(f"motion and force demos must have the same lengths; given "
+                             f"{[y.shape[0] for y in fm[4]]} and {[y.shape[0] for y in ff[4]]}")
+        self.motion.fit(fm[4], dt=dt, times=times, differentiable=differentiable)
+        self.force.fit(ff[4], dt=dt, times=times, differentiable=differentiable)
         return self
 
     def rollout(self, tau=None, steps=None, dt=None, *, x0=None, goal=None, f0=None, f_goal=None,

@@ -29,6 +29,7 @@ from . import gaussian as G
 from ._checks import as_real, check_generator, positive_int, real_number
 from ._state import BatchedState, GaussianState
 from .mixture import GaussianMixture, ModelSelection, select_n_components
+from .data.demonstrations import padded_phases, unpack_groups
 from .promp import ProMP, _check_broadcast, _pad_demos
 
 __all__ = [
@@ -54,7 +55,7 @@ class InteractionProMP(GaussianState):
 
     State (buffers): ``mean (..., W)``, ``scale_tril (..., W, W)`` with
     ``W = n_observed N_o + n_controlled N_c`` (observed block first), ``noise_var (..., n_o + n_c)``,
-    and from a fit with ``dt``: ``alpha_mean``, ``alpha_std`` (phase speed ``1 / duration``).
+    and from a fit with ``dt`` or ``times``: ``alpha_mean``, ``alpha_std`` (phase speed ``1 / duration``).
     """
 
     _batched_buffers = ("mean", "scale_tril", "noise_var")
@@ -102,44 +103,66 @@ class InteractionProMP(GaussianState):
 
     # ------------------------------------------------------------------ learning
 
-    def demo_weights(self, observed, controlled, *, dt=None) -> Tensor:
+    def _groups(self, observed, controlled, times, channels):
+        """Unpack the two agents (tensors, lists or ``Demonstrations``) and check that they pair up."""
+        g, times = unpack_groups({"observed": observed, "controlled": controlled},
+                                 {"observed": self.observed.n_dof, "controlled": self.controlled.n_dof},
+                                 times, channels=channels)
+        observed, controlled = g["observed"], g["controlled"]
+        if controlled is None:
+            raise ValueError("controlled demos are missing: pass them, or one Demonstrations with "
+                             "channels={'observed': [...], 'controlled': [...]}")
+        _, _, lo = _pad_demos(observed, self.observed.n_dof, "observed")
+        _, _, lc = _pad_demos(controlled, self.controlled.n_dof, "controlled")
+        if lo.shape != lc.shape or not torch.equal(lo, lc.to(lo.device)):
+            raise ValueError(f"observed and controlled demos must pair up with equal lengths; given {lo.tolist()} and {lc.tolist()}")
+        return observed, controlled, times, lo
+
+    def demo_weights(self, observed, controlled=None, *, dt=None, times=None, channels=None) -> Tensor:
         """Stacked per-demo weights ``(B, W)`` (observed block first) from paired demos.
 
-        ``observed``: ``(B, T, n_o)`` or a list of ``(T_i, n_o)``; ``controlled`` likewise with the
-        same lengths (recorded together).  ``dt`` is accepted for the protocol's sake and unused (the
-        phase of a sample is its index fraction).
+        ``observed``: ``(B, T, n_o)``, a list of ``(T_i, n_o)`` or a ``Demonstrations``; ``controlled``
+        likewise with the same lengths (recorded together); ``times`` / ``channels`` as :meth:`fit`.
+        ``dt`` is accepted for the protocol's sake and unused (the phase needs no period).
         """
-        wo, _ = self.observed._least_squares(observed, None, None)
-        wc, _ = self.controlled._least_squares(controlled, None, None)
-        if wo.shape[0] != wc.shape[0]:
-            raise ValueError(f"need as many observed as controlled demos; given {wo.shape[0]} and {wc.shape[0]}")
+        observed, controlled, times, _ = self._groups(observed, controlled, times, channels)
+        wo, _ = self.observed._least_squares(observed, None, None, times)
+        wc, _ = self.controlled._least_squares(controlled, None, None, times)
         return torch.cat([wo, wc.to(wo)], -1)
 
-    def fit(self, observed, controlled, *, dt: Optional[float] = None, differentiable: bool = False) -> "InteractionProMP":
+    def fit(self, observed, controlled=None, *, dt: Optional[float] = None, times=None, channels=None,
+            differentiable: bool = False) -> "InteractionProMP":
         """Fit the joint weight Gaussian from paired demos; returns ``self``.
 
         Args:
-            observed: ``(B, T, n_o)`` or a list of ``(T_i, n_o)``.
-            controlled: ``(B, T, n_c)`` or a list of ``(T_i, n_c)`` with the same lengths.
+            observed: ``(B, T, n_o)``, a list of ``(T_i, n_o)``, or a ``Demonstrations``.
+            controlled: ``(B, T, n_c)`` or a list of ``(T_i, n_c)`` with the same lengths (or a
+                ``Demonstrations`` recorded with ``observed``).  Leave it out when ``observed`` is one
+                ``Demonstrations`` of both agents and ``channels={"observed": [...], "controlled": [...]}``
+                names their channels.
             dt: sample period; with it the demos' phase speeds ``alpha_i = 1 / ((T_i - 1) dt)`` give
                 ``p(alpha)`` (paper 001 eq. 12) for :func:`estimate_speed`.
+            times: per-sample timestamps ``(B, T)`` or a list of ``(T_i,)`` seconds (not with ``dt``),
+                shared by both agents: the phase of a sample is ``(t - t_0) / (t_end - t_0)`` and
+                ``alpha_i = 1 / (t_end - t_0)``.  Without timestamps the phase is the sample index.
             differentiable: keep the fit on the autograd tape.
 
         The model takes the demos' dtype and device; a fit that raises leaves it unchanged.
         """
         dt = real_number(dt, "dt", positive=True, allow_none=True)
-        _, _, lo = _pad_demos(observed, self.observed.n_dof, "observed")
-        _, _, lc = _pad_demos(controlled, self.controlled.n_dof, "controlled")
-        if lo.shape != lc.shape or not torch.equal(lo, lc.to(lo.device)):
-            raise ValueError(f"observed and controlled demos must pair up with equal lengths; given {lo.tolist()} and {lc.tolist()}")
+        observed, controlled, times, lo = self._groups(observed, controlled, times, channels)
+        if times is not None and dt is not None:
+            raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            wo, nvo = self.observed._least_squares(observed, None, None)
-            wc, nvc = self.controlled._least_squares(controlled, None, None)
+            wo, nvo = self.observed._least_squares(observed, None, None, times)
+            wc, nvc = self.controlled._least_squares(controlled, None, None, times)
             W = torch.cat([wo, wc.to(wo)], -1)  # (B, W)
             mean, L = self._gaussian_of(W)
             b = W.shape[0]
-            if dt is not None:
-                alpha = 1.0 / ((lo.to(W) - 1.0) * dt)  # (B,) paper 001 eq. 12 with Z = 1
+            if times is not None or dt is not None:
+                durations = (padded_phases(times, lo.tolist(), W)[1] if times is not None
+                             else (lo.to(W) - 1.0) * dt)  # (B,) seconds
+                alpha = 1.0 / durations  # (B,) paper 001 eq. 12 with Z = 1
                 a_mean, a_std = alpha.mean(), alpha.std()
             else:
                 a_mean = a_std = torch.full((), float("nan"), dtype=W.dtype, device=W.device)
@@ -295,12 +318,13 @@ class MixtureInteractionProMP(BatchedState):
         """The components as a batch ``(K,)`` of InteractionProMPs."""
         return self.base._derived(self.gmm.means, self.gmm.scale_tril)
 
-    def fit(self, observed, controlled, *, dt: Optional[float] = None, candidates=None, criterion: str = "loo",
-            generator: Optional[torch.Generator] = None) -> "MixtureInteractionProMP":
+    def fit(self, observed, controlled=None, *, dt: Optional[float] = None, times=None, channels=None, candidates=None,
+            criterion: str = "loo", generator: Optional[torch.Generator] = None) -> "MixtureInteractionProMP":
         """EM with k-means++ initialisation on unlabeled demos; returns ``self``.
 
         Args:
-            observed, controlled, dt: as :meth:`InteractionProMP.fit`.
+            observed, controlled, dt, times, channels: as :meth:`InteractionProMP.fit` (timestamps give
+                each sample its phase ``(t - t_0) / (t_end - t_0)``; without them, the sample index).
             candidates: ``None`` (keep ``K = n_components``), or candidate ``K`` values (e.g.
                 ``range(1, 6)``) to choose from by ``criterion`` = ``"loo"`` (leave-one-out
                 log-likelihood, paper 001) or ``"bic"`` / ``"aic"``; the choice is kept in
@@ -314,8 +338,8 @@ class MixtureInteractionProMP(BatchedState):
             raise TypeError(f"candidates must be a sequence of ints (e.g. range(1, 6)) or None; given {candidates!r}")
         base = copy.deepcopy(self.base)
         with torch.no_grad():
-            base.fit(observed, controlled, dt=dt)  # noise, alpha statistics (its Gaussian is the K = 1 model)
-            W = base.demo_weights(observed, controlled)  # (B, W)
+            base.fit(observed, controlled, dt=dt, times=times, channels=channels)  # noise, alpha (its Gaussian: K = 1)
+            W = base.demo_weights(observed, controlled, times=times, channels=channels)  # (B, W)
             # reg_covar is relative to the mean (unbiased) variance of the demo weights, one scale for every
             # candidate and leave-one-out fold (the mixture's own default would rescale per fold)
             scale = float(W.var(0).mean().clamp_min(torch.finfo(W.dtype).tiny))

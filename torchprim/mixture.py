@@ -41,6 +41,7 @@ from . import gaussian as G
 from ._checks import (FLOAT_DTYPES, as_real, check_dtype, check_finite, check_flag, check_generator, describe,
                       positive_int, real_number)
 from ._state import BatchedState
+from .data.demonstrations import Demonstrations, stack_samples
 
 __all__ = [
     # the model
@@ -698,6 +699,12 @@ def _unstandardise_result(res: EMResult, sw: Tensor, s: Tensor, n_coords: int) -
 # ----------------------------------------------------------------------------------------------
 
 
+def _is_demo_list(x) -> bool:
+    """A list of ``(T_i, C)`` tensors / arrays (demonstrations), not a nested list of numbers."""
+    return isinstance(x, (list, tuple)) and len(x) > 0 and all(
+        (torch.is_tensor(v) or hasattr(v, "__array__")) and getattr(v, "ndim", 0) == 2 for v in x)
+
+
 class GaussianMixture(BatchedState):
     """A (batch of) Gaussian mixture model(s) with ``K`` components in ``D`` dimensions.
 
@@ -854,6 +861,8 @@ class GaussianMixture(BatchedState):
         self,
         x: Tensor,
         *,
+        times=None,
+        time_column: Optional[str] = None,
         sample_weight: Optional[Tensor] = None,
         init_means: Optional[Tensor] = None,
         init_labels: Optional[Tensor] = None,
@@ -869,7 +878,13 @@ class GaussianMixture(BatchedState):
 
         Args:
             x: data ``(..., n, D)``; leading dims are independent datasets fitted in one call.
-                Integer data are converted to the model's dtype; floating data keep theirs.
+                Integer data are converted to the model's dtype; floating data keep theirs.  Or
+                demonstrations: a ``Demonstrations`` or a list of ``(T_i, C)`` (with ``times``), whose
+                samples are pooled into one dataset (:func:`torchprim.data.stack_samples`).
+            times: per-sample stamps ``(B, T)`` / a list of ``(T_i,)`` for a list of demos.
+            time_column: with demonstrations, prepend ``"phase"`` (``(t - t_0) / (t_end - t_0)``,
+                the input of time-driven GMR: ``regress(z, in_dims=[0])``) or ``"time"`` (``t - t_0``
+                s) as column 0, so ``D = 1 + C``; ``None`` (default) pools the values only.
             sample_weight: optional sample weights ``(..., n)`` (or ``(n,)``), non-negative.
             init_means: optional initial means ``(..., K, D)``; then no k-means++ / restarts
                 (a given initialisation makes fits reproducible across batch layouts).
@@ -887,6 +902,8 @@ class GaussianMixture(BatchedState):
             ValueError: bad shapes, NaN/inf, negative weights, ``K`` > number of samples.  A fit
                 that raises leaves the model unchanged.
         """
+        if isinstance(x, Demonstrations) or _is_demo_list(x) or times is not None or time_column is not None:
+            x = stack_samples(x, times, time_column)  # (sum T_i, [1 +] C)
         x = self._check_x(x, fit=True)
         check_flag(differentiable, "differentiable")
         check_flag(warn_not_converged, "warn_not_converged")

@@ -39,7 +39,9 @@ from ._checks import as_real, check_finite, check_generator, positive_int, real_
 from ._state import GaussianState
 from .basis import GaussianBasis
 from .control import PD
+from .data.demonstrations import padded_phases, unpack_groups
 from .phase import phase_grid
+from .promp import _pad_demos
 
 __all__ = ["ModelFreeProMP", "ModelFreeController", "FeedbackGains"]
 
@@ -136,9 +138,10 @@ class ModelFreeProMP(GaussianState):
 
     # ------------------------------------------------------------------ learning
 
-    def _stack(self, q, qd, u, forces) -> Tensor:
+    def _stack(self, q, qd, u, forces) -> Tuple[Tensor, Tensor, Tensor]:
+        """Validate and concatenate the channel groups: ``Y (B, T_max, Y)``, ``mask (B, T_max)``,
+        ``lengths (B,)``; each group a ``(B, T, .)`` tensor or a list of ``(T_i, .)`` (padded)."""
         D, F, U = self.n_dof, self.n_force, self.n_control
-        q = as_real(q, "q") if torch.is_tensor(q) and q.is_floating_point() else as_real(q, "q", like=self.mean)
         parts = [("q", q, D), ("qd", qd, D)]
         if F:
             if forces is None:
@@ -147,49 +150,78 @@ class ModelFreeProMP(GaussianState):
         elif forces is not None:
             raise ValueError("forces given but the model has n_force = 0")
         parts.append(("u", u, U))
-        out = []
+        out, lengths, mask = [], None, None
         for name, t, c in parts:
-            t = as_real(t, name, like=q)
-            if t.dim() != 3 or t.shape[-1] != c or t.shape[:2] != q.shape[:2]:
-                raise ValueError(f"{name} must be (B, T, {c}) with the B, T of q {tuple(q.shape[:2])}; given {tuple(t.shape)}")
-            check_finite(t, name)
-            out.append(t)
-        return torch.cat(out, -1)  # (B, T, Y)
+            if t is None:
+                raise ValueError(f"{name} is missing: pass it (B, T, {c}) or name its channels in channels=")
+            y, m, n = _pad_demos(t, c, name)
+            if lengths is None:
+                lengths, mask = n, m
+            elif not torch.equal(n, lengths.to(n.device)):
+                raise ValueError(f"{name} must have the B, T of q {lengths.tolist()}; given {n.tolist()}")
+            out.append(y)
+        dtype = out[0].dtype if out[0].is_floating_point() else self.mean.dtype
+        return torch.cat([o.to(dtype) for o in out], -1), mask.to(dtype), lengths  # (B, T_max, Y)
 
-    def _least_squares(self, q, qd, u, forces, dt) -> Tuple[Tensor, Tensor, Tensor]:
-        """Per-demo weights ``(B, W)``, residual variances ``(Y,)`` and the duration ``()``."""
-        dt = real_number(dt, "dt", positive=True)
-        Y = self._stack(q, qd, u, forces)  # (B, T, Y)
+    def _least_squares(self, q, qd, u, forces, dt, times=None, channels=None) -> Tuple[Tensor, Tensor, Tensor]:
+        """Per-demo weights ``(B, W)``, residual variances ``(Y,)`` and the (mean) duration ``()``."""
+        g, times = unpack_groups({"q": q, "qd": qd, "u": u, "forces": forces},
+                                 {"q": self.n_dof, "qd": self.n_dof, "u": self.n_control, "forces": self.n_force},
+                                 times, channels=channels)
+        if times is not None and dt is not None:
+            raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+        if times is None:
+            dt = real_number(dt, "dt", positive=True)
+        Y, mask, lengths = self._stack(g["q"], g["qd"], g["u"], g["forces"])  # (B, T, Y), (B, T), (B,)
         b, T, nc = Y.shape
-        if b < 1 or T < 2:
-            raise ValueError(f"need demos of >= 2 samples; given B = {b}, T = {T}")
-        duration = torch.tensor((T - 1) * dt, dtype=Y.dtype, device=Y.device)
-        z = phase_grid(T, dtype=Y.dtype, device=Y.device)
-        Phi = self._features(z, 1.0 / duration)  # (T, Y, W), in the data's dtype
+        if b < 1 or int(lengths.min()) < 2:
+            raise ValueError(f"need demos of >= 2 samples; given B = {b}, lengths {lengths.tolist()}")
+        z, durations = padded_phases(times, lengths.tolist(), Y)  # (B, T), (B,)
+        if times is None:
+            durations = (lengths.to(Y.dtype) - 1.0) * dt
+        # one design for all demos when they share the phase grid and duration (uniform sampling);
+        # else one per demo, each with its own phase speed 1 / duration_i for the velocity rows
+        shared = times is None and bool((lengths == T).all())
+        Phi = self._features(z[:1] if shared else z, 1.0 / (durations[:1] if shared else durations))  # (B|1, T, Y, W)
         tiny = torch.finfo(Y.dtype).tiny
+        m = mask.unsqueeze(-1)  # (B, T, 1)
+        n_real = mask.sum()
         # every channel weighed by the inverse of its spread over the data (positions, velocities, forces and
         # controls have different units; position and velocity rows share w_q); relative floor for flat channels
-        spread = Y.flatten(0, 1).std(0) if b * T > 1 else Y.flatten(0, 1).abs().max(0).values
-        scale = torch.maximum(spread, torch.finfo(Y.dtype).eps * Y.flatten(0, 1).abs().amax(0)).clamp_min(tiny)  # (Y,)
-        A = (Phi / scale[:, None]).flatten(0, 1)  # (T*Y, W) scaled design
-        rhs = A.T @ (Y / scale).flatten(1).T  # (W, B)
-        Wd = G.ridge_solve(A.T @ A, rhs, self.ridge, name="model-free design Gram matrix").T  # (B, W) one factorisation
-        resid = Y - torch.einsum("tyw,bw->bty", Phi, Wd)  # (B, T, Y)
-        floor = (torch.finfo(Y.dtype).eps * Y.pow(2).mean((0, 1))).clamp_min(tiny)  # relative to each channel's scale
-        return Wd, torch.maximum(resid.pow(2).mean((0, 1)), floor), duration
+        flat = Y[mask.bool()]  # (n_real, Y) the real samples
+        spread = flat.std(0) if flat.shape[0] > 1 else flat.abs().max(0).values
+        scale = torch.maximum(spread, torch.finfo(Y.dtype).eps * flat.abs().amax(0)).clamp_min(tiny)  # (Y,)
+        A = Phi / scale[:, None] * m.unsqueeze(-1) if not shared else Phi / scale[:, None]  # (B|1, T, Y, W) scaled design
+        A = A.flatten(1, 2)  # (B|1, T*Y, W)
+        rhs = torch.einsum("bkw,bk->bw", A, ((Y / scale) * m).flatten(1)) if not shared else \
+            (A[0].T @ (Y / scale).flatten(1).T).T  # (B, W)
+        gram = A.transpose(-1, -2) @ A  # (B|1, W, W)
+        if shared:  # one factorisation for every demo
+            Wd = G.ridge_solve(gram[0], rhs.T, self.ridge, name="model-free design Gram matrix").T  # (B, W)
+        else:
+            Wd = G.ridge_solve(gram, rhs.unsqueeze(-1), self.ridge, name="model-free design Gram matrix").squeeze(-1)
+        resid = (Y - torch.einsum("btyw,bw->bty", Phi.expand(b, -1, -1, -1), Wd)) * m  # (B, T, Y)
+        floor = (torch.finfo(Y.dtype).eps * (Y.pow(2) * m).sum((0, 1)) / n_real).clamp_min(tiny)  # relative per channel
+        return Wd, torch.maximum(resid.pow(2).sum((0, 1)) / n_real, floor), durations.mean()
 
-    def demo_weights(self, q: Tensor, qd: Tensor, u: Tensor, forces: Optional[Tensor] = None, *, dt: float) -> Tensor:
+    def demo_weights(self, q, qd=None, u=None, forces=None, *, dt=None, times=None, channels=None) -> Tensor:
         """Per-demonstration weights ``(B, W)`` (arguments as :meth:`fit`)."""
-        return self._least_squares(q, qd, u, forces, dt)[0]
+        return self._least_squares(q, qd, u, forces, dt, times, channels)[0]
 
-    def fit(self, q: Tensor, qd: Tensor, u: Tensor, forces: Optional[Tensor] = None, *, dt: float,
+    def fit(self, q, qd=None, u=None, forces=None, *, dt=None, times=None, channels=None,
             differentiable: bool = False) -> "ModelFreeProMP":
-        """Learn ``p(w)`` and ``Sigma_y`` from demos ``(B, T, .)`` sampled at ``dt``; returns ``self``.
+        """Learn ``p(w)`` and ``Sigma_y`` from demos; returns ``self``.
 
         Args:
-            q, qd: ``(B, T, D)`` joint positions and velocities; u: ``(B, T, U)`` controls;
-            forces: ``(B, T, F)`` when ``n_force > 0``.
-            dt: sample period.
+            q, qd: ``(B, T, D)`` joint positions and velocities (or lists of ``(T_i, D)``, or
+                ``Demonstrations``); u: ``(B, T, U)`` controls; forces: ``(B, T, F)`` when ``n_force > 0``.
+                With one ``Demonstrations`` of everything as ``q``, name the groups' channels:
+                ``channels={"q": [...], "qd": [...], "u": [...], "forces": [...]}`` (velocities from a
+                real robot are estimated, e.g. with :func:`torchprim.data.derivatives`).
+            dt: sample period (uniform sampling; the phase of a sample is its index over ``T - 1``).
+            times: per-sample timestamps ``(B, T)`` or a list of ``(T_i,)`` seconds (not with ``dt``):
+                the phase of a sample is ``(t - t_0) / (t_end - t_0)`` and each demo's velocity rows use
+                its own phase speed ``1 / (t_end - t_0)``; ``duration`` becomes the mean duration.
             differentiable: keep the fit on the autograd tape.
 
         The per-demo least squares weighs every channel by the inverse of its standard deviation
@@ -197,7 +229,7 @@ class ModelFreeProMP(GaussianState):
         unchanged.
         """
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            Wd, noise_var, duration = self._least_squares(q, qd, u, forces, dt)
+            Wd, noise_var, duration = self._least_squares(q, qd, u, forces, dt, times, channels)
             mean, L = self._gaussian_of(Wd)
         self._adopt(Wd)
         self.mean, self.scale_tril, self.noise_var, self.duration = mean, L, noise_var, duration

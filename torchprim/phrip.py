@@ -30,6 +30,7 @@ from . import gaussian as G
 from ._checks import as_real, check_finite, check_generator, positive_int, real_number
 from ._state import GaussianState
 from .dmp import DMP
+from .data.demonstrations import Demonstrations, check_times, unpack, unpack_groups
 from .dtw import dtw
 
 __all__ = ["InteractionPrimitive", "PHRIP", "PHRIPq", "TauModel", "resample"]
@@ -49,6 +50,26 @@ def resample(signal: Tensor, n: int) -> Tensor:
     lo = pos.floor().long().clamp(0, T - 2)
     frac = (pos - lo.to(x.dtype)).unsqueeze(-1)
     return x[..., lo, :] * (1 - frac) + x[..., lo + 1, :] * frac  # (..., n, d)
+
+
+def _interp(tq: Tensor, t: Tensor, x: Tensor) -> Tensor:
+    """Linear interpolation by time (differentiable in ``x``): ``tq (n,)``, ``t (T,)`` increasing,
+    ``x (T, d)`` -> ``(n, d)``; ``tq`` must lie in ``[t_0, t_end]``."""
+    hi = torch.searchsorted(t, tq).clamp(1, t.shape[0] - 1)
+    lo = hi - 1
+    w = ((tq - t[lo]) / (t[hi] - t[lo])).to(x.dtype).unsqueeze(-1)  # (n, 1)
+    return x[lo] * (1 - w) + x[hi] * w
+
+
+def _durations_of(demos: list, dt, times, name: str) -> Tuple[Tensor, Optional[list]]:
+    """``tau_i`` of each demo ``(B,)`` (``(T_i - 1) dt`` or ``t_end - t_0``) and the checked stamps."""
+    if times is not None and dt is not None:
+        raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+    if times is None:
+        dt = real_number(dt, "dt", positive=True)
+        return torch.tensor([(d.shape[0] - 1) * dt for d in demos], dtype=demos[0].dtype, device=demos[0].device), None
+    ts = check_times(times, [d.shape[0] for d in demos], name=name)
+    return torch.stack([t[-1] - t[0] for t in ts]).to(demos[0]), ts
 
 
 def _as_list(demos: DemoList, dims: int, name: str) -> list:
@@ -132,9 +153,19 @@ class _DMPGaussian(GaussianState):
         self._init_gaussian(n, dtype)
         dtype = self.mean.dtype
         self.register_buffer("tau", torch.ones((), dtype=dtype))  # mean demo duration
+        # spread of the demos' durations: p(tau) ~ N(tau, tau_std^2) (NaN until a fit of >= 2 demos)
+        self.register_buffer("tau_std", torch.full((), float("nan"), dtype=dtype))
         self.register_buffer("x0", torch.zeros(self.n_dof, dtype=dtype))
         self.register_buffer("goal", torch.zeros(self.n_dof, dtype=dtype))
         self.phase: Optional[Tensor] = None  # the observation's phase rho (..., v) on a conditioned model
+
+    def _set_timing(self, taus: Tensor, starts: Tensor, goals: Tensor) -> None:
+        """After a fit: mean and spread of the demos' durations ``taus (B,)``, mean start / goal ``(B, n)``."""
+        self.tau = taus.mean().detach()
+        self.tau_std = taus.std().detach() if taus.shape[0] > 1 else torch.full_like(self.tau, float("nan"))
+        self.x0 = starts.mean(0).detach()
+        self.goal = goals.mean(0).detach()
+        self.dmp.tau, self.dmp.x0, self.dmp.goal = self.tau, self.x0, self.goal
 
     def _posterior(self, mean: Tensor, cov: Tensor, rho: Tensor) -> "_DMPGaussian":
         p = self._derived(mean, G.psd_safe_cholesky(cov, name="posterior parameter covariance"))
@@ -268,33 +299,39 @@ class InteractionPrimitive(_DMPGaussian):
     def _goal_of(self, theta: Tensor, goal) -> Tensor:
         return theta[..., self.n_weights:] if goal is None else as_real(goal, "goal", like=self.mean)
 
-    def demo_weights(self, trajectories: DemoList, *, dt: float) -> Tensor:
-        """Per-demo parameter vectors ``theta = [w (n M), g (n)]``: ``(B, n M + n)`` (each demo at its own length)."""
+    def demo_weights(self, trajectories: DemoList, *, dt: Optional[float] = None, times=None) -> Tensor:
+        """Per-demo parameter vectors ``theta = [w (n M), g (n)]``: ``(B, n M + n)`` (each demo at its
+        own length and duration; ``dt`` or per-sample ``times``, as :meth:`fit`)."""
+        trajectories, times = unpack(trajectories, self.n_dof, times, name="trajectories")
         demos = _as_list(trajectories, self.n_dof, "trajectories")
-        dt = real_number(dt, "dt", positive=True)
-        W = torch.stack([self.dmp.demo_weights(d, dt=dt)[0].flatten() for d in demos])  # per demo (own length)
+        _durations_of(demos, dt, times, "times")  # checks dt / times before the solve
+        W = self.dmp.demo_weights(demos, dt=dt, times=times).flatten(-2)  # (B, n M), batched over demos
         return torch.cat([W, torch.stack([d[-1] for d in demos]).to(W)], -1)
 
-    def log_prob(self, trajectories: DemoList, *, dt: float) -> Tensor:
+    def log_prob(self, trajectories: DemoList, *, dt: Optional[float] = None, times=None) -> Tensor:
         """``log N(theta_i; mu, Sigma)`` of each demonstration's parameters ``(B,)`` (a DMP has no
         observation noise, so the density of a whole trajectory is that of its parameters)."""
-        return self.distribution().log_prob(self.demo_weights(trajectories, dt=dt))
+        return self.distribution().log_prob(self.demo_weights(trajectories, dt=dt, times=times))
 
-    def fit(self, trajectories: DemoList, *, dt: float, differentiable: bool = False) -> "InteractionPrimitive":
-        """``p(theta)`` from demos ``(B, T, n)`` or a list of ``(T_i, n)`` sampled at ``dt``; returns ``self``.
+    def fit(self, trajectories: DemoList, *, dt: Optional[float] = None, times=None,
+            differentiable: bool = False) -> "InteractionPrimitive":
+        """``p(theta)`` from demos ``(B, T, n)``, a list of ``(T_i, n)`` or a ``Demonstrations``; returns ``self``.
 
-        The model takes the demos' dtype and device; a fit that raises leaves it unchanged.
+        Timing: ``dt`` (uniform sampling, ``tau_i = (T_i - 1) dt``) or ``times`` (per-sample stamps
+        ``(B, T)`` / a list of ``(T_i,)``, uneven allowed, ``tau_i = t_end - t_0``); a
+        ``Demonstrations`` brings its own.  Each demo is imitated with its own ``tau_i``; ``tau`` and
+        ``tau_std`` are their mean and standard deviation.  The model takes the demos' dtype and
+        device; a fit that raises leaves it unchanged.
         """
+        trajectories, times = unpack(trajectories, self.n_dof, times, name="trajectories")
         demos = _as_list(trajectories, self.n_dof, "trajectories")
+        taus, _ = _durations_of(demos, dt, times, "times")
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            theta = self.demo_weights(demos, dt=dt)
+            theta = self.demo_weights(demos, dt=dt, times=times)
             mean, L = self._gaussian_of(theta, "parameter covariance")
         self._adopt(theta)
         self.mean, self.scale_tril = mean, L
-        self.tau = torch.tensor(sum((d.shape[0] - 1) * dt for d in demos) / len(demos), dtype=theta.dtype, device=theta.device)
-        self.x0 = torch.stack([d[0] for d in demos]).mean(0).to(theta)
-        self.goal = theta[:, self.n_weights:].mean(0).detach()
-        self.dmp.tau, self.dmp.x0, self.dmp.goal = self.tau, self.x0, self.goal
+        self._set_timing(taus.to(theta), torch.stack([d[0] for d in demos]).to(theta), theta[:, self.n_weights:])
         return self
 
     def condition(self, observed: Tensor, *, dt: float, rho: Optional[Tensor] = None, reference: Optional[Tensor] = None,
@@ -362,36 +399,80 @@ class PHRIP(_DMPGaussian):
     def _weight_offset(self) -> int:
         return self.n_force * self.force_samples
 
-    def demo_weights(self, trajectories: DemoList, forces: DemoList, *, dt: float) -> Tensor:
-        """Per-demo ``theta = [F (d z), w (n M)]`` (eq. 5): ``(B, d z + n M)``."""
-        trajs = _as_list(trajectories, self.n_dof, "trajectories")
-        frcs = _as_list(forces, self.n_force, "forces")
+    def _pairs(self, trajectories, forces, dt, times, force_times, channels):
+        """Unpack and check paired trajectories / forces; the force samples of eq. 5 for each demo."""
+        g, times = unpack_groups({"trajectories": trajectories, "forces": forces},
+                                 {"trajectories": self.n_dof, "forces": self.n_force}, times, channels=channels)
+        if g["forces"] is None:
+            raise ValueError("forces are missing: pass them, or one Demonstrations with "
+                             "channels={'trajectories': [...], 'forces': [...]}")
+        from_set = isinstance(forces, Demonstrations) or channels is not None
+        trajs = _as_list(g["trajectories"], self.n_dof, "trajectories")
+        frcs = _as_list(g["forces"], self.n_force, "forces")
         if len(trajs) != len(frcs):
             raise ValueError(f"need one force record per trajectory; given {len(trajs)} and {len(frcs)}")
-        dt = real_number(dt, "dt", positive=True)
-        W = torch.stack([self.dmp.demo_weights(d, dt=dt)[0].flatten() for d in trajs])  # (B, n M)
-        F = torch.stack([resample(f, self.force_samples).T.flatten() for f in frcs]).to(W)  # (B, d z) DoF-major, eq. 5
-        return torch.cat([F, W], -1)
+        taus, ts = _durations_of(trajs, dt, times, "times")
+        if from_set and force_times is None:
+            force_times = times  # recorded together with the trajectories
+        if force_times is None:
+            # by sample index over the movement (the forces' own rate need not be the trajectory's)
+            F = torch.stack([resample(f, self.force_samples).T.flatten() for f in frcs])  # (B, d z) DoF-major, eq. 5
+        else:
+            if ts is None:
+                raise ValueError("force_times need the trajectories' times= too (to place the forces in the movement)")
+            fts = check_times(force_times, [f.shape[0] for f in frcs], name="force_times")
+            rows = []
+            for i, (f, tf, t) in enumerate(zip(frcs, fts, ts)):
+                if float(tf[0]) > float(t[0]) or float(tf[-1]) < float(t[-1]):
+                    raise ValueError(f"force_times of demo {i} span [{float(tf[0])!r}, {float(tf[-1])!r}] s, which does "
+                                     f"not cover its trajectory's [{float(t[0])!r}, {float(t[-1])!r}] s")
+                # eq. 5's z force samples at equal phase steps of the movement, by time
+                tq = t[0] + (t[-1] - t[0]) * torch.linspace(0, 1, self.force_samples, dtype=t.dtype, device=t.device)
+                rows.append(_interp(tq, tf.to(tq.device), f).T.flatten())
+            F = torch.stack(rows)  # (B, d z)
+        return trajs, F, taus, times
 
-    def log_prob(self, trajectories: DemoList, forces: DemoList, *, dt: float) -> Tensor:
+    def demo_weights(self, trajectories: DemoList, forces: DemoList = None, *, dt: Optional[float] = None, times=None,
+                     force_times=None, channels=None) -> Tensor:
+        """Per-demo ``theta = [F (d z), w (n M)]`` (eq. 5): ``(B, d z + n M)``; arguments as :meth:`fit`."""
+        trajs, F, _, times = self._pairs(trajectories, forces, dt, times, force_times, channels)
+        W = self.dmp.demo_weights(trajs, dt=dt, times=times).flatten(-2)  # (B, n M), batched over demos
+        return torch.cat([F.to(W), W], -1)
+
+    def log_prob(self, trajectories: DemoList, forces: DemoList = None, *, dt: Optional[float] = None, times=None,
+                 force_times=None, channels=None) -> Tensor:
         """``log N(theta_i; mu, Sigma)`` of each demonstration's parameters ``(B,)`` (see
         :meth:`InteractionPrimitive.log_prob`)."""
-        return self.distribution().log_prob(self.demo_weights(trajectories, forces, dt=dt))
+        return self.distribution().log_prob(self.demo_weights(trajectories, forces, dt=dt, times=times,
+                                                              force_times=force_times, channels=channels))
 
-    def fit(self, trajectories: DemoList, forces: DemoList, *, dt: float, differentiable: bool = False) -> "PHRIP":
-        """``p(theta)`` (eqs. 6-8) from paired demos: trajectories ``(T_i, n)`` at ``dt``, forces ``(T'_i, d)``
-        (any rate); returns ``self``.  The model takes the demos' dtype and device; a fit that raises
-        leaves it unchanged."""
-        trajs = _as_list(trajectories, self.n_dof, "trajectories")
+    def fit(self, trajectories: DemoList, forces: DemoList = None, *, dt: Optional[float] = None, times=None,
+            force_times=None, channels=None, differentiable: bool = False) -> "PHRIP":
+        """``p(theta)`` (eqs. 6-8) from paired demos; returns ``self``.
+
+        Args:
+            trajectories: ``(B, T, n)``, a list of ``(T_i, n)`` or a ``Demonstrations``.
+            forces: ``(B, T', d)``, a list of ``(T'_i, d)`` or a ``Demonstrations`` (recorded with the
+                trajectories); or leave it out and pass one ``Demonstrations`` with
+                ``channels={"trajectories": [...], "forces": [...]}``.
+            dt: the trajectories' sample period (uniform), or
+            times: their per-sample stamps ``(B, T)`` / a list of ``(T_i,)`` (``tau_i = t_end - t_0``).
+            force_times: the forces' own stamps (any rate): eq. 5's ``z`` samples are taken at equal
+                phase steps of each movement by time.  Without them the forces are resampled by sample
+                index over the movement (right when force and trajectory cover the same span).
+
+        Each demo is imitated with its own ``tau_i``; ``tau`` / ``tau_std`` are their mean and standard
+        deviation.  The model takes the demos' dtype and device; a fit that raises leaves it unchanged.
+        """
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            theta = self.demo_weights(trajs, forces, dt=dt)
+            trajs, F, taus, times = self._pairs(trajectories, forces, dt, times, force_times, channels)
+            W = self.dmp.demo_weights(trajs, dt=dt, times=times).flatten(-2)  # (B, n M)
+            theta = torch.cat([F.to(W), W], -1)
             mean, L = self._gaussian_of(theta, "parameter covariance")
         self._adopt(theta)
         self.mean, self.scale_tril = mean, L
-        self.tau = torch.tensor(sum((d.shape[0] - 1) * dt for d in trajs) / len(trajs), dtype=theta.dtype, device=theta.device)
-        self.x0 = torch.stack([d[0] for d in trajs]).mean(0).to(theta)
-        self.goal = torch.stack([d[-1] for d in trajs]).mean(0).to(theta)
-        self.dmp.tau, self.dmp.x0, self.dmp.goal = self.tau, self.x0, self.goal
+        self._set_timing(taus.to(theta), torch.stack([d[0] for d in trajs]).to(theta),
+                         torch.stack([d[-1] for d in trajs]).to(theta))
         return self
 
     def observation_matrix(self, rho: Tensor, with_trajectory: bool = False) -> Tensor:

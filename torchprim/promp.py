@@ -27,6 +27,7 @@ from . import gaussian as G
 from ._checks import as_real, check_finite, check_generator, positive_int, real_number
 from ._state import GaussianState
 from .basis import GaussianBasis
+from .data.demonstrations import padded_phases, unpack
 from .phase import phase_grid
 
 __all__ = ["ProMP", "ViaPointConditioner", "blend"]
@@ -387,25 +388,31 @@ class ProMP(GaussianState):
     # ------------------------------------------------------------------ learning and conditioning
 
     def _least_squares(
-        self, demos: DemoInput, velocities: Optional[DemoInput], dt
+        self, demos: DemoInput, velocities: Optional[DemoInput], dt, times=None
     ) -> Tuple[Tensor, Tensor]:
+        demos, times = unpack(demos, self.n_dof, times, name="demos")
+        if velocities is not None:
+            velocities, _ = unpack(velocities, self.n_dof, None, name="velocities")
         y, mask, lengths = _pad_demos(demos, self.n_dof, "demos")
         b, t_max, _ = y.shape
-        steps = torch.arange(t_max, dtype=y.dtype, device=y.device)  # (T_max,)
-        z = steps / (lengths.to(y.dtype) - 1.0).unsqueeze(-1)  # (B, T_max), each demo on [0, 1]
+        if times is not None and dt is not None:
+            raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+        # each demo on z in [0, 1]: by its timestamps, z = (t - t_0) / (t_end - t_0), or by its sample index
+        z, durations = padded_phases(times, lengths.tolist(), y)  # (B, T_max), (B,)
         phi = self.basis(z) * mask.unsqueeze(-1)  # (B, T_max, N), padded rows zeroed
         gram = torch.einsum("btn,btm->bnm", phi, phi)  # (B, N, N)
         rhs = torch.einsum("btn,btd->bnd", phi, y)  # (B, N, D)
         if velocities is not None:
-            if dt is None:
-                raise ValueError("velocities need dt (the sample period, scalar or (B,)) to set dz/dt")
+            if dt is None and times is None:
+                raise ValueError("velocities need times= (stamps) or dt= (the sample period, scalar or (B,)) to set dz/dt")
             yd, mask_d, lengths_d = _pad_demos(velocities, self.n_dof, "velocities")
             if not torch.equal(lengths_d, lengths):
                 raise ValueError(
                     f"velocities must have the same lengths as demos; given {lengths_d.tolist()} vs {lengths.tolist()}"
                 )
-            dt = _check_dt(dt, b, y)
-            speed = 1.0 / ((lengths.to(y.dtype) - 1.0) * dt)  # (B,) dz/dt per demo
+            if times is None:
+                durations = (lengths.to(y.dtype) - 1.0) * _check_dt(dt, b, y)  # (B,)
+            speed = 1.0 / durations  # (B,) dz/dt per demo
             dphi = self.basis.derivative(z, 1) * speed[:, None, None] * mask.unsqueeze(-1)  # (B, T_max, N)
             gram = gram + torch.einsum("btn,btm->bnm", dphi, dphi)
             rhs = rhs + torch.einsum("btn,btd->bnd", dphi, yd.to(y.dtype))
@@ -418,17 +425,22 @@ class ProMP(GaussianState):
         W = Wn.transpose(-1, -2).reshape(b, self.n_weights)  # (B, D*N) DoF-major
         return W, noise_var
 
-    def demo_weights(self, demos: DemoInput, velocities: Optional[DemoInput] = None, *, dt=None) -> Tensor:
+    def demo_weights(self, demos: DemoInput, velocities: Optional[DemoInput] = None, *, dt=None, times=None) -> Tensor:
         """Per-demonstration ridge least-squares weights, ``(B, D*N)`` DoF-major.
 
         Args:
-            demos: ``(B, T, D)`` or a list of ``(T_i, D)`` (each mapped to ``z in [0, 1]``).
+            demos: ``(B, T, D)``, a list of ``(T_i, D)``, or a :class:`~torchprim.data.Demonstrations`
+                (its timestamps are used).
             velocities: optional velocities of the same shapes; fitted jointly through the
-                derivative features (needs ``dt``).
+                derivative features (needs ``times`` or ``dt``).
             dt: sample period, scalar or ``(B,)``; the phase speed of demo ``i`` is
                 ``1 / ((T_i - 1) dt_i)``.
+            times: per-sample timestamps, ``(B, T)`` or a list of ``(T_i,)`` seconds: sample ``t`` of a
+                demo is at phase ``(t - t_0) / (t_end - t_0)`` and its phase speed is
+                ``1 / (t_end - t_0)``.  Without ``times`` the phase is the sample index over
+                ``T_i - 1``, which is only right for uniform sampling.
         """
-        return self._least_squares(demos, velocities, dt)[0]
+        return self._least_squares(demos, velocities, dt, times)[0]
 
     def fit(
         self,
@@ -436,6 +448,7 @@ class ProMP(GaussianState):
         velocities: Optional[DemoInput] = None,
         *,
         dt=None,
+        times=None,
         differentiable: bool = False,
     ) -> "ProMP":
         """Learn ``N(mu_w, Sigma_w)`` and ``sigma_y^2`` from demonstrations; returns ``self``.
@@ -443,22 +456,26 @@ class ProMP(GaussianState):
         Per-demo ridge least squares (batched, no loop over demos), then the sample mean and
         unbiased sample covariance of the weights plus the relative ``cov_reg``
         (:func:`torchprim.gaussian.from_samples`); ``sigma_y^2`` is the mean squared position
-        residual per DoF.  Each demo is mapped onto ``z in [0, 1]`` by its sample index.  Runs under
-        ``no_grad`` unless ``differentiable``.  The model takes the demos' dtype and device; a fit
-        that raises leaves it unchanged.
+        residual per DoF.  Each demo is mapped onto ``z in [0, 1]``: by its timestamps
+        (``times=``, or those of a :class:`~torchprim.data.Demonstrations`), ``z = (t - t_0) /
+        (t_end - t_0)``, so uneven sampling and different durations are handled; without
+        timestamps by its sample index (right only for uniform sampling).  Runs under ``no_grad``
+        unless ``differentiable``.  The model takes the demos' dtype and device; a fit that raises
+        leaves it unchanged.
 
         Args:
-            demos: ``(B, T, D)`` or a list of ``(T_i, D)``.
-            velocities: optional velocities of the same shapes (needs ``dt``).
+            demos: ``(B, T, D)``, a list of ``(T_i, D)``, or a ``Demonstrations`` with ``D`` channels.
+            velocities: optional velocities of the same shapes (needs ``times`` or ``dt``).
             dt: sample period, a number or ``(B,)``, for the velocity features.
+            times: ``(B, T)`` or a list of ``(T_i,)`` timestamps in seconds (not with ``dt``).
 
         Raises:
-            ValueError: bad shapes, NaN/inf, fewer than 2 demos, or ``cov_reg == 0`` with fewer
-                than ``D*N + 1`` demos (the sample covariance would be singular).
+            ValueError: bad shapes, NaN/inf, non-increasing timestamps, fewer than 2 demos, or
+                ``cov_reg == 0`` with fewer than ``D*N + 1`` demos (the sample covariance would be singular).
             TypeError: complex / half / non-numeric demos.
         """
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            W, noise_var = self._least_squares(demos, velocities, dt)
+            W, noise_var = self._least_squares(demos, velocities, dt, times)
             mean, L = self._gaussian_of(W)  # (D*N,), (D*N, D*N)
         self._adopt(W)
         self.mean, self.scale_tril, self.noise_var = mean, L, noise_var

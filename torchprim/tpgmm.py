@@ -25,6 +25,7 @@ from torch import Tensor
 from . import gaussian as G
 from ._checks import as_real, check_finite, check_flag, positive_int
 from ._state import BatchedState
+from .data.demonstrations import stack_samples
 from .mixture import (
     EMResult,
     GaussianMixture,
@@ -304,12 +305,33 @@ class TPGMM(BatchedState):
         self.fit_result = res
         return self
 
-    def fit_demos(self, x: Tensor, **kwargs) -> "TPGMM":
-        """Fit on demonstrations ``(B, T, P, D)``: all ``B * T`` samples of one dataset."""
-        x = _as_float(x, "x", self.loc.dtype)
-        if x.dim() != 4:
-            raise ValueError(f"demos must be (B, T, P, D); given {tuple(x.shape)}")
-        return self.fit(x.reshape((-1,) + x.shape[-2:]), **kwargs)
+    def fit_demos(self, x, *, times=None, time_column: Optional[str] = None, **kwargs) -> "TPGMM":
+        """Fit on demonstrations seen from each frame: ``(B, T, P, D)`` or a list of ``(T_i, P, D)``
+        (different lengths pooled into one dataset).
+
+        ``time_column="phase"`` / ``"time"`` prepends each sample's phase ``(t - t_0) / (t_end - t_0)``
+        or time ``t - t_0`` (from ``times``: ``(B, T)`` / a list of ``(T_i,)`` stamps; without them
+        the phase is the sample index) as column 0 in every frame (time is not moved by a frame), so
+        the data are ``(..., P, D - 1)``.  Other keywords go to :meth:`fit`.
+        """
+        items = list(x) if isinstance(x, (list, tuple)) else None
+        if items is None:
+            x = _as_float(x, "x", self.loc.dtype)
+            if x.dim() != 4:
+                raise ValueError(f"demos must be (B, T, P, D) or a list of (T_i, P, D); given {tuple(x.shape)}")
+            items = list(x)
+        items = [_as_float(v, f"x[{i}]", self.loc.dtype) for i, v in enumerate(items)]
+        for i, v in enumerate(items):
+            if v.dim() != 3 or v.shape[-2] != self.n_frames:
+                raise ValueError(f"demo {i} must be (T_i, {self.n_frames}, D); given {tuple(v.shape)}")
+        if time_column is None:
+            if times is not None:
+                raise ValueError("times= is used with time_column= ('phase' or 'time'); given time_column=None")
+            return self.fit(torch.cat(items, 0), **kwargs)
+        p = self.n_frames
+        flat = stack_samples([v.flatten(-2) for v in items], times, time_column)  # (n, 1 + P*(D-1))
+        col, rest = flat[:, :1], flat[:, 1:].unflatten(-1, (p, -1))  # (n, 1), (n, P, D-1)
+        return self.fit(torch.cat([col.unsqueeze(-2).expand(-1, p, 1), rest], -1), **kwargs)  # (n, P, D)
 
     # ------------------------------------------------------------------ read-outs
 

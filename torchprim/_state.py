@@ -5,8 +5,15 @@ The protocol
 Every model (ProMP, InteractionProMP, MixtureInteractionProMP, ModelFreeProMP, DMP, CoupledDMP,
 InteractionPrimitive, PHRIP / PHRIPq, GaussianMixture, TPGMM) follows the same rules:
 
-* ``fit(data..., *, dt=..., differentiable=False, ...) -> self``.  Data come first and
-  positionally; timing (``dt``) and every option are keyword-only.  A closed-form fit runs under
+* ``fit(data..., *, dt=... | times=..., differentiable=False, ...) -> self``.  Data come first and
+  positionally; timing and every option are keyword-only.  Timing is either ``dt`` (uniform
+  sampling: the phase of a sample is its index over ``T_i - 1``, today's behaviour) or ``times``
+  (per-sample stamps, ``(B, T)`` or a list of ``(T_i,)`` seconds: the phase of a sample is
+  ``(t - t_0) / (t_end - t_0)`` of its demo, and a DMP-based model gives each demo its own
+  ``tau_i = t_end - t_0``).  Every data argument may be a :class:`torchprim.data.Demonstrations`,
+  which brings its timestamps; a model whose data come in groups (observed / controlled agents,
+  ``q, qd, u, forces``, trajectories / forces, motion / force) also takes one ``Demonstrations`` of
+  every channel with ``channels={group: [names or patterns]}``.  A closed-form fit runs under
   ``torch.no_grad()`` unless ``differentiable=True`` keeps it on the autograd tape.  A fit validates
   everything before it assigns anything: a fit that raises leaves the model as it was.
 * **dtype and device follow the data**: after ``fit`` every buffer, parameter and submodule of the
@@ -23,7 +30,7 @@ InteractionPrimitive, PHRIP / PHRIPq, GaussianMixture, TPGMM) follows the same r
 * Generating a movement from a DMP-based model: ``rollout`` / ``generate(x0=None, goal=None,
   tau=None, steps=None, dt=None, *, start=None, v0=None, ...)`` -- the same names and order
   everywhere (:meth:`torchprim.DMP.rollout`).
-* Per-demonstration parameters: ``demo_weights(data..., *, dt=...)`` on every model that has them.
+* Per-demonstration parameters: ``demo_weights(data..., *, dt=... | times=...)`` on every model that has them.
 * ``state_dict`` / ``load_state_dict`` round trip into a freshly constructed model, including
   batched (conditioned) state; ``pickle`` and ``copy.deepcopy`` work.
 * Regularisers are **relative** to the data's scale (``cov_reg``, ``reg_covar``): the same model

@@ -548,3 +548,15 @@ def test_without_rosbags(monkeypatch, bags):
 
 def test_supported_types_listed():
     assert set(SUPPORTED_TYPES) >= {JS, WRENCH, POSE, TRANSFORM, TF}
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_load_dispatches_every_bag_layout(bags, fmt):
+    # torchprim.data.load finds the bag by its layout (.bag file, ROS 2 folder) and passes the options on
+    import torchprim as tp
+
+    via_load = tp.data.load(bags[fmt], topics=["/joint_states", "/wrench"])
+    direct = read_bag(bags[fmt], ["/joint_states", "/wrench"])
+    assert via_load.channels == direct.channels
+    torch.testing.assert_close(via_load.values[0], direct.values[0])
+    torch.testing.assert_close(via_load.times[0], direct.times[0])

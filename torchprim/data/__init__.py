@@ -23,6 +23,8 @@ __all__ = [
     # files
     "load",
     "save",
+    "FORMATS",
+    "DroppedRowsWarning",
     "read_bag",
     # signals
     "derivatives",
@@ -36,6 +38,8 @@ __all__ = [
 _LAZY = {
     "load": "formats",
     "save": "formats",
+    "FORMATS": "formats",
+    "DroppedRowsWarning": "formats",
     "read_bag": "rosbag",
     "derivatives": "signals",
     "resample": "signals",

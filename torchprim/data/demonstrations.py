@@ -452,6 +452,67 @@ class Demonstrations:
         train_idx = [i for i in range(b) if i not in test_idx]
         return self._subset(train_idx), self._subset(test_idx)
 
+    # ------------------------------------------------------------------ signals (torchprim.data.signals)
+
+    def resample(self, *, rate=None, dt=None, n: Optional[int] = None, method: str = "linear") -> "Demonstrations":
+        """Every demo interpolated by time onto an evenly spaced grid over its own span (exactly one of
+        ``rate`` Hz, ``dt`` s or ``n`` samples; :func:`~torchprim.data.signals.uniform_times`,
+        :func:`~torchprim.data.signals.resample` with ``method`` ``"linear"`` / ``"cubic"``)."""
+        from . import signals
+
+        times = [signals.uniform_times(t, rate=rate, dt=dt, n=n) for t in self._times]
+        vals = [signals.resample(v, t, tn, method=method) for v, t, tn in zip(self._values, self._times, times)]
+        return self._replace(vals, self._channels, dict(self._units), [t.to(v.device) for t, v in zip(times, vals)])
+
+    def with_derivatives(self, channels: Union[str, Sequence[str]], *, order: int = 1,
+                         suffixes: Sequence[str] = ("_d", "_dd"), **options) -> "Demonstrations":
+        """This set plus filtered derivatives of ``channels`` (names or patterns) as new channels.
+
+        Velocities (``order >= 1``) are named ``<channel><suffixes[0]>`` with unit ``<unit>/s``,
+        accelerations (``order == 2``) ``<channel><suffixes[1]>`` with ``<unit>/s^2``.  ``options`` go
+        to :func:`~torchprim.data.signals.derivatives` (``method``, ``window``, ``polyorder``, ...).
+        """
+        from . import signals
+
+        if order not in (1, 2):
+            raise ValueError(f"order must be 1 or 2; given {order}")
+        idx = self.channel_index(channels)
+        names = [self._channels[k] for k in idx]
+        cols: List[List[Tensor]] = [[] for _ in range(order)]
+        for v, t in zip(self._values, self._times):
+            out = signals.derivatives(v[:, idx], t, order=order, **options)  # (x_smooth, xd[, xdd])
+            for k in range(order):
+                cols[k].append(out[k + 1])
+        new_names, units, vals = [], {}, [[] for _ in self._values]
+        for k in range(order):
+            power = "/s" if k == 0 else "/s^2"
+            for n in names:
+                nn = n + suffixes[k]
+                new_names.append(nn)
+                units[nn] = f"{self._units[n]}{power}" if self._units[n] else f"1{power}"
+            for i, c in enumerate(cols[k]):
+                vals[i].append(c)
+        return self.with_channels([torch.cat(v, -1) for v in vals], new_names, units)
+
+    def tare(self, channels: Union[str, Sequence[str]], **options) -> "Demonstrations":
+        """Offset removal of F/T ``channels`` (names or patterns) in every demo
+        (:func:`~torchprim.data.signals.tare`, default the first 0.1 s at rest); the offsets removed
+        are kept in each demo's ``metadata["tare"]`` (``{channel: offset}``)."""
+        from . import signals
+
+        idx = self.channel_index(channels)
+        vals, offsets = [], []
+        for v, t in zip(self._values, self._times):
+            tared, off = signals.tare(v[:, idx], t, **options)
+            w = v.clone()
+            w[:, idx] = tared.to(v)
+            vals.append(w)
+            offsets.append({self._channels[k]: float(o) for k, o in zip(idx, off.reshape(-1))})
+        out = self._replace(vals, self._channels, dict(self._units))
+        for m, o in zip(out._metadata, offsets):
+            m["tare"] = {**m.get("tare", {}), **o}
+        return out
+
     @staticmethod
     def concat(sets: Sequence["Demonstrations"]) -> "Demonstrations":
         """Join demo sets with the same channels (in the same order) into one."""

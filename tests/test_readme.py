@@ -1,0 +1,27 @@
+"""The README's "Your own demonstrations" example runs as written and says what it prints."""
+
+import math
+import re
+from pathlib import Path
+
+import torch
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _block(heading: str) -> str:
+    text = README.read_text()
+    start = text.index(heading)
+    return re.search(r"```python\n(.*?)```", text[start:], re.S).group(1)
+
+
+def test_own_demonstrations_example_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ns = {}
+    exec(compile(_block("## Your own demonstrations"), "README.md", "exec"), ns)
+    z = ns["z"]
+    truth = z - torch.sin(2 * math.pi * z) / (2 * math.pi)
+    got = ns["promp"].mean_trajectory(z)[:, 0]
+    torch.testing.assert_close(got, truth, atol=1e-3, rtol=0)  # the README says [0.0908, 0.5000, 0.9092]
+    assert len(ns["demos"]) == 5 and ns["demos"].channels == ("x", "y")
+    assert abs(float(ns["dmp"].tau) - 2.0) < 1e-9

@@ -44,6 +44,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure, atomic_write_text
 from torchprim.sim import ArmEnv, scene_xml, write_model
 from torchprim.sim.human import minimum_jerk
@@ -468,15 +469,14 @@ def _plots(cfg, out_dir, acc, demo, examples, results, dt):
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(demo["master"][:, 1], demo["master"][:, 2], "k--", lw=1, label="master (teacher)")
-    ax.plot(demo["x"][:, 1], demo["x"][:, 2], "k", lw=1.5, label="slave (demonstration)")
+    side = dict(ax=ax, dims=(1, 2), equal=False, legend=False)
+    tpp.paths(demo["master"], label="master (teacher)", color="k", ls="--", lw=1, **side)
+    tpp.paths(demo["x"], label="slave (demonstration)", color="k", lw=1.5, **side)
     for name, c in (("position only", "C3"), ("new location: hybrid, adapted force", "C2")):
-        ax.plot(examples[name]["x"][:, 1], examples[name]["x"][:, 2], c, lw=1, label=name)
+        tpp.paths(examples[name]["x"], label=name, color=c, lw=1, **side)
     ax.axhline(TOP, color="0.6", lw=0.8)
     ax.axvline(TABLE_EDGE, color="0.6", lw=0.8, ls=":")
     ax.invert_xaxis()
-    ax.set_xlabel("y (m)")
-    ax.set_ylabel("z (m)")
     ax.set_title("MOVE and CLEAN paths (side view)")
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import ArmEnv, arm7_xml, minimum_jerk
 
@@ -172,24 +173,19 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     for lab, c in zip(range(len(PATTERNS)), ("C0", "C1", "C2")):
-        for h in H[labels == lab]:
-            axes[0].plot(h[:, 0], h[:, 1], c, lw=0.6, alpha=0.6)
-        axes[0].plot([], [], c, label=PATTERNS[lab])
-    for k in range(mix.n_components):
-        m = mix.components.mean_trajectory(z, "observed")[k].numpy()
-        axes[0].plot(m[:, 0], m[:, 1], "k--", lw=1.5)
+        tpp.paths(H[labels == lab], ax=axes[0], label=PATTERNS[lab], color=c, lw=0.6, alpha=0.6, equal=False,
+                  legend=False)
+    tpp.paths(mix.components.mean_trajectory(z, "observed"), ax=axes[0], label="component means", color="k", ls="--",
+              equal=False, legend={"fontsize": 7})
     axes[0].set_title(f"human wrist demos (x-y), K = {mix.n_components} component means dashed")
-    axes[0].set_xlabel("x (m)")
-    axes[0].set_ylabel("y (m)")
-    axes[0].legend(fontsize=7)
     i = 0
-    axes[1].plot(z, Rt[i][:, 0], "k", label="true robot a1")
-    axes[1].plot(z, r_mix[i][:, 0], "C2", label="mixture (k*)")
-    axes[1].plot(z, r_single[i][:, 0], "C1", label="single Gaussian")
-    axes[1].plot(z, executed[(i, "mixture (k*)")][:, 0], "C2:", label="executed (mixture)")
+    one = dict(times=z, axes=axes[1], dofs=[0], xlabel="phase z", ylabel="robot a1 [rad]", legend=False)
+    tpp.rollouts(Rt[i], label="true robot a1", color="k", **one)
+    tpp.rollouts(r_mix[i], label="mixture (k*)", color="C2", **one)
+    tpp.rollouts(r_single[i], label="single Gaussian", color="C1", **one)
+    tpp.rollouts(executed[(i, "mixture (k*)")], label="executed (mixture)", color="C2", ls=":", **one)
     axes[1].axvline(float(z[n_obs - 1]), color="grey", ls=":")
     axes[1].set_title(f"test 0 ({PATTERNS[test_labels[0]]}): robot joint a1")
-    axes[1].set_xlabel("phase")
     axes[1].legend(fontsize=7)
     resp = pred.responsibilities.numpy()
     axes[2].imshow(resp, aspect="auto", cmap="viridis", vmin=0, vmax=1)

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import minimum_jerk, scene_xml
 
@@ -144,16 +145,18 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
     for ax, name in zip(axes, ("single Gaussian", f"mixture (K = {K})")):
-        for i in range(cfg.n_demos):
-            ax.plot(paths[i][:, 0], paths[i][:, 1], color="0.75", lw=0.8)
-            p = preds[(i, name)]
-            hit = next(x["touches_pole"] for x in rows if x["demo"] == i and x["method"] == name)
-            ax.plot(p[:, 0], p[:, 1], "C3" if hit else "C2", lw=1.0)
+        hits = {i: next(x["touches_pole"] for x in rows if x["demo"] == i and x["method"] == name)
+                for i in range(cfg.n_demos)}
+        tpp.paths([paths[i] for i in range(cfg.n_demos)], ax=ax, label="demonstrations", color="0.75", lw=0.8,
+                  equal=False, legend=False)
+        for hit, c, lab in ((False, "C2", "clears the pole"), (True, "C3", "touches the pole")):
+            sel = [preds[(i, name)] for i in range(cfg.n_demos) if hits[i] == hit]
+            if sel:
+                tpp.paths(sel, ax=ax, label=lab, color=c, lw=1.0, equal=False, legend=False)
         ax.add_patch(plt.Circle(POLE, 0.03, color="C0"))
         ax.set_title(f"{name}\nleave-one-out hand paths (red: touches the pole)", fontsize=9)
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
         ax.set_aspect("equal")
+        ax.legend(fontsize=7)
     fig.tight_layout()
     plot = atomic_save_figure(fig, out_dir / "mixture_pole.png", dpi=110)
     plt.close(fig)

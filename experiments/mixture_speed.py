@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import arm7_xml, minimum_jerk
 
@@ -117,12 +118,14 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     human, robot, dur, _ = tests[i0]
     t = np.arange(human.shape[0]) * cfg.dt
     n_obs = max(2, int(human.shape[0] * cfg.observed_fraction))
-    axes[0].plot(t, human[:, 0], "k", label="true human x")
-    axes[0].plot(t[:n_obs], human[:n_obs, 0], "k", lw=4, alpha=0.4, label="observed")
-    axes[1].plot(t, robot[:, 1], "k", label="true robot a2")
+    human_ax = dict(axes=axes[0], dofs=[0], ylabel="human x [m]", legend=False)
+    robot_ax = dict(times=t, axes=axes[1], dofs=[1], ylabel="robot a2 [rad]", legend=False)
+    tpp.rollouts(human, times=t, label="true human x", color="k", **human_ax)
+    tpp.rollouts(human[:n_obs], times=t[:n_obs], label="observed", color="k", lw=4, alpha=0.4, **human_ax)
+    tpp.rollouts(robot, label="true robot a2", color="k", **robot_ax)
     for (_, name, hp, rp, est), c in zip([k for k in keep if k[0] == i0], ("C2", "C1")):
-        axes[0].plot(t, hp[:, 0], c, label=name)
-        axes[1].plot(t, rp[:, 1], c, label=name)
+        tpp.rollouts(hp, times=t, label=name, color=c, **human_ax)
+        tpp.rollouts(rp, label=name, color=c, **robot_ax)
         if name == "speed posterior":
             axes[2].bar(1.0 / est.alphas.numpy(), est.weights.numpy(), width=0.03, color="C2")
             axes[2].axvline(dur, color="k", ls=":", label="true duration")
@@ -130,7 +133,6 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     axes[1].set_title("robot reaction (joint a2)")
     axes[2].set_title("posterior over duration 1/alpha")
     for ax in axes[:2]:
-        ax.set_xlabel("t (s)")
         ax.legend(fontsize=7)
     axes[2].set_xlabel("duration (s)")
     axes[2].legend(fontsize=7)

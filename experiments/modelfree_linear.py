@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 
 from _common import pyplot
@@ -133,15 +134,12 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     tt = t.numpy()
-    for d in range(min(cfg.n_dof, 2)):
-        ax = axes[d]
-        for m, s, col, lab in ((m_demo, s_demo, "0.4", "demonstrations"), (m_rep, s_rep, "C3", "ProMP controller")):
-            ax.plot(tt, m[:, d].numpy(), color=col, label=f"{lab} mean")
-            ax.fill_between(tt, (m - 2 * s)[:, d].numpy(), (m + 2 * s)[:, d].numpy(), color=col, alpha=0.2, label=f"{lab} ±2σ")
+    n_show = min(cfg.n_dof, 2)
+    for m, s, col, lab in ((m_demo, s_demo, "0.4", "demonstrations"), (m_rep, s_rep, "C3", "ProMP controller")):
+        tpp.trajectory_distribution((m, s), tt, axes=axes[:n_show], dofs=range(n_show), sigmas=(2,), color=col,
+                                    label=lab, xlabel="time [s]", units=None, legend={"fontsize": 7})
+    for ax in axes[:n_show]:
         ax.axvline(cfg.via_time * tt[-1], color="k", ls=":", lw=0.8)
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel(f"q{d + 1}")
-    axes[0].legend(fontsize=7)
     ax = axes[2]
     ax.plot(tt, kp.numpy(), "k", label="true stiffness")
     ax.plot(tt, kp_learned[:, 0].numpy(), "C0--", label="learned (DoF 1)")

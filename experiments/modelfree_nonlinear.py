@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import ArmEnv, planar_arm_xml
 
@@ -143,15 +144,11 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     ]
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-    for d in range(2):
-        ax = axes[d]
-        ax.fill_between(t, mean_q[:, d] - 2 * std_q[:, d], mean_q[:, d] + 2 * std_q[:, d], color="0.6", alpha=0.3, label="demos ±2σ")
-        ax.plot(t, Q2.mean(0)[:, d], "C3", label="ProMP controller (mean)")
-        ax.plot(t, Qa[0, :, d], "C1--", label="far start, ProMP alone")
-        ax.plot(t, Qb[0, :, d], "C2", label="far start, with backup PD")
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel(f"q{d + 1} (rad)")
-    axes[0].legend(fontsize=7)
+    tpp.trajectory_distribution((mean_q, std_q), t, axes=axes[:2], sigmas=(2,), show_mean=False, color="0.6", alpha=0.3,
+                                label="demos", xlabel="time [s]", legend=False)
+    tpp.rollouts(Q2.mean(0), times=t, axes=axes[:2], label="ProMP controller (mean)", color="C3", legend=False)
+    tpp.rollouts(Qa[0], times=t, axes=axes[:2], label="far start, ProMP alone", color="C1", ls="--", legend=False)
+    tpp.rollouts(Qb[0], times=t, axes=axes[:2], label="far start, with backup PD", color="C2", legend={"fontsize": 7})
     axes[2].plot(t, weights, "C2", label="ProMP weight (far start)")
     axes[2].plot(t, kp_learned[:, 0] / kp_learned[:, 0].max(), "C0:", label="learned stiffness q1 (normalised)")
     axes[2].set_xlabel("t (s)")

@@ -21,6 +21,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import ArmEnv
 from torchprim.sim.models import ARM7_TORQUE_LIMITS, arm7_xml, plate_end_effector
@@ -170,13 +171,13 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     plt = pyplot()
     fig, axes = plt.subplots(1, len(cfg.test_offsets) + 1, figsize=(5 * (len(cfg.test_offsets) + 1), 3.6), squeeze=False)
     for ax, off in zip(axes[0], cfg.test_offsets):
-        tt = np.arange(len(traces[(off, "demonstrator")])) * 0.001
-        ax.plot(tt, traces[(off, "demonstrator")], "k", label="demonstrator")
-        for name, c in (("ProMP + force", "C2"), ("ProMP, no force", "C1"), ("fixed-gain PD", "C0")):
-            ax.plot(tt, traces[(off, name)], c, label=name)
+        one = dict(times=0.001, axes=ax, ylabel="plate tilt [deg]", legend=False)
+        tilt = {name: np.asarray(v)[:, None] for (o, name), v in traces.items() if o == off}  # (T, 1) each
+        tpp.rollouts(tilt["ProMP + force"], demos=tilt["demonstrator"], demo_label="demonstrator", demo_color="k",
+                     label="ProMP + force", color="C2", **one)
+        for name, c in (("ProMP, no force", "C1"), ("fixed-gain PD", "C0")):
+            tpp.rollouts(tilt[name], label=name, color=c, **one)
         ax.set_title(f"held-out grasp offset {off:.2f} m")
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel("plate tilt (deg)")
     axes[0][0].legend(fontsize=7)
     ax = axes[0][-1]
     for i in range(7):

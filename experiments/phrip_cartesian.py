@@ -40,6 +40,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.phrip import TauModel
 from torchprim.sim import HumanPartner
@@ -312,22 +313,22 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     fig, axes = plt.subplots(2, len(CONDITIONS), figsize=(5 * len(CONDITIONS), 8.5))
     for j, cond in enumerate(CONDITIONS):
         ax = axes[0, j]
-        for m in demos:
-            ax.plot(m.x[:, 0], m.x[:, 1], color="0.85", lw=0.6)
+        tpp.paths([m.x for m in demos], ax=ax, label="demonstrations", color="0.85", lw=0.6, legend=False)
         for b, h in zip(blocks, halves):
             ax.add_patch(plt.Rectangle((b[0] - h[0], b[1] - h[1]), 2 * h[0], 2 * h[1], color="k", alpha=0.4))
         for e in ends:
             ax.add_patch(plt.Rectangle((e[0] - cfg.zone_half, e[1] - cfg.zone_half), 2 * cfg.zone_half, 2 * cfg.zone_half,
                                        fill=False, ec="C2"))
+        for ok, c, lab in ((True, "C0", "successful"), (False, "C3", "failed")):
+            sel = [r["path"] for r in results[cond] if bool(r["success"]) == ok]
+            if sel:
+                tpp.paths(sel, ax=ax, label=lab, color=c, lw=1.0, legend=False)
         for r in results[cond]:
             P = r["path"]
-            ax.plot(P[:, 0], P[:, 1], "C0" if r["success"] else "C3", lw=1.0)
-            ax.plot(P[r["release"], 0], P[r["release"], 1], "k.", ms=3)
+            ax.plot(P[r["release"], 0], P[r["release"], 1], "k.", ms=3, label="release" if r is results[cond][0] else None)
         t = tables[cond]
         ax.set_title(f"tau {cond}: {sum(r['success'] for r in results[cond])}/{t['n']} successful (blue)", fontsize=10)
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=7)
         ax = axes[1, j]
         for r in results[cond]:
             u = np.linspace(0, 1, len(r["forcing"]))

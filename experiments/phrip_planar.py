@@ -32,6 +32,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import HumanPartner, Reach
 
@@ -236,16 +237,17 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     circle = lambda a: a.add_patch(plt.Circle(centre, cfg.obstacle_radius, color="k", alpha=0.35))
     ax = axes[1]
     circle(ax)
-    for k in range(cfg.n_train):
-        ax.plot(X[k, :, 0], X[k, :, 1], "C0" if sides[k] > 0 else "C1", lw=0.7)
+    for side, c, lab in ((1, "C0", "mode 1"), (-1, "C1", "mode 2")):
+        sel = [X[k] for k in range(cfg.n_train) if (sides[k] > 0) == (side > 0)]
+        if sel:
+            tpp.paths(sel, ax=ax, label=lab, color=c, lw=0.7, legend={"fontsize": 8})
     ax.set_title("Fig. 8b: training paths (two modes)")
     ax = axes[2]
     circle(ax)
     for m, c in (("IP", "C3"), ("pHRIP", "C0")):
-        for j, p in enumerate(shown[m]):
-            ax.plot(p[:, 0], p[:, 1], c, lw=0.8, label=m if j == 0 else None)
+        if len(shown[m]):
+            tpp.paths(shown[m], ax=ax, label=m, color=c, lw=0.8, legend={"fontsize": 8})
     ax.set_title(f"Fig. 8c: continuations after {100 * cfg.show_fraction:.0f} % observed")
-    ax.legend(fontsize=8)
     ax = axes[3]
     noise_mm = 1e3 * np.array(cfg.position_noise)
     for m, c in (("IP", "C3"), ("pHRIP", "C0")):
@@ -268,10 +270,6 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     ax.set_ylabel("RMSE median (m)")
     ax.set_title("sensitivity to the observation variance (no noise)")
     ax.legend(fontsize=7)
-    for ax in axes[1:3]:
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
     fig.tight_layout()
     files.append(atomic_save_figure(fig, out_dir / "fig8_planar.png", dpi=110))
     plt.close(fig)

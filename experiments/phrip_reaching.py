@@ -46,6 +46,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import ArmEnv, HumanPartner, Lock, Reach, arm7_xml, kinesthetic_teaching, write_model
 
@@ -356,10 +357,8 @@ def _ellipse(ax, pts: np.ndarray, color) -> None:
     """A 2-sigma covariance ellipse of 2-D points."""
     if len(pts) < 3:
         return
-    w, V = np.linalg.eigh(np.cov(pts.T))
-    a = np.linspace(0, 2 * np.pi, 80)
-    e = pts.mean(0) + (V @ (2 * np.sqrt(np.maximum(w, 0))[:, None] * np.stack([np.cos(a), np.sin(a)]))).T
-    ax.plot(e[:, 0], e[:, 1], color=color, lw=1)
+    tpp.gmm_ellipses((pts.mean(0), np.cov(pts.T)), ax=ax, sigmas=(2,), color=color, label=None, show_means=False,
+                     legend=False)
 
 
 def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
@@ -499,21 +498,20 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     colors = dict(zip(METHODS + (ABLATION,), ("C3", "C0", "C9", "C2", "C8", "C5")))
     fig, axes = plt.subplots(2, 1 + len(METHODS), figsize=(3.2 * (1 + len(METHODS)), 6.2), sharex=True)
     for col, name in enumerate(("reference",) + METHODS):
-        for row, (a, b, lab) in enumerate(((0, 1, "y (m)"), (0, 2, "z (m)"))):
+        for row, (a, b, lab) in enumerate(((0, 1, "y [m]"), (0, 2, "z [m]"))):
             ax = axes[row, col]
-            for t in targets:
-                ax.plot(t[a], t[b], "k*", ms=9)
-            for k, (_, _, ref, test, v) in enumerate(trials):
-                if name == "reference":
-                    ax.plot(ref.x[:, a], ref.x[:, b], "0.4", lw=0.8)
-                else:
+            if name == "reference":
+                shown = [ref.x for (_, _, ref, _, _) in trials]
+            else:
+                shown = [results[name]["path"][k] for k in range(len(trials))]
+            tpp.paths(shown, ax=ax, dims=(a, b), color="0.4" if name == "reference" else colors[name], lw=0.8,
+                      goal=np.array(targets), goal_label="target", label=None, equal=False,
+                      xlabel="x [m]" if row == 1 else "", ylabel=lab if col == 0 else "", legend=False)
+            if name != "reference":
+                for k, (_, _, _, _, v) in enumerate(trials):
                     P = results[name]["path"][k]
-                    ax.plot(P[:, a], P[:, b], colors[name], lw=0.8)
                     ax.plot(P[v - 1, a], P[v - 1, b], "k.", ms=3)
             ax.set_title(name if row == 0 else "", fontsize=9)
-            ax.set_ylabel(lab if col == 0 else "")
-            if row == 1:
-                ax.set_xlabel("x (m)")
     fig.suptitle("paths (Fig. 3): top and side views; dots: where the participant let go", fontsize=10)
     fig.tight_layout()
     files.append(atomic_save_figure(fig, out_dir / "fig3_paths.png", dpi=100))

@@ -14,6 +14,7 @@ from typing import Tuple
 import torch
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 
 from _common import pyplot, resolve_dtype
@@ -85,31 +86,17 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    zz = z.numpy()
-    for d, ax in enumerate(axes[:2]):
-        for demo in demos:
-            ax.plot(zz, demo[:, d].numpy(), color="0.75", lw=0.6)
-        for dist, color, label in [(prior, "C0", "prior"), (posterior, "C3", "conditioned")]:
-            m, s = dist.mean[:, d].numpy(), dist.stddev[:, d].numpy()
-            ax.plot(zz, m, color=color, label=f"{label} mean")
-            ax.fill_between(zz, m - 2 * s, m + 2 * s, color=color, alpha=0.2, label=f"{label} ±2σ")
-        ax.plot([cfg.via_phase], [float(y_via[0, d])], "k*", ms=12, label="via-point")
-        ax.set_xlabel("phase z")
-        ax.set_ylabel(["x", "y"][d])
-    axes[0].legend(fontsize=7, loc="upper left")
+    via = [(cfg.via_phase, float(y_via[0, d]), d) for d in range(2)]
+    tpp.trajectory_distribution(prior, z, axes=axes[:2], label="prior", color="C0", sigmas=(2,), demos=demos,
+                                ylabel=["x [m]", "y [m]"], legend=False)
+    tpp.trajectory_distribution(posterior, z, axes=axes[:2], label="conditioned", color="C3", sigmas=(2,),
+                                via_points=via, legend={"fontsize": 7, "loc": "upper left"})
     ax = axes[2]
-    for demo in demos:
-        ax.plot(demo[:, 0].numpy(), demo[:, 1].numpy(), color="0.75", lw=0.6)
-    ax.plot(prior.mean[:, 0].numpy(), prior.mean[:, 1].numpy(), "C0", label="prior mean")
-    ax.plot(posterior.mean[:, 0].numpy(), posterior.mean[:, 1].numpy(), "C3", label="conditioned mean")
+    tpp.paths(prior.mean, ax=ax, demos=demos, demo_color="0.75", label="prior mean", color="C0", legend=False)
+    tpp.paths(posterior.mean, ax=ax, label="conditioned mean", color="C3", goal=y_via[0], goal_label="via-point",
+              legend=False)
     samples = post.sample(5, z, generator=gen)
-    for s_ in samples:
-        ax.plot(s_[:, 0].numpy(), s_[:, 1].numpy(), "C3", lw=0.5, alpha=0.6)
-    ax.plot(*y_via[0].numpy(), "k*", ms=12, label="via-point")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(fontsize=7)
+    tpp.paths(samples, ax=ax, label="conditioned samples", color="C3", lw=0.5, alpha=0.6, legend={"fontsize": 7})
     fig.suptitle(f"ProMP ({cfg.n_basis} bases) from {cfg.n_demos} demos, conditioned on a via-point")
     fig.tight_layout()
     plot = atomic_save_figure(fig, out_dir / "promp_demo.png", dpi=110)

@@ -19,6 +19,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import ArmEnv, HumanPartner, Recorder, arm7_xml, kinesthetic_teaching, write_model
 
@@ -129,26 +130,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for d in dataset.demos[: cfg.n_demos]:
-        axes[0].plot(d["ee_pos"][:, 0], d["ee_pos"][:, 1], color="0.7", lw=0.8)
-    for j, p in enumerate(paths):
-        axes[0].plot(p[:, 0], p[:, 1], "C3", lw=1.5, label="reproduction" if j == 0 else None)
-        axes[0].plot(*targets[cfg.n_demos + j][:2], "k*", ms=10, label="target" if j == 0 else None)
-    axes[0].set_xlabel("x (m)")
-    axes[0].set_ylabel("y (m)")
+    taught = [d["ee_pos"] for d in dataset.demos[: cfg.n_demos]]
+    tpp.paths(paths, ax=axes[0], demos=taught, label="reproduction", color="C3",
+              goal=np.array(targets[cfg.n_demos:]), goal_label="target", legend={"fontsize": 8})
     axes[0].set_title("end-effector paths (grey: taught)")
-    axes[0].legend(fontsize=8)
-    axes[0].set_aspect("equal", adjustable="datalim")
     m = promp.marginal(z)
     for i, c in zip((1, 3), ("C0", "C1")):
-        mu, sd = m.mean[:, i].numpy(), m.stddev[:, i].numpy()
-        axes[1].fill_between(z.numpy(), mu - 2 * sd, mu + 2 * sd, color=c, alpha=0.2)
-        axes[1].plot(z.numpy(), mu, c, label=f"joint a{i + 1} ProMP")
-        for q in train:
-            axes[1].plot(z.numpy(), q[:, i].numpy(), c, lw=0.4, alpha=0.5)
-    axes[1].set_xlabel("phase z")
-    axes[1].set_ylabel("rad")
-    axes[1].legend(fontsize=8)
+        tpp.trajectory_distribution(m, z, axes=axes[1], dofs=[i], sigmas=(2,), color=c, label=f"joint a{i + 1} ProMP",
+                                    demos=train, demo_color=c, demo_label=None, ylabel="q [rad]",
+                                    legend={"fontsize": 8})
     fig.tight_layout()
     plot = atomic_save_figure(fig, out_dir / "teach_reproduce.png", dpi=110)
     plt.close(fig)

@@ -36,6 +36,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import HumanPartner, write_model
 
@@ -324,14 +325,10 @@ def _plots(cfg, out_dir, learned, cases, examples, trace):
     axes[0].set_title("learned stiffness per component")
     name = cases[0][0]
     for mode, c in (("learned", "C0"), ("high", "C2"), ("low", "C3")):
-        e = examples[(name, mode)]
-        t = np.arange(len(e["x"])) * cfg.dt
-        axes[1].plot(t, e["x"][:, 2], c, label=mode)
+        tpp.rollouts(examples[(name, mode)]["x"], times=cfg.dt, axes=axes[1], dofs=[2], label=mode, color=c,
+                     ylabel="table height x3 [m]", legend={"fontsize": 8})
     axes[1].axvline(cfg.t_move, color="0.6", ls=":")
-    axes[1].set_xlabel("t (s)")
-    axes[1].set_ylabel("table height x3 (m)")
     axes[1].set_title(f"{name}: moved by the human, then screwed (Fig. 14)")
-    axes[1].legend(fontsize=8)
     fig.tight_layout()
     files.append(atomic_save_figure(fig, out_dir / "tpgmm_assembly_components.png", dpi=110))
     plt.close(fig)

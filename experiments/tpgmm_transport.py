@@ -39,6 +39,7 @@ import torch
 from tqdm import tqdm
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 from torchprim.sim import HumanPartner, ft_wrench, write_model
 from torchprim.sim.human import minimum_jerk
@@ -471,20 +472,12 @@ def _plots(cfg, out_dir, learned, demos, frames_train, frames_test, plan0, examp
     axes[0].legend()
     X = learned["xi_frames"].numpy()  # (B, n, P, 4)
     for ax, j, name in ((axes[1], 0, "start frame S"), (axes[2], 1, "target frame T")):
-        for d in X:
-            ax.plot(d[:, j, 2], d[:, j, 3], color="0.6", lw=0.8)
-        for k in range(model.n_components):
-            mu = model.loc[j, k, [2, 3]].numpy()
-            L = model.scale_tril[j, k].numpy()
-            C = (L @ L.T)[np.ix_([2, 3], [2, 3])]
-            w, U = np.linalg.eigh(C)
-            a = np.linspace(0, 2 * np.pi, 60)
-            ell = mu[:, None] + U @ (2 * np.sqrt(np.maximum(w, 0))[:, None] * np.stack([np.cos(a), np.sin(a)]))
-            ax.plot(ell[0], ell[1], f"C{k % 10}")
-        ax.set_xlabel("x2 in frame (m)")
-        ax.set_ylabel("x3 in frame (m)")
+        labels = dict(xlabel="x2 in frame [m]", ylabel="x3 in frame [m]")
+        tpp.paths(X[:, :, j], ax=ax, dims=(2, 3), label="attractors (demos)", color="0.6", lw=0.8, legend=False,
+                  **labels)
+        tpp.gmm_ellipses(model, frame=j, dims=(2, 3), ax=ax, sigmas=(2,), show_means=False, equal=True, legend=False,
+                         **labels)
         ax.set_title(f"attractors and components in {name} (Fig. 5)")
-        ax.set_aspect("equal", adjustable="datalim")
     fig.tight_layout()
     files.append(atomic_save_figure(fig, out_dir / "tpgmm_transport_model.png", dpi=110))
     plt.close(fig)
@@ -504,12 +497,11 @@ def _plots(cfg, out_dir, learned, demos, frames_train, frames_test, plan0, examp
     path, _, _ = task_path(cfg, frames_test[0])
     for col, perturbed in ((1, False), (2, True)):
         ax = axes[0, col]
-        ax.plot(path[:, 1], path[:, 2], "k:", lw=1, label="task path")
-        ax.plot(plan0["y"][:, 1], plan0["y"][:, 2], "k--", lw=1, label="attractor")
+        plane = dict(ax=ax, dims=(1, 2), xlabel="x2 [m]", ylabel="x3 [m]", equal=False, legend=False)
+        tpp.paths(path, label="task path", color="k", ls=":", lw=1, **plane)
+        tpp.paths(plan0["y"], label="attractor", color="k", ls="--", lw=1, **plane)
         for name, c in (("learned", "C0"), ("high", "C2"), ("low", "C3"), ("k0", "C1")):
-            ax.plot(examples[(0, name, perturbed)]["x"][:, 1], examples[(0, name, perturbed)]["x"][:, 2], c, label=name)
-        ax.set_xlabel("x2 (m)")
-        ax.set_ylabel("x3 (m)")
+            tpp.paths(examples[(0, name, perturbed)]["x"], label=name, color=c, **plane)
         ax.set_title(("with pushes" if perturbed else "no perturbation") + " (Fig. 9)")
         ax.legend(fontsize=7)
         ax2 = axes[1, col]

@@ -19,6 +19,7 @@ from typing import Tuple
 import torch
 
 import torchprim as tp
+import torchprim.plot as tpp
 from torchprim.outputs import RunResult, atomic_save_figure
 
 from _common import pyplot
@@ -154,13 +155,11 @@ def _plots(out_dir, cfg, demos, goals, dm, start, tuner):
         steps = demos.shape[1]
         x_s, _, _ = start.rollout(demos[i, 0], goals[i], tau=cfg.start_tau, steps=steps, dt=cfg.dt)
         x_t = tuner(demos[i:i + 1, 0], goals[i:i + 1], steps)[0]
-    t = torch.arange(steps) * cfg.dt
-    axes[1].plot(t, demos[i, :, 0], "k.", ms=3, label="held-out demonstration")
-    axes[1].plot(t, x_s[:, 0], "C3", label=f"hand-picked (K={cfg.start_alpha:g}, tau={cfg.start_tau:g})")
-    axes[1].plot(t, x_t[:, 0], "C0", label="tuned")
-    axes[1].set_xlabel("t (s)")
-    axes[1].set_ylabel("x1")
-    axes[1].legend(fontsize=8)
+    one = dict(times=cfg.dt, axes=axes[1], dofs=[0], units=None)
+    tpp.rollouts(demos[i], label="held-out demonstration", color="k", ls="none", marker=".", ms=3, legend=False, **one)
+    tpp.rollouts(x_s, label=f"hand-picked (K={cfg.start_alpha:g}, tau={cfg.start_tau:g})", color="C3", legend=False,
+                 **one)
+    tpp.rollouts(x_t, label="tuned", color="C0", legend={"fontsize": 8}, **one)
     axes[1].set_title("DMP imitation before / after tuning")
     fig.tight_layout()
     f = atomic_save_figure(fig, out_dir / "tune_dmp.png", dpi=110)

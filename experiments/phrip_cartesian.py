@@ -205,7 +205,11 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
 
     # tau(gamma) by gradient descent on the pHRIP task loss of the training demonstrations
     t1 = time.perf_counter()
-    forces_on_x = [tp.resample(torch.as_tensor(m.f), len(m.x)) for m in demos]  # one sample per robot sample
+    # the F/T samples (force rate) at the robot's sample instants, by time (both clocks start at the
+    # movement's start; the last robot instant may follow the last F/T one, where the last force is held)
+    forces_on_x = [tp.data.resample(torch.as_tensor(m.f), torch.arange(len(m.f), dtype=D64) / rcfg.force_rate,
+                                    torch.arange(len(m.x), dtype=D64) / rcfg.robot_rate, extrapolate=True)
+                   for m in demos]
     dm = tuning.PairsDataModule([torch.as_tensor(m.x) for m in demos], forces_on_x, val_fraction=0.25, seed=cfg.seed)
     tau_net = tuning.MonotoneTau(n_hidden=cfg.tune_hidden, increasing=True, scale=float(np.median(gam)), seed=cfg.seed)
     # each demonstration plays its own reference (goal, DTW phase, length gamma), as a same-intent

@@ -171,12 +171,18 @@ def handle_points(path: np.ndarray, axis: np.ndarray, n: int = 9) -> np.ndarray:
     return np.asarray(path)[:, None, :] + u[:, None] * np.asarray(axis)[None, :]
 
 
-def trim(speed: np.ndarray, threshold: float) -> Tuple[int, int]:
-    """First and last index of a movement: where the speed first rises above / last falls below ``threshold``."""
-    above = np.flatnonzero(speed > threshold)
-    if above.size == 0:
+def trim(times: np.ndarray, speed: np.ndarray, threshold: float) -> Tuple[int, int]:
+    """First and last index of a movement (paper 004's single start / end threshold): one sample
+    before the speed first rises above ``threshold`` and one after it last falls below it.
+
+    ``torchprim.data.segment`` with ``low = threshold`` (no hysteresis band, as in the paper) and every
+    dip merged (``min_gap`` = the whole span: a reach that slows down mid-way stays one movement)."""
+    seg = tp.data.segment(None, torch.as_tensor(times), speed=torch.as_tensor(speed), threshold=threshold,
+                          low=threshold, min_gap=float(times[-1] - times[0]))
+    if not seg.segments:
         raise ValueError(f"the movement never exceeds the speed threshold {threshold} m/s")
-    return max(0, int(above[0]) - 1), min(len(speed) - 1, int(above[-1]) + 1)
+    start, end = seg.segments[0]
+    return max(0, start - 1), min(len(speed) - 1, end)
 
 
 class Rig:
@@ -206,15 +212,19 @@ class Rig:
         c, env = self.cfg, self.env
         env.reset(np.array(HOME))
         raw = kinesthetic_teaching(env, human, reach, hold=0.4, damping=c.joint_damping, lock=self.lock())
+        t_sim = np.arange(len(raw["ee_pos"])) * c.sim_dt
         speed = np.linalg.norm(np.gradient(raw["ee_pos"], c.sim_dt, axis=0), axis=-1)
-        i0, i1 = trim(speed, c.speed_threshold)
-        tare = raw["ft"][: max(1, i0 // 2 + 1), :3].mean(0)  # at rest before the movement (the tool's weight)
+        i0, i1 = trim(t_sim, speed, c.speed_threshold)
+        # offset at rest before the movement (the tool's weight): torchprim.data.tare over the first half
+        _, offset = tp.data.tare(torch.as_tensor(raw["ft"][:, :3]), torch.as_tensor(t_sim), samples=max(1, i0 // 2 + 1))
         ir = np.arange(i0, i1 + 1, self.kr)
         jf = np.arange(i0, i1 + 1, self.kf)
-        f = raw["ft"][jf, :3] - tare + c.force_noise * self.rng.standard_normal((len(jf), 3))
-        # the end point and joints at the F/T instants, interpolated from the robot-rate samples (a
-        # robot has no 1 kHz positions to pair with its 125 Hz F/T samples)
-        at_f = lambda y: np.stack([np.interp(jf, ir, y[:, i]) for i in range(y.shape[1])], -1)
+        f = raw["ft"][jf, :3] - offset.numpy() + c.force_noise * self.rng.standard_normal((len(jf), 3))
+        # the end point and joints at the F/T instants, interpolated by time from the robot-rate samples
+        # (a robot has no 1 kHz positions to pair with its 125 Hz F/T samples; the last F/T instant may follow
+        # the last robot sample, where the last pose is held as np.interp did)
+        t_r, t_f = torch.as_tensor(t_sim[ir]), torch.as_tensor(t_sim[jf])
+        at_f = lambda y: tp.data.resample(torch.as_tensor(y), t_r, t_f, extrapolate=True).numpy()  # holds the last
         x, q = raw["ee_pos"][ir], raw["q"][ir]
         return Movement(x, q, raw["qd"][ir], f, at_f(x), at_f(q), raw["intent"][ir], raw, i0)
 
@@ -348,9 +358,11 @@ def distances(cfg: Config, path: np.ndarray, ref: np.ndarray) -> Tuple[float, fl
 
 def trimmed_end(cfg: Config, path: np.ndarray) -> np.ndarray:
     """Cut a path (robot rate) where its speed last falls below the threshold, as for the demos."""
+    t = np.arange(len(path)) / cfg.robot_rate
     speed = np.linalg.norm(np.gradient(path, 1.0 / cfg.robot_rate, axis=0), axis=-1)
-    above = np.flatnonzero(speed > cfg.speed_threshold)
-    return path[: int(above[-1]) + 2] if above.size else path
+    seg = tp.data.segment(None, torch.as_tensor(t), speed=torch.as_tensor(speed), threshold=cfg.speed_threshold,
+                          low=cfg.speed_threshold, min_gap=float(t[-1]))
+    return path[: seg.segments[-1][1] + 1] if seg.segments else path
 
 
 def _ellipse(ax, pts: np.ndarray, color) -> None:

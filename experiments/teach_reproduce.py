@@ -77,8 +77,10 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         targets.append(reach.target)
     dataset = rec.dataset(model="arm7_handle", seed=cfg.seed, rate=1.0 / env.dt, experiment="teach_reproduce")
     dataset.save(out_dir / "dataset.npz")
-    resampled = dataset.resample(cfg.n_steps)
-    Q = resampled.field("q")  # (B, T, 7)
+    # the recorded joint positions as Demonstrations (times from the recording), each demo resampled by
+    # time onto cfg.n_steps samples over its own duration: a common phase grid for the ProMP
+    demos = tp.data.from_sim_dataset(dataset, ["q"]).to(dtype=torch.float64)
+    Q = demos.resample(n=cfg.n_steps).stacked()  # (B, T, 7)
     train, test = Q[: cfg.n_demos], Q[cfg.n_demos:]
     promp = tp.ProMP(7, cfg.n_basis, dtype=torch.float64).fit(train)
     z = tp.phase_grid(cfg.n_steps, dtype=torch.float64)
@@ -92,13 +94,15 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         duration = float(dataset.demos[cfg.n_demos + j]["t"][-1])
         ref_np = ref.numpy()
         t_ref = np.linspace(0.0, duration, cfg.n_steps)
+        steps = int(duration / env.dt)
+        # the reference at every control step, by time (torchprim.data.resample; the last steps hold the end)
+        q_des_all = tp.data.resample(ref, torch.as_tensor(t_ref), torch.arange(steps, dtype=torch.float64) * env.dt,
+                                     extrapolate=True).numpy()  # (steps, 7)
         pd = tp.PD(cfg.kp, cfg.kd)
         env.reset(ref_np[0])
         ee, qs = [], []
-        steps = int(duration / env.dt)
         for k in range(steps):
-            t = k * env.dt
-            q_des = np.array([np.interp(t, t_ref, ref_np[:, i]) for i in range(7)])
+            q_des = q_des_all[k]
             tau = pd(torch.as_tensor(env.q[0]), torch.as_tensor(env.qd[0]), torch.as_tensor(q_des),
                      gravity=torch.as_tensor(env.gravity()[0])).numpy()
             env.step(tau[None])
@@ -111,7 +115,6 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
             gif = render_gif(env.model, qs, out_dir / "reproduction.gif")
             if gif is None:
                 print("  (no GL context here: video skipped)")
-        q_des_all = np.stack([np.interp(np.arange(steps) * env.dt, t_ref, ref_np[:, i]) for i in range(7)], -1)
         end_errs.append(float(np.linalg.norm(ee[-1] - target.numpy())))
         track_errs.append(float(np.sqrt(((qs - q_des_all) ** 2).mean())))
         paths.append(ee)

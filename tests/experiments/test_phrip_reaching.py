@@ -24,9 +24,12 @@ def test_bad_config_is_refused():
 
 def test_trim_and_distances_against_brute_force():
     speed = np.array([0.0, 0.01, 0.03, 0.2, 0.3, 0.1, 0.02, 0.0])
-    assert pr.trim(speed, 0.025) == (1, 6)
+    t = 0.01 * np.arange(len(speed))
+    assert pr.trim(t, speed, 0.025) == (1, 6)
+    dip = np.array([0.0, 0.03, 0.2, 0.01, 0.2, 0.03, 0.0])  # a reach that slows mid-way is one movement
+    assert pr.trim(0.01 * np.arange(7), dip, 0.025) == (0, 6)
     with pytest.raises(ValueError, match="never exceeds"):
-        pr.trim(np.zeros(5), 0.025)
+        pr.trim(0.01 * np.arange(5), np.zeros(5), 0.025)
     cfg = pr.Config(n_eval=30)
     rng = np.random.default_rng(0)
     a = np.cumsum(rng.normal(size=(30, 3)), 0) * 0.01

@@ -25,6 +25,7 @@ __all__ = [
     "save",
     "FORMATS",
     "DroppedRowsWarning",
+    "from_sim_dataset",
     "read_bag",
     # signals
     "derivatives",
@@ -39,6 +40,7 @@ _LAZY = {
     "load": "formats",
     "save": "formats",
     "FORMATS": "formats",
+    "from_sim_dataset": "formats",
     "DroppedRowsWarning": "formats",
     "read_bag": "rosbag",
     "derivatives": "signals",

@@ -81,8 +81,8 @@ def _times(times, name: str = "times", *, length: Optional[int] = None, of: str 
         i = int(bad[0])
         hint = (" (the times were float32, which resolves a ROS stamp of ~1.7e9 s only to 128 s: "
                 "pass them as float64)") if was_f32 else ""
-        raise ValueError(f"{name} must be strictly increasing; given times[{i}] = {tn[i]!r} and "
-                         f"times[{i + 1}] = {tn[i + 1]!r} ({bad.size} non-increasing step(s) in all){hint}")
+        raise ValueError(f"{name} must be strictly increasing; given times[{i}] = {float(tn[i])!r} and "
+                         f"times[{i + 1}] = {float(tn[i + 1])!r} ({bad.size} non-increasing step(s) in all){hint}")
     return tn
 
 
@@ -335,9 +335,9 @@ def resample(x, times, new_times, *, method: str = "linear", extrapolate: bool =
     if not extrapolate and tn.size:
         outside = (q < 0) | (q > tr[-1])
         if outside.any():
-            raise ValueError(f"new_times must lie in [times[0], times[-1]] = [{t[0]!r}, {t[-1]!r}] "
+            raise ValueError(f"new_times must lie in [times[0], times[-1]] = [{float(t[0])!r}, {float(t[-1])!r}] "
                              f"(pass extrapolate=True to hold the end values); given {int(outside.sum())} "
-                             f"outside, in [{tn.min()!r}, {tn.max()!r}]")
+                             f"outside, in [{float(tn.min())!r}, {float(tn.max())!r}]")
     q = np.clip(q, 0.0, tr[-1])  # hold the end values (a no-op unless extrapolate)
     if method == "linear":
         j = np.clip(np.searchsorted(tr, q, side="right") - 1, 0, T - 2)       # (T_new,) left neighbour
@@ -604,7 +604,7 @@ def tare(forces, times=None, *, duration=None, samples: Optional[int] = None,
             raise ValueError(f"window must be a (t_start, t_end) pair; given {describe(window)}") from None
         w0, w1 = real_number(w0, "window[0]"), real_number(w1, "window[1]")
         if not w0 < w1:
-            raise ValueError(f"window must have t_start < t_end; given ({w0!r}, {w1!r})")
+            raise ValueError(f"window must have t_start < t_end; given ({float(w0)!r}, {float(w1)!r})")
         sel = (t >= w0) & (t <= w1)
         if not sel.any():
             raise ValueError(f"window ({w0!r}, {w1!r}) holds no sample of times in [{t[0]!r}, {t[-1]!r}]; "

@@ -100,6 +100,8 @@ def test_dmp_demos_of_different_lengths_each_keep_their_tau(gen):
     loop = torch.stack([tp.DMP(2, 15).fit(d, dt=0.01).weights for d in (d1, d2)]).mean(0)  # reference: one at a time
     torch.testing.assert_close(dmp.weights, loop)
     torch.testing.assert_close(dmp.demo_taus([d1, d2], dt=0.01), torch.tensor([2.13, 2.46], dtype=D64))
+    with pytest.raises(ValueError, match="needs times= .* or dt="):
+        tp.DMP(2, 15).fit([d1, d2])
 
 
 def test_dmp_uneven_times_recover_the_movement(gen):
@@ -111,7 +113,10 @@ def test_dmp_uneven_times_recover_the_movement(gen):
     # keep every 2nd sample in the first half, every 8th in the second: uneven stamps
     idx = torch.cat([torch.arange(0, 1000, 2), torch.arange(1000, 2001, 8)])
     y, t = fine[idx], t_fine[idx] + 1.7e9  # ROS-like absolute stamps
-    by_time = tp.DMP(1, 20).fit(y, times=[t])
+    by_time = tp.DMP(1, 20).fit(y, times=t)  # one (T, D) demo takes its (T,) stamps
+    # the per-demo phase of a set: uneven stamps give a phase per demo, not the first demo's for all
+    f, s = tp.DMP(1, 20).target_forcing(Demonstrations([y, y], [t, t[0] + (t - t[0]) ** 1.1]))
+    assert s.shape == (2, len(idx)) and not torch.allclose(s[0], s[1])
     by_index = tp.DMP(1, 20).fit(y, dt=1.0 / (len(idx) - 1))
     assert abs(float(by_time.tau) - 1.0) < 1e-9
     # rolled out on the original integration grid, the imitation follows the original movement
@@ -195,6 +200,11 @@ def test_interaction_primitive_and_phrip_tau_distribution(gen):
     expected = torch.cat([torch.sin(math.pi * z), z])  # the analytic forces at equal phase steps, both channels
     torch.testing.assert_close(ph.mean[:22], expected, atol=1e-4, rtol=0)
     torch.testing.assert_close(ph.tau_std, torch.tensor(durs, dtype=D64).std())
+    # the robot and the F/T sensor as two Demonstrations on their own clocks (100 Hz and 500 Hz)
+    robot = Demonstrations(trajs, times, channels=["x", "y"])
+    ft = Demonstrations(forces, ftimes, channels=["fx", "fy"])
+    ph2 = tp.PHRIP(2, 2, 10, force_samples=11).fit(robot, ft)
+    torch.testing.assert_close(ph2.mean, ph.mean)
     with pytest.raises(ValueError, match="does not cover"):
         tp.PHRIP(2, 2, 10, force_samples=11).fit(trajs, forces, times=times, force_times=[ft + 0.1 for ft in ftimes])
 

@@ -198,8 +198,12 @@ class DMP(nn.Module):
         ys = self._demo_list(demo, "demo")
         if times is not None and dt is not None:
             raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+        if times is None and dt is None:
+            raise ValueError("a DMP fit needs times= (per-sample stamps) or dt= (the sample period)")
         if times is None:
             dt = real_number(dt, "dt", positive=True)
+        if len(ys) == 1 and (torch.is_tensor(times) or hasattr(times, "__array__")) and getattr(times, "ndim", 0) == 1:
+            times = [times]  # the (T,) stamps of one (T, D) demo
         lengths = [y.shape[0] for y in ys]
         ts = check_times(times, lengths) if times is not None else None
         vs = [None] * len(ys) if velocities is None else self._demo_list(velocities, "velocities")
@@ -253,11 +257,12 @@ class DMP(nn.Module):
                 :func:`torchprim.data.derivatives`, for noisy recordings).
 
         Returns:
-            ``(f_target (B, T, D), s (T,))`` for demos of one length and period; ``(f_target
-            (B, T_max, D), s (B, T_max))`` (zero-padded targets, ``s = 1`` padding) otherwise.
+            ``(f_target (B, T, D), s (T,))`` when every demo has the same phase at every sample (one
+            length and clock); ``(f_target (B, T_max, D), s (B, T_max))`` (zero-padded targets,
+            ``s = 1`` padding) otherwise.
         """
         f, s, mask, _, _ = self._targets(demo, dt, times, velocities, accelerations)
-        if bool(mask.all()) and times is None:
+        if bool(mask.all()) and bool((s == s[:1]).all()):  # one phase for every demo
             return f, s[0]
         return f, s
 

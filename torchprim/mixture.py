@@ -699,12 +699,6 @@ def _unstandardise_result(res: EMResult, sw: Tensor, s: Tensor, n_coords: int) -
 # ----------------------------------------------------------------------------------------------
 
 
-def _is_demo_list(x) -> bool:
-    """A list of ``(T_i, C)`` tensors / arrays (demonstrations), not a nested list of numbers."""
-    return isinstance(x, (list, tuple)) and len(x) > 0 and all(
-        (torch.is_tensor(v) or hasattr(v, "__array__")) and getattr(v, "ndim", 0) == 2 for v in x)
-
-
 class GaussianMixture(BatchedState):
     """A (batch of) Gaussian mixture model(s) with ``K`` components in ``D`` dimensions.
 
@@ -879,8 +873,10 @@ class GaussianMixture(BatchedState):
         Args:
             x: data ``(..., n, D)``; leading dims are independent datasets fitted in one call.
                 Integer data are converted to the model's dtype; floating data keep theirs.  Or
-                demonstrations: a ``Demonstrations`` or a list of ``(T_i, C)`` (with ``times``), whose
-                samples are pooled into one dataset (:func:`torchprim.data.stack_samples`).
+                demonstrations, whose samples are pooled into one dataset
+                (:func:`torchprim.data.demonstrations.stack_samples`): a ``Demonstrations``, or a list
+                of ``(T_i, C)`` / a ``(B, T, C)`` tensor together with ``times`` or ``time_column``
+                (without them a ``(B, n, D)`` tensor is ``B`` independent datasets, as always).
             times: per-sample stamps ``(B, T)`` / a list of ``(T_i,)`` for a list of demos.
             time_column: with demonstrations, prepend ``"phase"`` (``(t - t_0) / (t_end - t_0)``,
                 the input of time-driven GMR: ``regress(z, in_dims=[0])``) or ``"time"`` (``t - t_0``
@@ -902,7 +898,7 @@ class GaussianMixture(BatchedState):
             ValueError: bad shapes, NaN/inf, negative weights, ``K`` > number of samples.  A fit
                 that raises leaves the model unchanged.
         """
-        if isinstance(x, Demonstrations) or _is_demo_list(x) or times is not None or time_column is not None:
+        if isinstance(x, Demonstrations) or times is not None or time_column is not None:
             x = stack_samples(x, times, time_column)  # (sum T_i, [1 +] C)
         x = self._check_x(x, fit=True)
         check_flag(differentiable, "differentiable")

@@ -170,6 +170,8 @@ class ModelFreeProMP(GaussianState):
                                  times, channels=channels)
         if times is not None and dt is not None:
             raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+        if times is None and dt is None:
+            raise ValueError("a ModelFreeProMP fit needs times= (per-sample stamps) or dt= (the sample period)")
         if times is None:
             dt = real_number(dt, "dt", positive=True)
         Y, mask, lengths = self._stack(g["q"], g["qd"], g["u"], g["forces"])  # (B, T, Y), (B, T), (B,)

@@ -55,6 +55,7 @@ def resample(signal: Tensor, n: int) -> Tensor:
 def _interp(tq: Tensor, t: Tensor, x: Tensor) -> Tensor:
     """Linear interpolation by time (differentiable in ``x``): ``tq (n,)``, ``t (T,)`` increasing,
     ``x (T, d)`` -> ``(n, d)``; ``tq`` must lie in ``[t_0, t_end]``."""
+    t, tq = t.to(x.device), tq.to(x.device)  # stamps (float64) on the values' device
     hi = torch.searchsorted(t, tq).clamp(1, t.shape[0] - 1)
     lo = hi - 1
     w = ((tq - t[lo]) / (t[hi] - t[lo])).to(x.dtype).unsqueeze(-1)  # (n, 1)
@@ -65,6 +66,8 @@ def _durations_of(demos: list, dt, times, name: str) -> Tuple[Tensor, Optional[l
     """``tau_i`` of each demo ``(B,)`` (``(T_i - 1) dt`` or ``t_end - t_0``) and the checked stamps."""
     if times is not None and dt is not None:
         raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+    if times is None and dt is None:
+        raise ValueError("this fit needs times= (per-sample stamps) or dt= (the sample period)")
     if times is None:
         dt = real_number(dt, "dt", positive=True)
         return torch.tensor([(d.shape[0] - 1) * dt for d in demos], dtype=demos[0].dtype, device=demos[0].device), None
@@ -401,12 +404,17 @@ class PHRIP(_DMPGaussian):
 
     def _pairs(self, trajectories, forces, dt, times, force_times, channels):
         """Unpack and check paired trajectories / forces; the force samples of eq. 5 for each demo."""
+        if isinstance(forces, Demonstrations) and channels is None:
+            # F/T recorded on its own clock (e.g. 1 kHz against a 100 Hz robot): its stamps are the force times
+            if force_times is not None:
+                raise ValueError("forces is a Demonstrations, which carries its own timestamps; do not pass force_times=")
+            forces, force_times = unpack(forces, self.n_force, None, name="forces")
         g, times = unpack_groups({"trajectories": trajectories, "forces": forces},
                                  {"trajectories": self.n_dof, "forces": self.n_force}, times, channels=channels)
         if g["forces"] is None:
             raise ValueError("forces are missing: pass them, or one Demonstrations with "
                              "channels={'trajectories': [...], 'forces': [...]}")
-        from_set = isinstance(forces, Demonstrations) or channels is not None
+        from_set = channels is not None
         trajs = _as_list(g["trajectories"], self.n_dof, "trajectories")
         frcs = _as_list(g["forces"], self.n_force, "forces")
         if len(trajs) != len(frcs):
@@ -419,7 +427,8 @@ class PHRIP(_DMPGaussian):
             F = torch.stack([resample(f, self.force_samples).T.flatten() for f in frcs])  # (B, d z) DoF-major, eq. 5
         else:
             if ts is None:
-                raise ValueError("force_times need the trajectories' times= too (to place the forces in the movement)")
+                raise ValueError("force timestamps need the trajectories' timestamps too (times= or a Demonstrations), "
+                                 "to place the forces in the movement")
             fts = check_times(force_times, [f.shape[0] for f in frcs], name="force_times")
             rows = []
             for i, (f, tf, t) in enumerate(zip(frcs, fts, ts)):

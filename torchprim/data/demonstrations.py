@@ -218,8 +218,11 @@ class Demonstrations:
         if times is None:
             if dt is None:
                 raise ValueError("Demonstrations needs timestamps: pass times= (B, T) / a list of (T_i,), or dt=")
-            dts = np.broadcast_to(np.asarray(as_real(dt, "dt", dtype=TIME_DTYPE)), (b,))
-            t0s = np.broadcast_to(np.asarray(as_real(t0, "t0", dtype=TIME_DTYPE)), (b,))
+            dt_, t0_ = np.asarray(as_real(dt, "dt", dtype=TIME_DTYPE)), np.asarray(as_real(t0, "t0", dtype=TIME_DTYPE))
+            for name, a in (("dt", dt_), ("t0", t0_)):
+                if a.ndim > 1 or (a.ndim == 1 and a.shape[0] != b):
+                    raise ValueError(f"{name} must be a number or one per demo ({b}); given shape {a.shape}")
+            dts, t0s = np.broadcast_to(dt_, (b,)), np.broadcast_to(t0_, (b,))
             if not (np.isfinite(dts).all() and (dts > 0).all()):
                 raise ValueError(f"dt must be finite and > 0; given {dts.tolist()}")
             times = [torch.as_tensor(t0s[i] + dts[i] * np.arange(n), dtype=TIME_DTYPE) for i, n in enumerate(lengths)]
@@ -315,7 +318,7 @@ class Demonstrations:
         out = object.__new__(Demonstrations)
         out._times = [self._times[i] for i in idx]
         out._values = [self._values[i] for i in idx]
-        out._metadata = [self._metadata[i] for i in idx]
+        out._metadata = [dict(self._metadata[i]) for i in idx]  # a subset's metadata is its own
         out._channels, out._units = self._channels, dict(self._units)
         return out
 
@@ -446,6 +449,8 @@ class Demonstrations:
             order = torch.randperm(b, generator=generator).tolist() if generator is not None else list(range(b))
             test_idx = sorted(order[b - n_test:])
         else:
+            if isinstance(test, (int, np.integer)) or not hasattr(test, "__iter__"):
+                raise TypeError(f"test must be a fraction in (0, 1) or a list of demo indices; given {describe(test)}")
             test_idx = sorted({int(i) % b for i in (test.tolist() if torch.is_tensor(test) else test)})
             if not test_idx or len(test_idx) >= b:
                 raise ValueError(f"test indices must leave >= 1 demo on each side; given {list(test)} of {b}")
@@ -529,7 +534,7 @@ class Demonstrations:
         out._times = [t for s in sets for t in s._times]
         dtype = torch.float64 if len({s.dtype for s in sets}) > 1 else sets[0].dtype
         out._values = [v.to(dtype) for s in sets for v in s._values]
-        out._metadata = [m for s in sets for m in s._metadata]
+        out._metadata = [dict(m) for s in sets for m in s._metadata]
         out._channels, out._units = ch, {**{k: v for s in reversed(sets) for k, v in s._units.items()}}
         return out
 
@@ -553,7 +558,7 @@ def unpack(data, n_channels: int, times, *, name: str, channels: Optional[Sequen
         if d.n_channels != n_channels:
             raise ValueError(
                 f"{name}: the model expects {n_channels} channels; the demonstrations have {d.n_channels} "
-                f"({list(d.channels)}); choose them with demos.select(...) or channels="
+                f"({list(d.channels)}); choose them with demos.select(...)"
             )
         return d.values, d.times
     if channels is not None:
@@ -633,6 +638,8 @@ def stack_samples(data, times=None, time_column: Optional[str] = None) -> Tensor
     lengths = [v.shape[0] for v in vals]
     if time_column is None:
         return torch.cat(vals, 0)
+    if min(lengths) < 2:
+        raise ValueError(f"a time column needs demos of >= 2 samples; given lengths {lengths}")
     if time_column == "time" and times is None:
         raise ValueError('time_column="time" needs timestamps (times= or a Demonstrations)')
     like = vals[0]

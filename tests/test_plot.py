@@ -5,21 +5,19 @@ import importlib
 import math
 import sys
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+import torch
+from matplotlib.collections import LineCollection
+from matplotlib.patches import Ellipse
+from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal, Normal
 
-matplotlib.use("Agg")
+import torchprim as tp
+from torchprim import plot as tpp
+from conftest import random_spd
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
-from matplotlib.patches import Ellipse  # noqa: E402
-from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal, Normal  # noqa: E402
-
-import torchprim as tp  # noqa: E402
-from torchprim import plot as tpp  # noqa: E402
-from conftest import random_spd  # noqa: E402
+plt.switch_backend("Agg")  # headless, whatever MPLBACKEND says
 
 T = 40
 

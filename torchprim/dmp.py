@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from . import gaussian as G
 from ._checks import as_real, check_finite, positive_int, real_number
 from .basis import GaussianBasis
-from .data.demonstrations import check_times, unpack, unpack_groups
+from .data.demonstrations import check_times, check_timing, unpack, unpack_groups
 from .phase import canonical_phase
 
 __all__ = ["DMP", "CoupledDMP", "canonical_basis", "spatial_scale", "FORMULATIONS"]
@@ -196,12 +196,7 @@ class DMP(nn.Module):
         ``s (B, T_max)``, ``mask (B, T_max)``, ``taus (B,)`` and the checked demos (a list)."""
         demo, times = unpack(demo, self.n_dof, times, name="demo")
         ys = self._demo_list(demo, "demo")
-        if times is not None and dt is not None:
-            raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
-        if times is None and dt is None:
-            raise ValueError("a DMP fit needs times= (per-sample stamps) or dt= (the sample period)")
-        if times is None:
-            dt = real_number(dt, "dt", positive=True)
+        dt = check_timing(dt, times, "a DMP fit")
         if len(ys) == 1 and (torch.is_tensor(times) or hasattr(times, "__array__")) and getattr(times, "ndim", 0) == 1:
             times = [times]  # the (T,) stamps of one (T, D) demo
         lengths = [y.shape[0] for y in ys]

@@ -39,7 +39,7 @@ from ._checks import as_real, check_finite, check_generator, positive_int, real_
 from ._state import GaussianState
 from .basis import GaussianBasis
 from .control import PD
-from .data.demonstrations import padded_phases, unpack_groups
+from .data.demonstrations import check_timing, padded_phases, unpack_groups
 from .phase import phase_grid
 from .promp import _pad_demos
 
@@ -168,12 +168,7 @@ class ModelFreeProMP(GaussianState):
         g, times = unpack_groups({"q": q, "qd": qd, "u": u, "forces": forces},
                                  {"q": self.n_dof, "qd": self.n_dof, "u": self.n_control, "forces": self.n_force},
                                  times, channels=channels)
-        if times is not None and dt is not None:
-            raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
-        if times is None and dt is None:
-            raise ValueError("a ModelFreeProMP fit needs times= (per-sample stamps) or dt= (the sample period)")
-        if times is None:
-            dt = real_number(dt, "dt", positive=True)
+        dt = check_timing(dt, times, "a ModelFreeProMP fit")
         Y, mask, lengths = self._stack(g["q"], g["qd"], g["u"], g["forces"])  # (B, T, Y), (B, T), (B,)
         b, T, nc = Y.shape
         if b < 1 or int(lengths.min()) < 2:

@@ -30,7 +30,7 @@ from . import gaussian as G
 from ._checks import as_real, check_finite, check_generator, positive_int, real_number
 from ._state import GaussianState
 from .dmp import DMP
-from .data.demonstrations import Demonstrations, check_times, unpack, unpack_groups
+from .data.demonstrations import Demonstrations, check_times, check_timing, unpack, unpack_groups
 from .dtw import dtw
 
 __all__ = ["InteractionPrimitive", "PHRIP", "PHRIPq", "TauModel", "resample"]
@@ -64,12 +64,8 @@ def _interp(tq: Tensor, t: Tensor, x: Tensor) -> Tensor:
 
 def _durations_of(demos: list, dt, times, name: str) -> Tuple[Tensor, Optional[list]]:
     """``tau_i`` of each demo ``(B,)`` (``(T_i - 1) dt`` or ``t_end - t_0``) and the checked stamps."""
-    if times is not None and dt is not None:
-        raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
-    if times is None and dt is None:
-        raise ValueError("this fit needs times= (per-sample stamps) or dt= (the sample period)")
+    dt = check_timing(dt, times, "this fit")
     if times is None:
-        dt = real_number(dt, "dt", positive=True)
         return torch.tensor([(d.shape[0] - 1) * dt for d in demos], dtype=demos[0].dtype, device=demos[0].device), None
     ts = check_times(times, [d.shape[0] for d in demos], name=name)
     return torch.stack([t[-1] - t[0] for t in ts]).to(demos[0]), ts

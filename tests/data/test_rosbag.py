@@ -8,15 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("rosbags")
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from scipy.spatial.transform import Rotation, Slerp
 
-from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
-from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
-
-from torchprim.data.demonstrations import Demonstrations  # noqa: E402
-from torchprim.data.rosbag import SUPPORTED_TYPES, read_bag  # noqa: E402
+from torchprim.data.demonstrations import Demonstrations
+from torchprim.data.rosbag import SUPPORTED_TYPES, read_bag
 
 JS = "sensor_msgs/msg/JointState"
 WRENCH = "geometry_msgs/msg/WrenchStamped"

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import as_real, check_generator, describe
+from .._checks import as_real, check_generator, describe, real_number
 
 __all__ = [
     # containers
@@ -37,6 +37,7 @@ __all__ = [
     # checks shared with the models' fits
     "check_times",
     "padded_phases",
+    "check_timing",
     "unpack",
     "unpack_groups",
     "stack_samples",
@@ -112,6 +113,18 @@ def check_times(times, lengths: Sequence[int], *, name: str = "times",
                 )
         out.append(t)
     return out
+
+
+def check_timing(dt, times, what: str) -> Optional[float]:
+    """The one timing rule of a fit that needs a clock: ``times`` or ``dt``, exactly one.
+
+    Returns the checked ``dt`` (a positive float) or ``None`` when ``times`` are given.
+    """
+    if times is not None and dt is not None:
+        raise ValueError("give times (per-sample stamps) or dt (a sample period), not both")
+    if times is None and dt is None:
+        raise ValueError(f"{what} needs times= (per-sample stamps) or dt= (the sample period)")
+    return None if times is not None else real_number(dt, "dt", positive=True)
 
 
 def padded_phases(times: Optional[Sequence[Tensor]], lengths: Sequence[int], like: Tensor, *,

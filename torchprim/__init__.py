@@ -7,6 +7,7 @@ explicitly (no harvested ``__all__``).
 import importlib as _importlib
 
 from . import data, gaussian
+from ._validation import get_validate_args, set_validate_args, validate_args
 from .data import Demonstrations
 from .basis import GaussianBasis
 from .gaussian import (
@@ -38,6 +39,10 @@ from .tpgmm import TPGMM, frames_from_poses, to_frames
 __version__ = "0.1.0"
 
 __all__ = [
+    # input validation switch (torchprim._validation)
+    "set_validate_args",
+    "get_validate_args",
+    "validate_args",
     # Gaussian algebra (torchprim.gaussian)
     "gaussian",
     "NumericalWarning",

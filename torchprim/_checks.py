@@ -11,6 +11,10 @@ The rules, stated once (README § Conventions):
 * **Types.** Strings, ``None`` where a value is required, and other non-numeric objects give a
   ``TypeError`` that names the argument.  Values out of range (non-finite, non-positive, wrong
   shape) give a ``ValueError`` that states what was expected and what was given.
+* **Value checks** (a tensor's values: finite, positive, in range, positive definite) run only while
+  validation is on (``torchprim.set_validate_args`` / ``torchprim.validate_args``, see
+  :mod:`torchprim._validation`); guard each with ``if validating():``.  Structural checks (type,
+  dtype, shape, device, Python numbers) always run.
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import _validation
+from ._validation import validating
+
 __all__ = [
     "FLOAT_DTYPES",
     "check_dtype",
@@ -30,6 +37,7 @@ __all__ = [
     "real_number",
     "positive_int",
     "check_finite",
+    "validating",
     "describe",
     "check_generator",
     "check_flag",
@@ -138,8 +146,9 @@ def positive_int(x, name: str, *, minimum: int = 1) -> int:
 
 
 def check_finite(t: Tensor, name: str) -> Tensor:
-    """``ValueError`` when ``t`` holds NaN or inf (a host sync: the value check of the library)."""
-    if not bool(torch.isfinite(t).all()):
+    """``ValueError`` when ``t`` holds NaN or inf.  A value check (a host sync): it runs only while
+    validation is on (:mod:`torchprim._validation`)."""
+    if _validation._VALIDATE and not bool(torch.isfinite(t).all()):
         bad = int((~torch.isfinite(t)).sum())
         raise ValueError(f"{name} contains {bad} NaN or inf value(s); expected finite values")
     return t

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 from torch.distributions import MultivariateNormal
 
-from ._checks import as_real, check_finite, real_number
+from ._checks import as_real, check_finite, real_number, validating
 
 __all__ = [
     # numerics
@@ -109,7 +109,9 @@ def psd_safe_cholesky(
     diagonal scale, never a batch-wide maximum), with ``eps`` starting at ``jitter`` (default
     :func:`default_jitter` of the dtype) and growing tenfold per try.  Each time jitter is used a
     :class:`NumericalWarning` states its size and how many members needed it.  Members that still
-    fail after ``max_tries`` raise a ``ValueError``.
+    fail after ``max_tries`` raise a ``ValueError``.  These are value checks: with validation off
+    (``torchprim.set_validate_args(False)``) the factor is one ``cholesky_ex`` with no check, no
+    jitter and no host synchronisation.
 
     Args:
         a: ``(..., n, n)`` symmetric positive (semi-)definite matrices.
@@ -125,6 +127,11 @@ def psd_safe_cholesky(
     """
     a = as_real(a, name)
     _check_square(a, name)
+    if not validating():
+        # validation off (torchprim.set_validate_args(False)): no host sync, so vmap / compile /
+        # CUDA streams run through; no jitter retry either, a matrix that is not positive definite
+        # gives cholesky_ex's partial factor instead of an error
+        return torch.linalg.cholesky_ex(symmetrize(a))[0]
     if not bool(torch.isfinite(a).all()):
         raise ValueError(f"{name} contains NaN or inf; expected finite entries")
     a = symmetrize(a)

@@ -32,3 +32,21 @@ def random_spd(n, batch=(), gen=None, dtype=torch.float64, cond=10.0):
     q, _ = torch.linalg.qr(a)
     ev = 1.0 + (cond - 1.0) * torch.rand(batch + (n,), generator=gen, dtype=dtype)
     return (q * ev.unsqueeze(-2)) @ q.transpose(-1, -2)
+
+
+@pytest.fixture
+def fresh_dynamo():
+    """A clean torch.compile cache before and after a compile test (no recompilation limits, no leaks)."""
+    torch._dynamo.reset()
+    yield
+    torch._dynamo.reset()
+
+
+@pytest.fixture
+def one_thread():
+    """One intra-op thread for the test: small batched factorisations run ~10x slower on two contended
+    threads than on one (and a control loop runs on one)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -10,7 +10,9 @@ A subclass names the model and how to feed it; the contract then checks the prot
 * a default-constructed model fitted on float64 data is float64 end to end, and on float32 float32;
 * ``torch.autograd.gradcheck`` of the differentiable read-out (float64);
 * ``pickle`` and ``copy.deepcopy``;
-* a failing fit leaves the model unchanged; complex / half data are refused with ``TypeError``.
+* a failing fit leaves the model unchanged; complex / half data are refused with ``TypeError``;
+* ``torch.func.functional_call`` with perturbed parameters and buffers equals the model holding
+  those values (through the batched call, which may be any method, and through ``forward``).
 
 Subclass hooks (all take a ``torch.Generator`` where they draw data):
 
@@ -19,7 +21,12 @@ Subclass hooks (all take a ``torch.Generator`` where they draw data):
 * ``batched_input(model, gen, batch_shape)`` -> an input tensor with leading ``batch_shape``;
 * ``call(model, x)`` -> the model's batched result for input ``x``: a model (``condition``) or a tensor;
 * ``readout(result)`` -> a tensor of the result that must be differentiable w.r.t. ``x``
-  (default: ``result.mean`` for a model, else the tensor itself).
+  (default: ``result.mean`` for a model, else the tensor itself);
+* ``make_for_result(dtype)`` -> the fresh model a conditioned result's ``state_dict`` loads into
+  (default ``make``; a learnable model's conditioned copy is a plain model);
+* ``forward_input(model, gen)`` (optional) -> ``(args, kwargs)`` for ``model(...)``;
+* ``perturb(name, tensor)`` -> the perturbed value used by the ``functional_call`` test (default:
+  floating tensors times 1.05, so Cholesky factors stay factors).
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import pickle
 
 import pytest
 import torch
+from torch import nn
 
 BATCH_SHAPES = [(), (3,), (2, 3)]
 
@@ -55,6 +63,12 @@ class ModelContract:
 
     def readout(self, result):
         return result.mean if isinstance(result, torch.nn.Module) else result
+
+    def make_for_result(self, dtype=None):
+        return self.make(dtype)
+
+    def perturb(self, name, t):
+        return t * 1.05 if t.is_floating_point() else t
 
     # ------------------------------------------------------------------ helpers
 
@@ -90,7 +104,7 @@ class ModelContract:
         fresh.load_state_dict(model.state_dict())
         torch.testing.assert_close(self.out(fresh, x), self.out(model, x), rtol=0, atol=0)
         if isinstance(result, torch.nn.Module):  # a batched (conditioned) model round-trips too
-            again = self.make(torch.float64)
+            again = self.make_for_result(torch.float64)
             again.load_state_dict(result.state_dict())
             assert _state_equal(again.state_dict(), result.state_dict())
 
@@ -155,3 +169,36 @@ class ModelContract:
         first = [t.to(dtype) for t in first] if isinstance(first, (list, tuple)) else first.to(dtype)
         with pytest.raises(TypeError, match="complex|float32 or float64"):
             model.fit(first, *args[1:], **kwargs)
+
+    def test_functional_call(self):
+        model = self.fitted()
+        x = self.batched_input(model, torch.Generator().manual_seed(9), (2,))
+        persistent = model.state_dict(keep_vars=True)
+        tensors = dict(model.named_parameters(remove_duplicate=False)) | dict(model.named_buffers(remove_duplicate=False))
+        once = {}  # a tensor shared by two names (a tied submodule) gets one perturbed value
+        values = {k: (once.setdefault(id(v), self.perturb(k, v.detach())) if k in persistent else v)
+                  for k, v in tensors.items()}
+        ref = copy.deepcopy(model)
+        ref.load_state_dict({k: values[k] for k in persistent})  # the model holding the perturbed values
+        wrapper = _Call(model, lambda m, v: self.out(m, v))
+        got = torch.func.functional_call(wrapper, {f"model.{k}": v for k, v in values.items()}, (x,))
+        torch.testing.assert_close(got, self.out(ref, x), rtol=1e-10, atol=1e-12)
+        assert not torch.allclose(got, self.out(model, x))  # the perturbation shows
+        # the model itself is left as it was
+        torch.testing.assert_close(self.out(model, x), self.out(self.fitted(), x), rtol=0, atol=0)
+        if hasattr(self, "forward_input"):
+            args, kwargs = self.forward_input(model, torch.Generator().manual_seed(10))
+            got = torch.func.functional_call(model, values, args, kwargs)
+            torch.testing.assert_close(got, ref(*args, **kwargs), rtol=1e-10, atol=1e-12)
+
+
+class _Call(nn.Module):
+    """``forward(x) = fn(model, x)``: functional_call swaps the model's tensors for any of its methods."""
+
+    def __init__(self, model, fn):
+        super().__init__()
+        self.model = model
+        self.fn = fn
+
+    def forward(self, x):
+        return self.fn(self.model, x)

@@ -72,3 +72,22 @@ def test_bad_arguments():
         GaussianBasis(3).derivative(torch.zeros(2), 3)
     with pytest.raises(ValueError, match="NaN"):
         GaussianBasis(3)(torch.tensor([0.1, float("nan")]))
+
+
+def test_basis_under_vmap_and_compile_with_validation_off():
+    import torchprim as tp
+
+    basis = GaussianBasis(6, dtype=D64)
+    z = torch.rand(4, 9, generator=torch.Generator().manual_seed(0), dtype=D64)
+    with tp.validate_args(False):
+        torch.testing.assert_close(torch.func.vmap(basis)(z), basis(z))
+        assert bool(torch.isnan(basis(torch.tensor([0.1, float("nan")], dtype=D64))[1]).all())  # not checked
+        if torch._dynamo.is_dynamo_supported():
+            torch._dynamo.reset()
+            try:
+                got = torch.compile(basis.derivative, fullgraph=True, backend="eager")(z, 2)
+            finally:
+                torch._dynamo.reset()
+            torch.testing.assert_close(got, basis.derivative(z, 2))
+    with pytest.raises(ValueError, match="NaN"):
+        basis(torch.tensor([0.1, float("nan")], dtype=D64))

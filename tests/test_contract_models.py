@@ -27,6 +27,19 @@ class TestProMPContract(ModelContract):
     def call(self, model, x):
         return model.condition(torch.tensor([0.3, 0.8]), x, noise=1e-3)
 
+    def forward_input(self, model, gen):
+        return (torch.linspace(0, 1, 7, dtype=model.mean.dtype),), {}
+
+
+class TestLearnableProMPContract(TestProMPContract):
+    """The same contract with the weight Gaussian held as (parametrised) parameters."""
+
+    def make(self, dtype=None):
+        return tp.ProMP(2, 6, dtype=dtype, learnable=True)
+
+    def make_for_result(self, dtype=None):
+        return tp.ProMP(2, 6, dtype=dtype)  # a conditioned copy is a plain ProMP
+
 
 class TestInteractionProMPContract(ModelContract):
     def make(self, dtype=None):
@@ -40,6 +53,9 @@ class TestInteractionProMPContract(ModelContract):
 
     def call(self, model, x):
         return model.condition(torch.tensor([0.2, 0.5]), x, noise=1e-3)
+
+    def forward_input(self, model, gen):
+        return (torch.linspace(0, 1, 7, dtype=model.mean.dtype),), {"agent": "controlled"}
 
 
 class TestModelFreeProMPContract(ModelContract):

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+import torchprim as tp
 from mujoco_scenes import POINT_ON_TABLE
 from torchprim.control import PD, CartesianImpedance, HybridForceMotion, selection_matrix
 from torchprim.observer import MujocoMomentumObserver
@@ -264,3 +265,82 @@ def test_numbers_lists_and_integers_are_converted():
     out = h.step(torch.zeros(3, dtype=torch.int64), [0.0, 0.0, 1.0], Z)  # int reference: the controller's dtype
     assert out.dtype == D64
     torch.testing.assert_close(PD(2, 1)([1, 2], [0, 0], [0, 0]), torch.tensor([-2.0, -4.0]))
+
+
+# ---------------------------------------------------------------------------------------------- validation off, torch.compile
+
+
+def _hybrid(max_offset=None):
+    return HybridForceMotion(selection_matrix(torch.tensor([0.0, 0.0, 1.0], dtype=D64)), kp=0.02, ki=0.5, dt=0.01,
+                             damping=5.0, max_offset=max_offset)
+
+
+def _hybrid_inputs(n=6, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return [(torch.randn(3, generator=gen, dtype=D64), torch.tensor([0.0, 0.0, 8.0], dtype=D64),
+             torch.randn(3, generator=gen, dtype=D64)) for _ in range(n)]
+
+
+def test_validation_off_skips_the_value_checks_only():
+    nan = torch.tensor([float("nan"), 0.0], dtype=D64)
+    pd = PD(torch.tensor([1.0, 2.0], dtype=D64), 0.5)
+    with pytest.raises(ValueError, match="q contains NaN"):
+        pd(nan, Z[:2], Z[:2])
+    h = HybridForceMotion(torch.eye(3, dtype=D64), 1e300, 1e300, 0.01)
+    big = (torch.zeros(3, dtype=D64), torch.tensor([1e10, 0.0, 0.0], dtype=D64), torch.zeros(3, dtype=D64))
+    with tp.validate_args(False):
+        assert bool(torch.isnan(pd(nan, Z[:2], Z[:2])[0]))  # not checked: the NaN propagates
+        assert not bool(torch.isfinite(h.step(*big)).all())  # the overflow check is a value check too
+        with pytest.raises(ValueError, match=r"q_des must be \(\.\.\., 2\)"):  # shapes are checked always
+            pd(Z[:2], Z[:2], Z)
+        with pytest.raises(ValueError, match="kp must be finite and >= 0"):  # a Python number is checked always
+            PD(-1.0, 1.0)
+        PD(torch.tensor([-1.0, 1.0], dtype=D64), 1.0)  # a tensor's values are not
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+@pytest.mark.parametrize("max_offset", [None, 2e-4])
+def test_hybrid_step_compiles_fullgraph_and_matches_eager(max_offset):
+    eager, comp = _hybrid(max_offset), _hybrid(max_offset)
+    eager.reset(()), comp.reset(())
+    torch._dynamo.reset()
+    try:
+        with tp.validate_args(False):
+            step = torch.compile(comp.step, fullgraph=True, backend="eager")  # a graph break would raise
+            for x_ref, f_des, f_meas in _hybrid_inputs():  # the state carries over: compare every step
+                torch.testing.assert_close(step(x_ref, f_des, f_meas), eager.step(x_ref, f_des, f_meas), rtol=1e-12, atol=0)
+    finally:
+        torch._dynamo.reset()
+    torch.testing.assert_close(comp.integral, eager.integral, rtol=1e-12, atol=0)
+    if max_offset is not None:  # saturated by the end: the branch-free torch.where path ran compiled
+        assert float(eager.offset.norm()) == pytest.approx(max_offset)
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+def test_pd_and_cartesian_impedance_compile_fullgraph():
+    gen = torch.Generator().manual_seed(3)
+    pd = PD(torch.full((7,), 100.0, dtype=D64), torch.full((7,), 20.0, dtype=D64))
+    imp = CartesianImpedance(torch.tensor([500.0, 400.0, 300.0], dtype=D64), 40.0)
+    q, qd, qdes, g = (torch.randn(7, generator=gen, dtype=D64) for _ in range(4))
+    J = torch.randn(3, 7, generator=gen, dtype=D64)
+    x, xd, xdes = (torch.randn(3, generator=gen, dtype=D64) for _ in range(3))
+    torch._dynamo.reset()
+    try:
+        with tp.validate_args(False):
+            got_pd = torch.compile(pd, fullgraph=True, backend="eager")(q, qd, qdes, gravity=g)
+            got_imp = torch.compile(imp.torque, fullgraph=True, backend="eager")(J, x, xd, xdes)
+            torch.testing.assert_close(got_pd, pd(q, qd, qdes, gravity=g), rtol=1e-12, atol=0)
+            torch.testing.assert_close(got_imp, imp.torque(J, x, xd, xdes), rtol=1e-12, atol=0)
+    finally:
+        torch._dynamo.reset()
+    torch.testing.assert_close(got_pd, 100.0 * (qdes - q) - 20.0 * qd + g)  # the law itself
+
+
+def test_vmap_over_the_pd_law_and_the_impedance_wrench():
+    gen = torch.Generator().manual_seed(4)
+    pd = PD(torch.full((3,), 10.0, dtype=D64), 2.0)
+    imp = CartesianImpedance(torch.eye(3, dtype=D64) * 300.0, 30.0)
+    q, qd, qdes = (torch.randn(5, 3, generator=gen, dtype=D64) for _ in range(3))
+    with tp.validate_args(False):
+        torch.testing.assert_close(torch.func.vmap(pd)(q, qd, qdes), pd(q, qd, qdes))
+        torch.testing.assert_close(torch.func.vmap(imp.wrench)(q, qd, qdes), imp.wrench(q, qd, qdes))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+import torchprim as tp
 from torchprim.dmp import DMP, CoupledDMP, canonical_basis, spatial_scale
 
 D64 = torch.float64
@@ -304,3 +305,154 @@ def test_coupled_rollout_from_the_robots_position_with_motion_scale():
     (x_unscaled, _, _), _ = c.rollout(dt=DT, start=start)
     assert float((x - x_unscaled)[:, 1].abs().max()) > 1e-3  # the scale reaches the motion DMP
     torch.testing.assert_close(x[:, 0], x_unscaled[:, 0])
+
+
+# ---------------------------------------------------------------------------------------------- torch.func / torch.compile
+# With validation off the rollout reads no value on the host: vmap / grad / jacrev run through it and
+# torch.compile traces it whole.  Each transform is compared with the batched call or plain autograd.
+
+dynamo_ok = pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+
+
+def _func_dmp(form="pastor", seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    alpha = torch.tensor([90.0, 100.0, 110.0]) if form == "pastor" else torch.tensor([24.0, 25.0, 26.0])
+    d = DMP(3, 8, form, dtype=D64, alpha=alpha, beta=2 * alpha.sqrt() if form == "pastor" else alpha / 4)  # per-DoF gains
+    with torch.no_grad():
+        d.weights.copy_(torch.randn(3, 8, generator=gen, dtype=D64))
+        d.x0.copy_(0.1 * torch.randn(3, generator=gen, dtype=D64))
+    return d, gen
+
+
+@pytest.fixture
+def dynamo_reset():
+    torch._dynamo.reset()
+    yield
+    torch._dynamo.reset()
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+@pytest.mark.parametrize("form", ["pastor", "ijspeert"])
+def test_vmap_over_goal_tau_weights_x0_and_start_matches_the_batched_rollout(form, integrator):
+    d, gen = _func_dmp(form)
+    B, kw = 4, dict(steps=25, dt=0.01, integrator=integrator)
+    args = {"goal": 1.0 + torch.randn(B, 3, generator=gen, dtype=D64),
+            "tau": 0.5 + torch.rand(B, generator=gen, dtype=D64),  # one () tensor tau per member inside vmap
+            "weights": torch.randn(B, 3, 8, generator=gen, dtype=D64),
+            "x0": 0.2 * torch.randn(B, 3, generator=gen, dtype=D64),
+            "start": 0.2 * torch.randn(B, 3, generator=gen, dtype=D64)}
+    for name, a in args.items():
+        with tp.validate_args(False):
+            got = torch.func.vmap(lambda v: d.rollout(**{name: v}, **kw))(a)
+        ref = d.rollout(**{name: a}, **kw)
+        for g_, r_ in zip(got, ref):
+            torch.testing.assert_close(g_, r_, rtol=1e-12, atol=1e-12, msg=lambda m: f"{name}: {m}")
+    # tau with dt = tau / (steps - 1): a tensor dt per member, as the loop of Python-number calls
+    taus = args["tau"]
+    with tp.validate_args(False):
+        got = torch.func.vmap(lambda t: d.rollout(tau=t, steps=25, integrator=integrator)[0])(taus)
+    ref = torch.stack([d.rollout(tau=float(t), steps=25, integrator=integrator)[0] for t in taus])
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_coupled_dmp_rollout_vmaps_over_tau():
+    motion, gen = _func_dmp()
+    force = DMP(1, 6, dtype=D64)
+    with torch.no_grad():
+        force.weights.copy_(torch.randn(1, 6, generator=gen, dtype=D64))
+    c = CoupledDMP(motion, force)
+    taus = 0.6 + torch.rand(3, generator=gen, dtype=D64)
+    with tp.validate_args(False):
+        (x, _, _), (f, _, _) = torch.func.vmap(lambda t: c.rollout(tau=t, steps=20, dt=0.01))(taus)
+    (xr, _, _), (fr, _, _) = c.rollout(tau=taus, steps=20, dt=0.01)
+    torch.testing.assert_close(x, xr, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(f, fr, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_grad_and_jacrev_through_the_rollout_match_autograd(integrator):
+    d, gen = _func_dmp()
+    target = torch.randn(20, 3, generator=gen, dtype=D64)
+    goal = 1.0 + torch.randn(3, generator=gen, dtype=D64)
+    point = {"goal": goal, "tau": torch.tensor(0.8, dtype=D64), "weights": torch.randn(3, 8, generator=gen, dtype=D64)}
+
+    def loss(name, v):  # dt = tau / 19, a tensor: the positions are then the same in tau (time scaling), the velocities not
+        x, xd, _ = d.rollout(**{"goal": goal, name: v}, steps=20, integrator=integrator)
+        return (x + 0.1 * xd - target).pow(2).sum()
+
+    for name, v in point.items():
+        with tp.validate_args(False):
+            g_func = torch.func.grad(lambda u: loss(name, u))(v)
+        leaf = v.clone().requires_grad_(True)
+        g_auto, = torch.autograd.grad(loss(name, leaf), leaf)
+        torch.testing.assert_close(g_func, g_auto, rtol=1e-10, atol=1e-12)
+        if name == "weights":  # (20, 3, 3, 8): the gradient above covers it
+            continue
+        def velocity(u, name=name):
+            return d.rollout(**{"goal": goal, name: u}, steps=20, integrator=integrator)[1]
+
+        with tp.validate_args(False):
+            jac = torch.func.jacrev(velocity)(v)
+        torch.testing.assert_close(jac, torch.autograd.functional.jacobian(velocity, v), rtol=1e-10, atol=1e-12)
+    # the gradient in tau includes dt = tau / (steps - 1): check it against a central difference
+    t0, eps = point["tau"], 1e-6
+    fd = (loss("tau", t0 + eps) - loss("tau", t0 - eps)) / (2 * eps)
+    with tp.validate_args(False):
+        torch.testing.assert_close(torch.func.grad(lambda u: loss("tau", u))(t0), fd, rtol=1e-5, atol=1e-8)
+
+
+def test_python_and_tensor_tau_give_the_same_rollout_and_validation_off_skips_the_value_checks():
+    d, _ = _func_dmp()
+    for integrator in ("euler", "rk4"):
+        a = d.rollout(tau=0.9, steps=20, integrator=integrator)
+        b = d.rollout(tau=torch.tensor(0.9, dtype=D64), steps=20, integrator=integrator)
+        c = d.rollout(tau=0.9, steps=20, dt=torch.tensor(0.9 / 19, dtype=D64), integrator=integrator)
+        for x, y, z in zip(a, b, c):
+            assert torch.equal(x, y) and torch.equal(x, z)
+    nan_goal = torch.tensor([float("nan"), 0.0, 0.0], dtype=D64)
+    with pytest.raises(ValueError, match="goal contains NaN"):
+        d.rollout(goal=nan_goal, steps=5, dt=0.01)
+    with pytest.raises(ValueError, match="unstable"):
+        d.rollout(tau=torch.tensor(0.01, dtype=D64), steps=10, dt=0.01)
+    with tp.validate_args(False):
+        x, _, _ = d.rollout(goal=nan_goal, steps=5, dt=0.01)  # not checked: the NaN propagates
+        assert bool(torch.isnan(x[1:, 0]).all())
+        with pytest.raises(ValueError, match="tau must be finite and > 0"):  # a Python number is checked always
+            d.rollout(tau=-1.0, steps=5, dt=0.01)
+        with pytest.raises(ValueError, match=r"goal must be \(\.\.\., 3\)"):  # shapes are checked always
+            d.rollout(goal=torch.zeros(2, dtype=D64), steps=5, dt=0.01)
+    with pytest.raises(TypeError, match="dt must be a number"):
+        d.rollout(steps=5, dt=torch.ones(2, dtype=D64))
+
+
+@dynamo_ok
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_rollout_compiles_fullgraph_without_graph_breaks(integrator, dynamo_reset):
+    d, gen = _func_dmp()
+
+    def roll(goal, tau):
+        return d.rollout(goal=goal, tau=tau, steps=20, dt=0.01, integrator=integrator)
+
+    goal, tau = 1.0 + torch.randn(3, generator=gen, dtype=D64), torch.tensor(0.9, dtype=D64)
+    with tp.validate_args(False):
+        compiled = torch.compile(roll, fullgraph=True, backend="eager")  # fullgraph: any graph break raises
+        for g_, t_ in ((goal, tau), (goal * 2, tau * 1.1)):
+            for a, b in zip(compiled(g_, t_), roll(g_, t_)):
+                torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_the_doubling_scan_equals_the_step_loop(integrator, monkeypatch):
+    """Small rollouts run the recursion as a log-depth scan, large ones step by step: the same states
+    to rounding, for a batch with its own taus and starts (the drive then lacks the starts' batch dim)."""
+    import torchprim.dmp as dmp_module
+
+    d, gen = _func_dmp()
+    kw = dict(tau=0.6 + torch.rand(2, 1, generator=gen, dtype=D64), start=0.1 * torch.randn(2, 3, 3, generator=gen, dtype=D64),
+              v0=torch.randn(3, generator=gen, dtype=D64), steps=67, dt=0.01, integrator=integrator)
+    scan = d.rollout(**kw)
+    monkeypatch.setattr(dmp_module, "_SCAN_BUDGET", 0)  # every rollout steps
+    loop = d.rollout(**kw)
+    for a, b in zip(scan, loop):
+        assert a.shape == (2, 3, 67, 3)
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import torchprim as tp
 from torchprim.dtw import _soft_dtw_autograd, dtw, pairwise_cost, phase_from_path, soft_dtw, soft_phase
 
 D64 = torch.float64
@@ -367,3 +368,73 @@ def test_phase_from_path_matches_dtw():
     from torchprim.dtw import phase_from_path
 
     torch.testing.assert_close(phase_from_path(res.path[0], 4, 6), res.rho.to(torch.get_default_dtype()))
+
+
+# ------------------------------------------------------------------------------------- torch.func
+
+
+def test_soft_dtw_under_torch_func_equals_autograd_and_the_batched_call(gen):
+    """grad / jacrev (validation on or off) equal autograd; vmap over pairs equals the batched call,
+    per-sample gradients (vmap of grad) equal autograd of the batched sum, bitwise; a second
+    derivative raises instead of silently dropping the alignment's derivative."""
+    a = torch.randn(9, 2, generator=gen, dtype=D64)
+    b = torch.randn(6, 2, generator=gen, dtype=D64)
+    A = torch.randn(5, 9, 2, generator=gen, dtype=D64)
+    B = torch.randn(5, 6, 2, generator=gen, dtype=D64)
+    ag, Ag = a.clone().requires_grad_(True), A.clone().requires_grad_(True)
+    (ref,) = torch.autograd.grad(soft_dtw(ag, b, 0.3), ag)
+    (ref_b,) = torch.autograd.grad(soft_dtw(Ag, B, 0.3).sum(), Ag)
+    for on in (True, False):
+        with tp.validate_args(on):
+            assert torch.equal(torch.func.grad(lambda x: soft_dtw(x, b, 0.3))(a), ref)
+            jac = torch.func.jacrev(lambda x: soft_dtw(x, B, 0.3))(A)  # (5, 5, 9, 2): pair n depends on A[n] only
+            torch.testing.assert_close(jac.sum(0), ref_b, rtol=0, atol=0)
+    with tp.validate_args(False):
+        assert torch.equal(torch.func.vmap(lambda x, y: soft_dtw(x, y, 0.3))(A, B), soft_dtw(A, B, 0.3))
+        assert torch.equal(torch.func.vmap(torch.func.grad(lambda x, y: soft_dtw(x, y, 0.3)))(A, B), ref_b)
+        assert torch.equal(torch.func.vmap(lambda x: soft_dtw(x, b, 0.3), in_dims=0)(A), soft_dtw(A, b, 0.3))
+    with pytest.raises(RuntimeError, match="differentiable once"):
+        torch.func.grad(lambda x: torch.func.grad(lambda y: soft_dtw(y, b, 0.3))(x).sum())(a)
+    (g,) = torch.autograd.grad(soft_dtw(ag, b, 0.3), ag, create_graph=True)
+    with pytest.raises(RuntimeError, match="differentiable once"):
+        g.sum().backward()
+
+
+def test_dtw_distance_under_torch_func(gen, dtw_path):
+    """The path search is a non-differentiable step: grad / jacrev of the distance equal autograd (the
+    gradient along the optimal path), and with validation off vmap over pairs (return_path=False)
+    equals the batched call."""
+    a = torch.randn(11, 3, generator=gen, dtype=D64)
+    b = torch.randn(8, 3, generator=gen, dtype=D64)
+    A = torch.randn(4, 11, 3, generator=gen, dtype=D64)
+    B = torch.randn(4, 8, 3, generator=gen, dtype=D64)
+    ag, Ag = a.clone().requires_grad_(True), A.clone().requires_grad_(True)
+    (ref,) = torch.autograd.grad(dtw(ag, b).distance, ag)
+    assert torch.equal(torch.func.grad(lambda x: dtw(x, b).distance)(a), ref)
+    (ref_b,) = torch.autograd.grad(dtw(Ag, B, open_end=True).distance.sum(), Ag)
+    jac = torch.func.jacrev(lambda x: dtw(x, B, open_end=True, return_path=False).distance)(A)
+    assert torch.equal(jac.sum(0), ref_b)
+    with tp.validate_args(False):
+        def fields(x, y):  # a DTWResult without its path (None: vmap returns tensors only)
+            r = dtw(x, y, open_end=True, return_path=False)
+            return r.distance, r.end, r.rho, r.phase
+
+        res = torch.func.vmap(fields)(A, B)
+        full = dtw(A, B, open_end=True)
+        for got, want in zip(res, (full.distance, full.end, full.rho, full.phase)):
+            assert torch.equal(got, want)
+        per_sample = torch.func.vmap(torch.func.grad(lambda x, y: dtw(x, y, open_end=True, return_path=False).distance))(A, B)
+        assert torch.equal(per_sample, ref_b)
+
+
+def test_value_checks_are_skipped_with_validation_off():
+    nan = torch.full((3, 2), float("nan"), dtype=D64)
+    with tp.validate_args(False):
+        assert bool(torch.isnan(dtw(torch.zeros(5, 2, dtype=D64), nan).distance))  # propagates instead of raising
+        assert bool(torch.isnan(soft_dtw(torch.zeros(5, 2, dtype=D64), nan, 0.1)))
+        rho = phase_from_path(torch.tensor([[0, 0], [1, 1]]), 2, 4)  # structural checks still run
+        with pytest.raises(ValueError, match="path must be"):
+            phase_from_path(torch.zeros(3, dtype=torch.long), 3, 3)
+    torch.testing.assert_close(rho, torch.tensor([0.25, 0.5]))
+    with pytest.raises(ValueError, match="NaN"):
+        dtw(torch.zeros(5, 2, dtype=D64), nan)

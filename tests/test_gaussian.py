@@ -8,6 +8,7 @@ from scipy.stats import multivariate_normal
 import contextlib
 import math
 
+import torchprim as tp
 import torchprim.gaussian as G
 
 _nullcontext = contextlib.nullcontext
@@ -335,3 +336,45 @@ def test_lowrank_evidence_stays_accurate_at_tiny_noise(gen):
         logdet = 2 * sum(mpmath.log(K[i, i]) for i in range(m))
         ref = float(-(quad + logdet + m * mpmath.log(2 * mpmath.pi)) / 2)
     assert float(got) == pytest.approx(ref, rel=1e-9)
+
+
+# ---------------------------------------------------------------------------------------- torch.func (validation off)
+
+
+def _gaussian_calls(gen):
+    """(function of one batch member, its batched inputs, the batched call) for vmap against broadcasting."""
+    S = random_spd(5, gen=gen)
+    mu = torch.randn(5, generator=gen, dtype=torch.float64)
+    H = torch.randn(3, 5, generator=gen, dtype=torch.float64)
+    r = torch.full((3,), 0.1, dtype=torch.float64)
+    ys = torch.randn(4, 3, generator=gen, dtype=torch.float64)
+    L = torch.linalg.cholesky(S)
+    covs = random_spd(5, (4, 2), gen=gen)
+    w = torch.rand(4, 2, generator=gen, dtype=torch.float64) + 0.1
+    return {
+        "condition": (lambda y: G.condition(mu, S, y, H=H, noise=r), ys, lambda: G.condition(mu, S, ys, H=H, noise=r)),
+        "condition_index": (lambda y: G.condition(mu, S, y, index=[0, 2, 4], noise=0.1), ys,
+                            lambda: G.condition(mu, S, ys, index=[0, 2, 4], noise=0.1)),
+        "evidence": (lambda y: G.condition_with_evidence(mu, S, y, H=H, noise_cov=torch.diag(r))[2], ys,
+                     lambda: G.condition_with_evidence(mu, S, ys, H=H, noise_cov=torch.diag(r))[2]),
+        "lowrank": (lambda y: G.lowrank_marginal_log_likelihood(mu, L, y, H, r), ys,
+                    lambda: G.lowrank_marginal_log_likelihood(mu, L, ys, H, r)),
+        "conditional": (lambda x: G.conditional(mu, S, x, [0, 1])[0], ys[:, :2],
+                        lambda: G.conditional(mu, S, ys[:, :2], [0, 1])[0]),
+        "psd_safe_cholesky": (G.psd_safe_cholesky, covs[:, 0], lambda: G.psd_safe_cholesky(covs[:, 0])),
+        "product": (lambda c: G.product(mu.expand(2, 5), c), covs, lambda: G.product(mu.expand(4, 2, 5), covs)),
+        "moment_match": (lambda a: G.moment_match(a, torch.stack([mu, -mu]), covs[0]), w,
+                         lambda: G.moment_match(w, torch.stack([mu, -mu]), covs[0])),
+    }
+
+
+@pytest.mark.parametrize("name", ["condition", "condition_index", "evidence", "lowrank", "conditional",
+                                  "psd_safe_cholesky", "product", "moment_match"])
+def test_vmap_equals_the_batched_call(name, gen):
+    f, xs, batched = _gaussian_calls(gen)[name]
+    with tp.validate_args(False):
+        out = torch.func.vmap(f)(xs)
+    ref = batched()
+    if isinstance(ref, tuple):  # a posterior covariance is shared by the batched call, one per member under vmap
+        ref = tuple(r.expand(o.shape) for o, r in zip(out, ref))
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-12)

@@ -214,3 +214,42 @@ def test_bad_inputs(gen):
         estimate_speed(ip, torch.tensor([0.0, 0.1]), torch.zeros(2, 2), torch.tensor([0.2]))  # no dt at fit
     with pytest.raises(ValueError, match="reg_covar"):
         MixtureInteractionProMP(2, 2, 3, 5, reg_covar=0.0)
+
+
+def test_vmap_interaction_condition(gen):
+    H = torch.randn(8, 20, 2, generator=gen, dtype=torch.float64).cumsum(1) * 0.1
+    R = torch.randn(8, 20, 3, generator=gen, dtype=torch.float64).cumsum(1) * 0.1
+    ip = tp.InteractionProMP(2, 3, 4).fit(H, R, dt=0.01)
+    z1 = torch.tensor([0.2, 0.5], dtype=torch.float64)
+    ys = torch.randn(5, 2, 2, generator=gen, dtype=torch.float64)
+    z = torch.linspace(0, 1, 6, dtype=torch.float64)
+    with tp.validate_args(False):
+        mean, cov = torch.func.vmap(
+            lambda y: (lambda q: (q.mean, q.marginal(z).covariance_matrix))(ip.condition(z1, y, noise=1e-3)))(ys)
+    ref = ip.condition(z1, ys, noise=1e-3)
+    torch.testing.assert_close(mean, ref.mean, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(cov, ref.marginal(z).covariance_matrix, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+def test_interaction_condition_compiles_fullgraph(gen):
+    H = torch.randn(8, 20, 2, generator=gen, dtype=torch.float64).cumsum(1) * 0.1
+    R = torch.randn(8, 20, 3, generator=gen, dtype=torch.float64).cumsum(1) * 0.1
+    ip = tp.InteractionProMP(2, 3, 4).fit(H, R, dt=0.01)
+    z1 = torch.tensor([0.2, 0.5], dtype=torch.float64)
+    z = torch.linspace(0, 1, 6, dtype=torch.float64)
+
+    def step(y):
+        post = ip.condition(z1, y, noise=1e-3)
+        return post.mean, post.mean_trajectory(z)
+
+    y = torch.randn(2, 2, generator=gen, dtype=torch.float64)
+    torch._dynamo.reset()
+    try:
+        with tp.validate_args(False):
+            got = torch.compile(step, fullgraph=True, backend="eager")(y)
+            ref = step(y)
+    finally:
+        torch._dynamo.reset()
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

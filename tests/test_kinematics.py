@@ -276,3 +276,37 @@ def test_integer_and_list_inputs_are_converted():
     torch.testing.assert_close(KIN.fk(q), KIN.fk(q.to(D64)))
     torch.testing.assert_close(KIN.fk([0.1, 0.2, 0.3]), KIN.fk(torch.tensor([0.1, 0.2, 0.3], dtype=D64)))  # rounded once
     torch.testing.assert_close(rotation_error(torch.eye(3, dtype=torch.int64), torch.eye(3)), torch.zeros(3))
+
+
+def test_rotation_error_is_branch_free_with_validation_off(gen):
+    """With validation off the near-pi axis is always computed and selected by torch.where (no host
+    read of the angles): the same values, bitwise, with and without near-pi members, and vmap works."""
+    import torchprim as tp
+    from scipy.spatial.transform import Rotation
+
+    rv = torch.randn(16, 3, generator=gen, dtype=D64)
+    rv = rv / rv.norm(dim=-1, keepdim=True) * torch.rand(16, 1, generator=gen, dtype=D64) * 3.0  # all below pi - 1e-4
+    R_err = torch.as_tensor(Rotation.from_rotvec(rv.numpy()).as_matrix())
+    R = torch.as_tensor(Rotation.random(16, random_state=2).as_matrix())
+    near = torch.as_tensor(Rotation.from_rotvec([[0.0, 0.0, np.pi - 1e-6]]).as_matrix())
+    for Rt in (R_err @ R, torch.cat([R_err[:15], near]) @ R):
+        on = rotation_error(Rt, R)
+        with tp.validate_args(False):
+            assert torch.equal(rotation_error(Rt, R), on)
+            assert torch.equal(torch.func.vmap(rotation_error)(Rt, R), on)
+
+
+def test_kinematics_value_checks_follow_the_switch():
+    import torchprim as tp
+
+    kin = Kinematics.from_mjcf(TWO_LINK, end="tip")
+    bad = torch.tensor([0.3, float("nan")], dtype=D64)
+    with pytest.raises(ValueError, match="NaN"):
+        kin.fk(bad)
+    with pytest.raises(ValueError, match="proper rotation"):
+        kin.ik(torch.zeros(3, dtype=D64), rotation=2 * torch.eye(3, dtype=D64), max_iter=1)
+    with tp.validate_args(False):
+        assert bool(torch.isnan(kin.fk(bad)).any())  # not caught: NaN propagates
+        kin.ik(torch.zeros(3, dtype=D64), rotation=2 * torch.eye(3, dtype=D64), max_iter=1)  # not checked
+        with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):  # structural checks still run
+            kin.fk(torch.zeros(3, dtype=D64))

@@ -1,6 +1,7 @@
 """GaussianMixture: EM against an independent NumPy EM, recovery, batching, gradients, GMR, selection."""
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -692,3 +693,221 @@ def test_building_blocks_are_scale_invariant():
         torch.testing.assert_close(c.double() / s, c1, rtol=1e-6, atol=0)
         _, lab = kmeans(xs, c, 5)
         assert bool((lab == kmeans(x, c1, 5)[1]).all())
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation off: torch.func and torch.compile on the per-step GMR, EM without host-syncing checks
+# ----------------------------------------------------------------------------------------------
+
+
+def gmr_model(gen, k=4, d=4):
+    """A fitted mixture over (t, y1, y2, y3) and one SPD stiffness (3 x 3) per component."""
+    mus = torch.randn(k, d, generator=gen, dtype=D64) * 3
+    x = mus[torch.randint(0, k, (200,), generator=gen)] + 0.5 * torch.randn(200, d, generator=gen, dtype=D64)
+    g = GaussianMixture(k, d, dtype=D64).fit(x, init_means=mus, warn_not_converged=False)
+    A = torch.randn(k, 3, 3, generator=gen, dtype=D64)
+    return g, 100.0 * (A @ A.mT + torch.eye(3, dtype=D64))
+
+
+def test_regress_with_stiffness_is_gmr_and_the_blend(gen, one_thread):
+    g, stiff = gmr_model(gen)
+    q = torch.randn(6, 1, generator=gen, dtype=D64) * 3
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    m, C, K = reg.regress_with_stiffness(q)
+    h, means, covs = g.conditional_mixture(q, [0], [1, 2, 3])
+    m_ref, C_ref = tp.moment_match(h, means, covs.unsqueeze(-4))  # the public pieces
+    torch.testing.assert_close(m, m_ref)
+    torch.testing.assert_close(C, C_ref)
+    assert bool((C == C.mT).all())
+    torch.testing.assert_close(K, tp.blend_stiffness(h, stiff))  # K^P_t = sum_i h_i K^P_i (paper 003)
+    torch.testing.assert_close(reg(q)[0], m)
+    with torch.inference_mode(), tp.validate_args(False):  # the control-loop setting
+        for a, b in zip(reg.regress_with_stiffness(q), (m, C, K)):
+            torch.testing.assert_close(a, b)
+    # stiffness per call, batched queries, and the errors
+    torch.testing.assert_close(g.regressor([0], [1, 2, 3]).regress_with_stiffness(q, 2 * stiff)[2], 2 * K)
+    mb, _, Kb = reg.regress_with_stiffness(q.reshape(2, 3, 1))
+    torch.testing.assert_close(Kb.reshape(6, 3, 3), K)
+    torch.testing.assert_close(mb.reshape(6, 3), m)
+    with pytest.raises(ValueError, match="needs per-component stiffness"):
+        g.regressor([0]).regress_with_stiffness(q)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4, D, D\)"):
+        g.regressor([0], stiffness=stiff[:3])
+    bad = stiff.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="stiffness contains"):
+        g.regressor([0], stiffness=bad)
+    # many components and inputs (K * I > 64) take the batched triangular solve: the same result
+    big = GaussianMixture.from_parameters(torch.full((12,), 1 / 12, dtype=D64), torch.randn(12, 7, generator=gen, dtype=D64),
+                                          torch.eye(7, dtype=D64).expand(12, 7, 7) * 2)
+    xin = torch.randn(3, 6, generator=gen, dtype=D64)
+    assert not big.regressor(list(range(6)))._block
+    mu_k = big.regressor(list(range(6))).conditional_mixture(xin)[1]
+    torch.testing.assert_close(mu_k, big.means[:, 6].expand(3, 12).unsqueeze(-1))  # independent dims: no gain
+
+
+def test_vmap_gmr_over_queries_and_over_mixtures(gen, one_thread):
+    g, stiff = gmr_model(gen)
+    q = torch.randn(5, 1, generator=gen, dtype=D64) * 3
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    with tp.validate_args(False):
+        m, C = g.regress(q, [0])
+        vm, vC = torch.func.vmap(lambda z: g.regress(z[None], [0]))(q)  # one query per call
+        torch.testing.assert_close(vm[:, 0], m)
+        torch.testing.assert_close(vC[:, 0], C)
+        ref = reg.regress_with_stiffness(q)
+        for a, b in zip(torch.func.vmap(lambda z: reg.regress_with_stiffness(z[None]))(q), ref):
+            torch.testing.assert_close(a[:, 0], b)
+        # a batch of mixtures' parameters against the batched mixture (batch_shape (3,))
+        w = torch.rand(3, 4, generator=gen, dtype=D64) + 0.1
+        mus = g.means + torch.randn(3, 4, 4, generator=gen, dtype=D64)
+        covs = g.covariances * torch.rand(3, 1, 1, 1, generator=gen, dtype=D64).add(0.5)
+        mb, Cb = GaussianMixture.from_parameters(w, mus, covs).regress(q, [0])
+        vm, vC = torch.func.vmap(lambda a, b, c: GaussianMixture.from_parameters(a, b, c).regress(q, [0]))(w, mus, covs)
+        torch.testing.assert_close(vm, mb)
+        torch.testing.assert_close(vC, Cb)
+        # and the log-density under vmap over datasets
+        x = torch.randn(2, 7, 4, generator=gen, dtype=D64)
+        torch.testing.assert_close(torch.func.vmap(g.log_prob)(x), g.log_prob(x))
+
+
+def test_grad_and_jacrev_through_the_gmr_step(gen, one_thread):
+    g, stiff = gmr_model(gen)
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    q = torch.tensor([[0.7]], dtype=D64)
+    with tp.validate_args(False):
+        J = torch.func.jacrev(lambda z: reg.regress_with_stiffness(z)[2])(q)  # dK^P_t / dt
+        gm = torch.func.grad(lambda z: reg.regress_with_stiffness(z)[0].sum())(q)
+    J_ref = torch.autograd.functional.jacobian(lambda z: reg.regress_with_stiffness(z)[2], q)
+    torch.testing.assert_close(J, J_ref)
+    z = q.clone().requires_grad_(True)
+    reg.regress_with_stiffness(z)[0].sum().backward()
+    torch.testing.assert_close(gm, z.grad)
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+def test_compile_gmr_step_with_stiffness_fullgraph(gen, fresh_dynamo, one_thread):
+    g, stiff = gmr_model(gen)
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    q = torch.tensor([[0.4]], dtype=D64)
+    with tp.validate_args(False):
+        step = torch.compile(lambda z: reg.regress_with_stiffness(z), fullgraph=True, backend="eager")
+        for z in (q, q + 1.0):  # a second value reuses the graph
+            for a, b in zip(step(z), reg.regress_with_stiffness(z)):
+                torch.testing.assert_close(a, b)
+        # the model's density too (the learnable mixture's forward)
+        x = torch.randn(5, 4, generator=gen, dtype=D64)
+        torch.testing.assert_close(torch.compile(g, fullgraph=True, backend="eager")(x), g.log_prob(x))
+
+
+def test_validation_off_skips_value_checks_and_em_stays_finite(gen, one_thread):
+    x, mus, *_ = three_clusters(gen, n=(40, 40, 40))
+    with tp.validate_args(False):
+        off = GaussianMixture(3, 2, dtype=D64).fit(x, init_means=mus, warn_not_converged=False)
+    on = GaussianMixture(3, 2, dtype=D64).fit(x, init_means=mus, warn_not_converged=False)
+    for a, b in ((off.mixing, on.mixing), (off.loc, on.loc), (off.scale_tril, on.scale_tril)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    # no regulariser and a constant dimension: singular covariances; validated EM jitters with a
+    # warning, unvalidated EM jitters branch-free (no host sync), both finite
+    xc = torch.cat([x, torch.zeros(x.shape[0], 1, dtype=D64)], -1)
+    with tp.validate_args(False):
+        g = GaussianMixture(3, 3, dtype=D64, reg_covar=0.0, max_iter=5).fit(xc, init_means=torch.cat(
+            [mus, torch.zeros(3, 1, dtype=D64)], -1), warn_not_converged=False)
+    assert bool(torch.isfinite(g.scale_tril).all()) and bool(torch.isfinite(g.log_prob(xc[:10])).all())
+    # value checks run only while validating; structural ones always
+    neg = torch.tensor([-0.1, 0.6, 0.5], dtype=D64)
+    with pytest.raises(ValueError, match=">= 0"):
+        GaussianMixture.from_parameters(neg, mus, torch.eye(2, dtype=D64).expand(3, 2, 2))
+    with tp.validate_args(False):
+        GaussianMixture.from_parameters(neg, mus, torch.eye(2, dtype=D64).expand(3, 2, 2))
+        with pytest.raises(ValueError, match=r"\(\.\.\., n, 2\)"):
+            on.log_prob(torch.zeros(3, 5, dtype=D64))
+        assert bool(on.log_prob(torch.full((1, 2), float("nan"), dtype=D64)).isnan().all())  # not caught: propagates
+    with pytest.raises(ValueError, match="NaN"):
+        on.log_prob(torch.full((1, 2), float("nan"), dtype=D64))
+
+
+# ----------------------------------------------------------------------------------------------
+# Learnable mixtures
+# ----------------------------------------------------------------------------------------------
+
+
+def _mixture_nll(raw_loc, raw_tril, raw_logits, x):
+    """The negative log-likelihood written out from the unconstrained tensors (the oracle)."""
+    L = raw_tril.tril(-1) + torch.diag_embed(torch.nn.functional.softplus(raw_tril.diagonal(dim1=-2, dim2=-1), threshold=1e9))
+    comp = torch.distributions.MultivariateNormal(raw_loc, scale_tril=L)
+    mix = torch.distributions.MixtureSameFamily(torch.distributions.Categorical(logits=raw_logits), comp)
+    return -mix.log_prob(x).mean()
+
+
+def test_learnable_mixture_gradient_descent_keeps_constraints_and_matches_autograd(gen, one_thread):
+    x, mus, *_ = three_clusters(gen, n=(60, 60, 60))
+    g = GaussianMixture.from_parameters(torch.tensor([0.6, 0.3, 0.1], dtype=D64), mus + 1.0,
+                                        torch.eye(2, dtype=D64).expand(3, 2, 2) * 2.0).learnable_()
+    assert g.learnable and sorted(n for n, _ in g.named_parameters()) == [
+        "loc", "parametrizations.mixing.original", "parametrizations.scale_tril.original"]
+    raw = {n: p.detach().clone().requires_grad_(True) for n, p in g.named_parameters()}
+    loss = -g(x).mean()
+    loss.backward()
+    ref = _mixture_nll(raw["loc"], raw["parametrizations.scale_tril.original"], raw["parametrizations.mixing.original"], x)
+    ref.backward()
+    torch.testing.assert_close(loss, ref)
+    for n, p in g.named_parameters():
+        torch.testing.assert_close(p.grad, raw[n].grad)
+    opt = torch.optim.SGD(g.parameters(), lr=0.5)
+    start = float(loss.detach())
+    with tp.validate_args(False):
+        for _ in range(15):
+            opt.zero_grad()
+            nll = -g(x).mean()
+            nll.backward()
+            opt.step()
+            with torch.no_grad():
+                assert bool((torch.linalg.eigvalsh(g.covariances) > 0).all())
+                assert bool((g.mixing_weights >= 0).all()) and float(g.mixing_weights.sum()) == pytest.approx(1.0)
+    assert float(nll.detach()) < start - 0.5
+    with torch.no_grad():  # any step, however large, keeps a Cholesky factor and a probability vector
+        for p in g.parameters():
+            p.add_(50.0 * torch.randn(p.shape, generator=gen, dtype=D64))
+        L = g.scale_tril
+        assert bool((L.diagonal(dim1=-2, dim2=-1) > 0).all()) and bool((L.triu(1) == 0).all())
+        assert bool((g.mixing_weights >= 0).all()) and float(g.mixing_weights.sum()) == pytest.approx(1.0)
+        assert bool(torch.isfinite(g(x)).all())
+    with pytest.raises(ValueError, match="covariance_type='full'"):
+        GaussianMixture(2, 2, covariance_type="diag", learnable=True)
+
+
+def test_learnable_mixture_fit_state_dict_functional_call_and_override(gen, one_thread):
+    x, mus, *_ = three_clusters(gen, n=(40, 40, 40))
+    g = GaussianMixture(3, 2, learnable=True).fit(x, init_means=mus, warn_not_converged=False)  # float32 -> float64
+    ref = GaussianMixture(3, 2, dtype=D64).fit(x, init_means=mus, warn_not_converged=False)
+    assert g.loc.dtype == D64 and isinstance(g.loc, torch.nn.Parameter)
+    torch.testing.assert_close(g.log_prob(x), ref.log_prob(x))
+    h = GaussianMixture(3, 2, dtype=D64, learnable=True)
+    h.load_state_dict(g.state_dict())
+    torch.testing.assert_close(h(x), g(x))
+    torch.testing.assert_close(pickle.loads(pickle.dumps(g))(x), g(x))
+    g.regress(x[:4, :1], [0])[0].sum().backward()  # GMR on a learnable mixture reaches its parameters
+    assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in g.parameters())
+    # functional_call: the unconstrained tensors of a learnable mixture, the buffers of a fixed one
+    params = {n: p.detach() + 0.1 for n, p in g.named_parameters()}
+    out = torch.func.functional_call(g, params, (x,))
+    shifted = GaussianMixture(3, 2, dtype=D64, learnable=True)
+    shifted.load_state_dict(params)
+    torch.testing.assert_close(out, shifted(x))
+    bufs = {"mixing": ref.mixing, "loc": ref.loc + 1.0, "scale_tril": ref.scale_tril}
+    torch.testing.assert_close(torch.func.functional_call(ref, bufs, (x + 1.0,)), ref(x))
+    # mixture= evaluates a given mixture (e.g. a network's output) instead of the model's own
+    other = (torch.tensor([0.2, 0.3, 0.5], dtype=D64), mus, torch.eye(2, dtype=D64).expand(3, 2, 2))
+    oracle = GaussianMixture.from_parameters(other[0], other[1], torch.eye(2, dtype=D64).expand(3, 2, 2))
+    torch.testing.assert_close(g.log_prob(x, mixture=other), oracle.log_prob(x))
+    torch.testing.assert_close(g(x, mixture=oracle.distribution()), oracle.log_prob(x))
+    torch.testing.assert_close(g.responsibilities(x, mixture=other), oracle.responsibilities(x))
+    torch.testing.assert_close(g.regress(x[:3, :1], [0], mixture=other)[0], oracle.regress(x[:3, :1], [0])[0])
+    assert g.sample(4, torch.Generator().manual_seed(0), mixture=other).shape == (4, 2)
+    with pytest.raises(ValueError, match="lower triangular"):
+        g.log_prob(x, mixture=(other[0], other[1], -other[2]))
+    with pytest.raises(TypeError, match="mixture must be"):
+        g.log_prob(x, mixture=other[:2])
+    g.learnable_(False)
+    assert not g.learnable and sorted(g.state_dict()) == ["loc", "mixing", "scale_tril"]

@@ -162,3 +162,119 @@ def test_forces_in_the_state_and_bad_inputs(gen):
     with pytest.raises(ValueError, match=r"gravity\(q\) must return finite \(\.\.\., 2\)"):
         mf.controller(backup=PD(10.0, 1.0), gravity=lambda q: torch.zeros(3, dtype=D64))(
             torch.tensor(0.5), q[0, 3], qd[0, 3], f[0, 3])
+
+
+# ---------------------------------------------------------------- the per-step path: validation off, torch.func, compile
+
+import torchprim.modelfree as MF
+
+
+@pytest.fixture(scope="module")
+def arm():
+    """A 3-DoF state-action ProMP (stiff tracking of random smooth paths) and its grid controller."""
+    gen = torch.Generator().manual_seed(7)
+    t = torch.linspace(0, 1, 60, dtype=D64)
+    q = 0.5 * torch.randn(24, 1, 3, generator=gen, dtype=D64) * torch.sin(math.pi * t)[:, None] \
+        + 0.02 * torch.randn(24, 60, 3, generator=gen, dtype=D64).cumsum(1)
+    qd = torch.gradient(q, spacing=1 / 59, dim=1)[0]
+    u = -40 * q - 4 * qd + 0.1 * torch.randn(q.shape, generator=gen, dtype=D64)
+    mf = ModelFreeProMP(3, 8, dtype=D64, cov_reg=1e-6).fit(q, qd, u, dt=1 / 59)
+    return mf, q, qd
+
+
+def _states(mf, n, gen, spread=3.0):
+    """Phases in and beyond [0, 1] and states around the ProMP mean, many inside the blend zone."""
+    z = torch.rand(n, generator=gen, dtype=D64) * 1.2 - 0.1
+    g = mf.gains(z.clamp(0, 1))
+    s = spread * torch.rand(n, 1, generator=gen, dtype=D64)
+    x = g.mean_x + s * (g.scale_tril_x @ torch.randn(n, 6, 1, generator=gen, dtype=D64)).squeeze(-1)
+    return z, x[:, :3].contiguous(), x[:, 3:].contiguous()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_numpy_step_equals_the_torch_path(arm, gen, dtype, monkeypatch):
+    """One CPU state goes through NumPy; it agrees with the torch path up to rounding, for scalar and
+    diagonal backup gains, with gravity and without a backup; anything to differentiate (or a batch,
+    or sampling) takes the torch path."""
+    mf, _, _ = arm
+    grid = torch.linspace(0, 1, 101, dtype=D64)
+    z, q, qd = (t.to(dtype) for t in _states(mf, 40, gen))
+    tol = dict(rtol=1e-12, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-4, atol=1e-3)
+    for backup, grav in [(PD(60.0, 6.0), None), (PD(torch.tensor([40.0, 60.0, 80.0]), 5.0), lambda q: 0.5 * q.sin()),
+                         (None, None)]:
+        c = copy.deepcopy(mf).controller(backup=backup, gravity=grav, z_grid=grid).to(dtype)  # .to() converts the model too
+        c._fresh_table()  # (forward does this first: .to() replaced the grid buffers)
+        assert c._numpy_step(z[0], q[0], qd[0], None) is not None  # the NumPy step applies here
+        fast = torch.stack([c(z[n], q[n], qd[n]) for n in range(40)])
+        monkeypatch.setattr(MF, "_NUMPY_STEP", False)
+        ref = torch.stack([c(z[n], q[n], qd[n]) for n in range(40)])
+        monkeypatch.setattr(MF, "_NUMPY_STEP", True)
+        assert fast.dtype == dtype and fast.shape == (40, 3)
+        torch.testing.assert_close(fast, ref, **tol)
+        torch.testing.assert_close(c(z, q, qd), ref, **tol)  # the batched call (torch) agrees too
+        if backup is not None:
+            w = c.backup_weight(z, q, qd)
+            assert bool(((w > 0) & (w < 1)).any()) and bool((w == 1).any())  # the blend is exercised
+    c = mf.controller(backup=PD(60.0, 6.0), z_grid=grid)
+    qg = q[0].double().clone().requires_grad_(True)
+    assert c(z[0].double(), qg, qd[0].double()).grad_fn is not None  # autograd: the torch path
+    assert c._numpy_step(z[0].double(), qg, qd[0].double(), None) is None
+    assert c._numpy_step(z[:2].double(), q[:2].double(), qd[:2].double(), None) is None  # a batch
+    # an in-place edit of the grid reaches the NumPy step (the table is rebuilt from the buffers)
+    before = c(z[3].double(), q[3].double(), qd[3].double())
+    with torch.no_grad():
+        c.grid_k.add_(1.0)
+    after = c(z[3].double(), q[3].double(), qd[3].double())
+    w = c.backup_weight(z[3].double(), q[3].double(), qd[3].double())
+    torch.testing.assert_close(after - before, w.expand(3), rtol=1e-9, atol=1e-9)
+
+
+def test_grid_controller_validation_switch(arm):
+    mf, q, qd = arm
+    c = mf.controller(backup=PD(60.0, 6.0), z_grid=torch.linspace(0, 1, 51, dtype=D64))
+    z = torch.tensor(0.5, dtype=D64)
+    bad = q[0, 30].clone()
+    bad[1] = float("nan")
+    for state in ((bad, qd[0, 30]), (bad[None], qd[0, 30][None])):  # the NumPy step and the torch path
+        with pytest.raises(ValueError, match="NaN"):
+            c(z, *state)
+        with tp.validate_args(False):
+            assert bool(torch.isnan(c(z, *state)).all())  # not caught: the NaN propagates
+    with pytest.raises(ValueError, match="increasing"):
+        mf.controller(z_grid=torch.tensor([0.0, 0.5, 0.4], dtype=D64))
+
+
+def test_grid_controller_under_vmap_and_grad(arm, gen):
+    """With validation off the torch path runs under torch.func: vmap over states equals the batched
+    call, grad w.r.t. the state equals autograd."""
+    mf, _, _ = arm
+    c = mf.controller(backup=PD(60.0, 6.0), gravity=lambda q: 0.5 * q.sin(), z_grid=torch.linspace(0, 1, 101, dtype=D64))
+    z, q, qd = _states(mf, 16, gen)
+    with tp.validate_args(False):
+        torch.testing.assert_close(torch.func.vmap(c)(z, q, qd), c(z, q, qd), rtol=1e-13, atol=1e-12)
+        grad = torch.func.grad(lambda a: c(z[3], a, qd[3]).sum())(q[3])
+        jac = torch.func.jacrev(lambda a: c(z[3], a, qd[3]))(q[3])
+    a = q[3].clone().requires_grad_(True)
+    (ref,) = torch.autograd.grad(c(z[3], a, qd[3]).sum(), a)
+    torch.testing.assert_close(grad, ref)
+    torch.testing.assert_close(jac.sum(0), ref)
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+def test_grid_controller_compiles_fullgraph(arm, gen, fresh_dynamo, monkeypatch):
+    """With validation off torch.compile(fullgraph=True) traces one control step (and a batch) of the
+    controller with its backup-PD blend, without graph breaks; the compiled call equals the eager
+    torch path bitwise and the NumPy step up to rounding."""
+    mf, _, _ = arm
+    c = mf.controller(backup=PD(60.0, 6.0), gravity=lambda q: 0.5 * q.sin(), z_grid=torch.linspace(0, 1, 101, dtype=D64))
+    z, q, qd = _states(mf, 8, gen)
+    step = torch.compile(c, fullgraph=True, backend="eager")
+    with tp.validate_args(False):
+        got = [step(z[n], q[n], qd[n]) for n in range(8)]
+        batch = step(z, q, qd)
+        numpy_step = torch.stack([c(z[n], q[n], qd[n]) for n in range(8)])
+        monkeypatch.setattr(MF, "_NUMPY_STEP", False)
+        for n in range(8):
+            assert torch.equal(got[n], c(z[n], q[n], qd[n]))
+        assert torch.equal(batch, c(z, q, qd))
+    torch.testing.assert_close(torch.stack(got), numpy_step, rtol=1e-12, atol=1e-10)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import torchprim as tp
 from mujoco_scenes import TWO_LINK, two_link
 from torchprim.observer import (
     ModelMomentumObserver,
@@ -484,3 +485,113 @@ def test_extreme_but_valid_kalman_inputs_stay_finite():
     for q, r in ((1e308, 1.0), (0.0, 1e-300), (0.0, 1e300)):
         xs, Ps = kalman_smooth(z, q, r)
         assert bool(torch.isfinite(xs).all()) and bool(torch.isfinite(Ps).all()) and bool((Ps >= 0).all())
+
+
+# ---------------------------------------------------------------------------------------------- validation off, torch.compile
+
+
+class TorchTwoLink:
+    """:class:`TwoLink` written in torch ops (traceable by torch.compile), through the model interface."""
+
+    def __init__(self, with_ct=True):
+        self.a = TwoLink()
+        if not with_ct:
+            self.coriolis_transpose = self.gravity = None
+
+    def _consts(self):
+        a = self.a
+        lc1, lc2 = a.l1 / 2, a.l2 / 2
+        return lc1, lc2, a.m1 * a.l1**2 / 12, a.m2 * a.l2**2 / 12
+
+    def mass_matrix(self, q):
+        a, (lc1, lc2, I1, I2) = self.a, self._consts()
+        c2 = torch.cos(q[..., 1])
+        m11 = I1 + I2 + a.m1 * lc1**2 + a.m2 * (a.l1**2 + lc2**2 + 2 * a.l1 * lc2 * c2)
+        m12 = I2 + a.m2 * (lc2**2 + a.l1 * lc2 * c2)
+        return torch.stack([torch.stack([m11, m12], -1), torch.stack([m12, torch.full_like(m12, I2 + a.m2 * lc2**2)], -1)], -2)
+
+    def _h(self, q):
+        a, (_, lc2, _, _) = self.a, self._consts()
+        return -a.m2 * a.l1 * lc2 * torch.sin(q[..., 1])
+
+    def _grav(self, q):
+        a, (lc1, lc2, _, _) = self.a, self._consts()
+        c12 = torch.cos(q[..., 0] + q[..., 1])
+        return torch.stack([(a.m1 * lc1 + a.m2 * a.l1) * a.g * torch.cos(q[..., 0]) + a.m2 * lc2 * a.g * c12,
+                            a.m2 * lc2 * a.g * c12], -1)
+
+    def bias(self, q, qd):
+        h = self._h(q)
+        return torch.stack([h * (2 * qd[..., 0] * qd[..., 1] + qd[..., 1] ** 2), -h * qd[..., 0] ** 2], -1) + self._grav(q)
+
+    def _ct(self, q, qd):
+        return torch.stack([torch.zeros_like(qd[..., 0]), self._h(q) * (qd[..., 0] ** 2 + qd[..., 0] * qd[..., 1])], -1)
+
+
+def _torch_arm(with_ct):
+    arm = TorchTwoLink(with_ct)
+    if with_ct:
+        arm.gravity, arm.coriolis_transpose = arm._grav, arm._ct
+    return arm
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+@pytest.mark.parametrize("with_ct", [True, False])
+def test_observer_steps_compile_fullgraph_and_match_eager_and_the_numpy_model(with_ct):
+    gen = torch.Generator().manual_seed(5)
+    q0, qd0 = torch.tensor([0.3, -0.4], dtype=D64), torch.tensor([0.5, 0.2], dtype=D64)
+    states = [(q0 + 0.01 * k * qd0 + 0.001 * torch.randn(2, generator=gen, dtype=D64),
+               qd0 + 0.01 * torch.randn(2, generator=gen, dtype=D64), torch.randn(2, generator=gen, dtype=D64))
+              for k in range(1, 7)]
+    eager, comp = (ModelMomentumObserver(_torch_arm(with_ct), 20.0, 1e-3) for _ in range(2))
+    oracle = ModelMomentumObserver(TwoLinkCallables(TwoLink(), with_ct), 20.0, 1e-3)  # the NumPy closed form
+    for o in (eager, comp, oracle):
+        o.reset(q0, qd0)
+    plain = MomentumObserver(torch.tensor([20.0, 30.0], dtype=D64), 1e-3)
+    plain_c = MomentumObserver(torch.tensor([20.0, 30.0], dtype=D64), 1e-3)
+    plain.reset(torch.zeros(2, dtype=D64)), plain_c.reset(torch.zeros(2, dtype=D64))
+    torch._dynamo.reset()
+    try:
+        with tp.validate_args(False):
+            update = torch.compile(comp.update, fullgraph=True, backend="eager")  # a graph break would raise
+            step = torch.compile(plain_c.step, fullgraph=True, backend="eager")
+            for q, qd, tau_c in states:
+                r = update(q, qd, tau_c)
+                torch.testing.assert_close(r, eager.update(q, qd, tau_c), rtol=1e-12, atol=1e-12)
+                torch.testing.assert_close(r, oracle.update(q, qd, tau_c), rtol=1e-9, atol=1e-9)
+                torch.testing.assert_close(step(q, qd, tau_c), plain.step(q, qd, tau_c), rtol=1e-12, atol=0)
+    finally:
+        torch._dynamo.reset()
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+def test_contact_force_compiles_fullgraph_and_vmaps():
+    gen = torch.Generator().manual_seed(6)
+    r, J = torch.randn(4, 7, generator=gen, dtype=D64), torch.randn(4, 3, 7, generator=gen, dtype=D64)
+    torch._dynamo.reset()
+    try:
+        with tp.validate_args(False):
+            got = torch.compile(contact_force, fullgraph=True, backend="eager")(r, J)
+            mapped = torch.func.vmap(contact_force)(r, J)
+    finally:
+        torch._dynamo.reset()
+    ref = contact_force(r, J)
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(mapped, ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(torch.linalg.lstsq(J.transpose(-1, -2), r.unsqueeze(-1)).solution.squeeze(-1), ref,
+                               rtol=1e-8, atol=1e-8)  # J^T F = r in the least-squares sense
+
+
+def test_observer_value_checks_are_skipped_with_validation_off():
+    obs = MomentumObserver(10.0, 0.01)
+    obs.reset(torch.zeros(2, dtype=D64))
+    nan = torch.tensor([float("nan"), 0.0], dtype=D64)
+    with pytest.raises(ValueError, match="NaN"):
+        obs.step(nan, nan, nan)
+    with tp.validate_args(False):
+        assert bool(torch.isnan(obs.step(nan, torch.zeros(2, dtype=D64), torch.zeros(2, dtype=D64))[0]))
+        with pytest.raises(ValueError, match="must be < 2"):  # a Python-number gain is checked always
+            MomentumObserver(300.0, 0.01)
+        MomentumObserver(torch.tensor([300.0]), 0.01)  # a tensor gain's values are not
+        with pytest.raises(ValueError, match=r"p must be \(2,\)"):  # shapes are
+            obs.step(torch.zeros(3, dtype=D64), torch.zeros(2, dtype=D64), torch.zeros(2, dtype=D64))

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+import torchprim as tp
 from torchprim import phase
 
 D64 = torch.float64
@@ -125,3 +126,29 @@ BAD_PHASE = [
 def test_bad_inputs_raise_named_errors(call, exc, word):
     with pytest.raises(exc, match=word):
         call()
+
+
+def test_phases_under_vmap_and_grad_with_validation_off():
+    """A () tau / alpha per member: canonical_phase and linear_phase read no value on the host."""
+    t = torch.linspace(0, 1.5, 7, dtype=D64)
+    taus = torch.tensor([0.5, 1.0, 2.0], dtype=D64)
+    with tp.validate_args(False):
+        s = torch.func.vmap(lambda tau: phase.canonical_phase(t, tau, 3.0))(taus)
+        z = torch.func.vmap(lambda a: phase.linear_phase(t, a))(1.0 / taus)
+        ds = torch.func.grad(lambda tau: phase.canonical_phase(t, tau, 3.0).sum())(taus[1])
+    torch.testing.assert_close(s, torch.exp(-3.0 * t / taus[:, None]))  # the closed form
+    torch.testing.assert_close(z, (t / taus[:, None]).clamp(0, 1))
+    torch.testing.assert_close(ds, (3.0 * t / taus[1] ** 2 * torch.exp(-3.0 * t / taus[1])).sum())
+
+
+def test_validation_off_skips_tensor_value_checks_but_not_python_numbers():
+    t = torch.linspace(0, 1, 3, dtype=D64)
+    with pytest.raises(ValueError, match="tau must be finite"):
+        phase.canonical_phase(t, torch.tensor(-1.0, dtype=D64))
+    with tp.validate_args(False):
+        s = phase.canonical_phase(t, torch.tensor(-1.0, dtype=D64))  # not checked: a growing "phase"
+        torch.testing.assert_close(s, torch.exp(t))
+        with pytest.raises(ValueError, match="tau must be finite"):
+            phase.canonical_phase(t, -1.0)  # a Python number is checked always
+        with pytest.raises(ValueError, match="must broadcast"):
+            phase.linear_phase(t.expand(2, 3), torch.ones(3, dtype=D64))  # shapes are checked always

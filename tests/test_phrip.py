@@ -245,3 +245,27 @@ def test_batched_tau_with_v0_matches_single_calls(gen):
     # the goal override is where the continuation settles
     far, *_ = ip_post.generate(x0, goal, tau, 2000, DT, start=cur, v0=v0, rho_last=rho[:, -1])
     torch.testing.assert_close(far[:, -1], goal, atol=2e-3, rtol=0)
+
+
+def test_condition_without_host_reads_when_validation_is_off(gen):
+    """With validation off and a given phase, pHRIP conditioning (force only and force + trajectory)
+    reads no tensor on the host: it runs under torch.func.vmap and equals the batched call.  The value
+    checks (phase range, tau > 0, finite goal) are skipped then; the DTW phase stays host code."""
+    import torchprim as tp
+
+    traj, forces, _ = two_target(gen, B=12, T=60)
+    ph = PHRIP(2, 2, n_basis=8, force_samples=15, dtype=D64).fit(traj[2:], forces[2:], dt=DT)
+    k = 20
+    rho = (torch.arange(1, k + 1, dtype=D64) / 60).expand(2, k)
+    F, Y, goal = forces[:2, :k], traj[:2, :k], traj[2:4, -1]
+    with tp.validate_args(False):
+        vm = torch.func.vmap(lambda f, r: ph.condition(f, rho=r, noise=1e-2).mean)(F, rho)
+        vm_ft = torch.func.vmap(lambda f, r, y, g: ph.condition(f, rho=r, trajectory=y, dt=DT, goal=g, noise=1e-2).mean)(
+            F, rho, Y, goal)
+        out_of_range = ph.condition(F[0], rho=rho[0] + 2.0, noise=1e-2)  # not checked: a clamped force sample
+    torch.testing.assert_close(vm, ph.condition(F, rho=rho, noise=1e-2).mean, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(vm_ft, ph.condition(F, rho=rho, trajectory=Y, dt=DT, goal=goal, noise=1e-2).mean,
+                               rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out_of_range.mean, ph.condition(F[0], rho=torch.ones(k, dtype=D64), noise=1e-2).mean)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        ph.condition(F[0], rho=rho[0] + 2.0)

@@ -205,7 +205,8 @@ def test_gradcheck_condition_and_log_prob(gen):
     assert torch.autograd.gradcheck(logp, (mu, cov))
 
 
-@pytest.mark.parametrize("dofs, with_velocity, t_obs", [(None, False, 1), ([1], False, 3), ([1, 0], True, 2)])
+@pytest.mark.parametrize("dofs, with_velocity, t_obs", [(None, False, 1), ([1], False, 3), ([1, 0], True, 2),
+                                                       ([1, 0], False, 1), ([1], False, 1)])
 def test_conditioner_equals_condition_and_the_dense_oracle(fitted, gen, dofs, with_velocity, t_obs):
     """The per-step conditioner (no dense H, no new module) gives ProMP.condition's posterior,
     checked against the dense NumPy formula with an explicit H."""
@@ -444,3 +445,110 @@ def test_dtype_and_device_follow_the_inputs(device, gen):
     post = p.condition(torch.tensor([0.5]), torch.zeros(4, 1, 2), noise=1e-3)
     m = post.marginal(torch.linspace(0, 1, 6))
     assert m.mean.device.type == device and m.mean.dtype == D64 and m.batch_shape == (4, 6)
+
+
+# ---------------------------------------------------------------------------------------- torch.func (validation off)
+
+
+@pytest.fixture
+def no_validation():
+    with tp.validate_args(False):
+        yield
+
+
+def test_vmap_condition_over_observations_and_phases(fitted, gen, no_validation):
+    p, *_ = fitted
+    z1 = torch.tensor([0.3, 0.7], dtype=D64)
+    ys = torch.randn(5, 2, 2, generator=gen, dtype=D64)
+    batched = p.condition(z1, ys, noise=1e-3)
+    mean, tril = torch.func.vmap(lambda y: (lambda q: (q.mean, q.scale_tril))(p.condition(z1, y, noise=1e-3)))(ys)
+    torch.testing.assert_close(mean, batched.mean, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(tril, batched.scale_tril.expand(tril.shape), rtol=1e-10, atol=1e-12)  # shared when batched
+    zs = torch.rand(5, 2, generator=gen, dtype=D64)
+    v = torch.func.vmap(lambda z: p.condition(z, ys[0], noise=1e-3, dofs=[0, 1]).mean)(zs)
+    torch.testing.assert_close(v, p.condition(zs, ys[0], noise=1e-3).mean, rtol=1e-10, atol=1e-12)
+    # velocities and a subset of DoFs
+    yv = torch.randn(5, 1, 2, generator=gen, dtype=D64)
+    v = torch.func.vmap(lambda y: p.condition(z1[:1], y, dofs=[1], with_velocity=True, phase_speed=2.0).mean)(yv)
+    torch.testing.assert_close(v, p.condition(z1[:1], yv, dofs=[1], with_velocity=True, phase_speed=2.0).mean,
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_vmap_marginal_and_mean_trajectory(fitted, gen, no_validation):
+    p, *_ = fitted
+    zs = torch.rand(4, 6, generator=gen, dtype=D64)
+    m = torch.func.vmap(lambda z: (lambda d: (d.mean, d.covariance_matrix))(p.marginal(z, with_velocity=True)))(zs)
+    ref = p.marginal(zs, with_velocity=True)
+    torch.testing.assert_close(m[0], ref.mean)
+    torch.testing.assert_close(m[1], ref.covariance_matrix)
+    torch.testing.assert_close(torch.func.vmap(p.mean_trajectory)(zs), p.mean_trajectory(zs))
+    z = torch.linspace(0, 1, 9, dtype=D64)
+    W = torch.randn(4, p.n_weights, generator=gen, dtype=D64)
+    torch.testing.assert_close(torch.func.vmap(lambda w: p.mean_trajectory(z, weights=w))(W), p.mean_trajectory(z, weights=W))
+    torch.testing.assert_close(torch.func.vmap(lambda w: p(z, weights=w))(W), p(z, weights=W))
+    lp = torch.func.vmap(lambda w: p.log_prob(p.mean_trajectory(z), z, weights=(w, p.scale_tril)))(W)
+    torch.testing.assert_close(lp, p.log_prob(p.mean_trajectory(z), z, weights=(W, p.scale_tril)))
+
+
+def test_grad_and_jacrev_through_condition_and_log_prob(fitted, gen, no_validation):
+    p, Y, *_ = fitted
+    z1 = torch.tensor([0.4], dtype=D64)
+    y = torch.randn(1, 2, generator=gen, dtype=D64)
+    J = torch.func.jacrev(lambda v: p.condition(z1, v, noise=1e-3).mean)(y)
+    yr = y.clone().requires_grad_(True)
+    rows = [torch.autograd.grad(p.condition(z1, yr, noise=1e-3).mean[i], yr)[0] for i in range(p.n_weights)]
+    torch.testing.assert_close(J, torch.stack(rows))
+    z = torch.linspace(0, 1, Y.shape[1], dtype=D64)
+    g = torch.func.grad(lambda w: p.log_prob(Y[0], z, weights=(w, p.scale_tril)))(p.mean)
+    w = p.mean.clone().requires_grad_(True)
+    torch.testing.assert_close(g, torch.autograd.grad(p.log_prob(Y[0], z, weights=(w, p.scale_tril)), w)[0])
+
+
+# ---------------------------------------------------------------------------------------- torch.compile (validation off)
+
+needs_dynamo = pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+
+
+@pytest.fixture
+def dynamo_reset():
+    torch._dynamo.reset()
+    yield
+    torch._dynamo.reset()
+
+
+@needs_dynamo
+@pytest.mark.parametrize("case", ["one_via_point", "two_via_points", "dof_subset", "velocity", "batched_y"])
+def test_conditioner_compiles_fullgraph(fitted, gen, case, no_validation, dynamo_reset):
+    p, *_ = fitted
+    dofs, with_velocity, t, batch = {"one_via_point": (None, False, 1, ()), "two_via_points": (None, False, 2, ()),
+                                     "dof_subset": ([1], False, 1, ()), "velocity": ([0, 1], True, 1, ()),
+                                     "batched_y": (None, False, 1, (3,))}[case]
+    cond = p.conditioner(dofs, noise=1e-3, with_velocity=with_velocity)
+    c = cond.n_channels
+    z = torch.linspace(0.2, 0.8, t, dtype=D64)
+    y = torch.randn(batch + (t, c), generator=gen, dtype=D64)
+    compiled = torch.compile(cond, fullgraph=True, backend="eager")
+    mean, cov = compiled(z, y)
+    ref_mean, ref_cov = cond(z, y)
+    torch.testing.assert_close(mean, ref_mean, rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(cov, ref_cov, rtol=1e-12, atol=1e-13)
+    post = p.condition(z, y, noise=1e-3, dofs=dofs, with_velocity=with_velocity)  # and the module-building path
+    torch.testing.assert_close(mean, post.mean, rtol=1e-9, atol=1e-11)
+    y2 = torch.randn(batch + (t, c), generator=gen, dtype=D64)  # a second step reuses the graph
+    torch.testing.assert_close(compiled(z * 0.9, y2)[0], cond(z * 0.9, y2)[0], rtol=1e-12, atol=1e-13)
+
+
+@needs_dynamo
+def test_condition_and_readouts_compile_fullgraph(fitted, gen, no_validation, dynamo_reset):
+    p, Y, *_ = fitted
+    z1 = torch.tensor([0.3, 0.6], dtype=D64)
+    zz = torch.linspace(0, 1, Y.shape[1], dtype=D64)
+
+    def step(y):
+        post = p.condition(z1, y, noise=1e-3)
+        return post.mean, post.marginal(zz[::6]).covariance_matrix, p.log_prob(Y[0], zz), p.mean_trajectory(zz)
+
+    y = torch.randn(2, 2, generator=gen, dtype=D64)
+    got = torch.compile(step, fullgraph=True, backend="eager")(y)
+    for a, b in zip(got, step(y)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

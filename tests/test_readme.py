@@ -25,3 +25,15 @@ def test_own_demonstrations_example_runs(tmp_path, monkeypatch):
     torch.testing.assert_close(got, truth, atol=1e-3, rtol=0)  # the README says [0.0908, 0.5000, 0.9092]
     assert len(ns["demos"]) == 5 and ns["demos"].channels == ("x", "y")
     assert abs(float(ns["dmp"].tau) - 2.0) < 1e-9
+
+
+def test_learning_example_runs_and_learns():
+    # the "Learnable models" block: a network's context-dependent weight distribution,
+    # started at the prior, lowers the trajectory NLL below the prior's; the learnable prior has parameters
+    ns = {}
+    exec(compile(_block("**Learnable models.**"), "README.md", "exec"), ns)
+    assert float(ns["loss"].detach()) < float(ns["prior_nll"])
+    names = [k for k, _ in ns["promp"].named_parameters()]
+    assert names == ["mean", "parametrizations.scale_tril.original"]
+    import torchprim as tp
+    assert tp.get_validate_args()  # the block restored the switch

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+import torchprim as tp
 from torchprim.stiffness import (
     _solve_torch,
     attractor,
@@ -339,3 +340,67 @@ BAD_STIFFNESS = [
 def test_bad_inputs_raise_named_errors(call, exc, word):
     with pytest.raises(exc, match=word):
         call()
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation off: torch.func over the torch solver and the projection
+# ----------------------------------------------------------------------------------------------
+
+
+def binding_problem(gen, n=120):
+    """Two components whose unconstrained minimiser is indefinite (the barrier method runs) over the
+    same positions, and a third dataset-sized copy for vmap over datasets."""
+    K_act = torch.tensor([[50.0, 0.0, 0.0], [0.0, -10.0, 0.0], [0.0, 0.0, 5.0]], dtype=D64)
+    K_ok = torch.tensor([[40.0, 5.0, 0.0], [5.0, 10.0, 0.0], [0.0, 0.0, 3.0]], dtype=D64)
+    x, xd, xdd, f, y1, Kv = spring_data(K_act, gen, n=n)
+    y2 = spring_data(K_ok, gen, n=n)[4] + 0.05 * torch.randn(n, 3, generator=gen, dtype=D64)
+    resp = torch.rand(2, n, generator=gen, dtype=D64) + 0.05
+    return x, xd, xdd, f, torch.stack([y1, y2]), resp, Kv
+
+
+def test_vmap_torch_solver_over_components_and_datasets(gen, one_thread):
+    x, xd, xdd, f, att, resp, Kv = binding_problem(gen)
+    validated = estimate_stiffness(x, xd, xdd, f, att, resp, Kv, solver="torch")
+    with tp.validate_args(False):
+        batched = estimate_stiffness(x, xd, xdd, f, att, resp, Kv, solver="torch")
+        per_component = torch.func.vmap(
+            lambda a, g: estimate_stiffness(x, xd, xdd, f, a[None], g[None], Kv, solver="torch")[0])(att, resp)
+        torch.testing.assert_close(per_component, batched)
+        # two datasets (the second one rescaled, so its stiffness is the same) against a loop
+        xs = torch.stack([x, 2.0 * x])
+        data = [torch.stack([t, 2.0 * t]) for t in (xd, xdd, f)]
+        over_data = torch.func.vmap(lambda a, b, c, d, e: estimate_stiffness(a, b, c, d, e, resp, Kv, solver="torch"))(
+            xs, *data, torch.stack([att, 2.0 * att]))
+        for i in range(2):
+            loop = estimate_stiffness(xs[i], data[0][i], data[1][i], data[2][i], att * (1.0 + i), resp, Kv, solver="torch")
+            torch.testing.assert_close(over_data[i], loop)
+    # the fixed-budget barrier method gives the validated (early-exit) answer
+    torch.testing.assert_close(batched, validated, rtol=1e-9, atol=1e-9 * float(validated.abs().max()))
+    assert float(torch.linalg.eigvalsh(batched).min()) >= 0
+
+
+def test_project_psd_under_torch_func(gen):
+    S = torch.randn(4, 3, 3, generator=gen, dtype=D64)
+    S = S + S.mT
+    W = torch.randn(3, 3, generator=gen, dtype=D64)
+    ref = S[0].clone().requires_grad_(True)
+    (project_psd(ref) * W).sum().backward()
+    with tp.validate_args(False):  # (the finiteness check of S is a host sync)
+        torch.testing.assert_close(torch.func.vmap(project_psd)(S), project_psd(S))
+        g = torch.func.grad(lambda s: (project_psd(s) * W).sum())(S[0])  # the Function has setup_context
+        J = torch.func.vmap(torch.func.jacrev(project_psd))(S[:2])  # the generated vmap rule, through the backward
+    torch.testing.assert_close(g, ref.grad)
+    torch.testing.assert_close(J[1], torch.autograd.functional.jacobian(project_psd, S[1]))
+
+
+def test_stiffness_value_checks_run_only_while_validating(gen):
+    K = torch.tensor([[40.0, 5.0], [5.0, 20.0]], dtype=D64)
+    x, xd, xdd, f, y, Kv = spring_data(K, gen, n=30)
+    with tp.validate_args(False):
+        blend_stiffness(torch.tensor([-1.0, 2.0], dtype=D64), K.expand(2, 2, 2))  # not checked
+        attractor(x, xd, xdd, f, -K, Kv)  # not PD: a meaningless attractor, no error
+        with pytest.raises(ValueError, match="shape of x"):  # shapes are always checked
+            attractor(x, xd[:1], xdd, f, K, Kv)
+        torch.testing.assert_close(attractor(x, xd, xdd, f, K, Kv), attractor(x, xd, xdd, f, K, Kv))
+    with pytest.raises(ValueError, match=">= 0"):
+        blend_stiffness(torch.tensor([-1.0, 2.0], dtype=D64), K.expand(2, 2, 2))

@@ -8,6 +8,7 @@ import torch
 from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
+import torchprim as tp
 from torchprim.mixture import time_bins
 from torchprim.tpgmm import TPGMM, check_frames, frame_data_covariance, frames_from_poses, to_frames
 
@@ -309,3 +310,57 @@ def test_bad_calls_raise_clear_errors(name):
     m, x = _model()
     with pytest.raises(exc, match=match):
         call(m, x)
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation off: the per-step frames -> mixture -> GMR with stiffness, under vmap and compile
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """A TP-GMM over [t, x, y] in 3 frames, the demos' frames and a stiffness per component; one
+    thread (small batched factorisations are ~10x slower on two contended threads)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    _, X, A, b, *_ = demos(B=4, T=30)
+    Xf = X.reshape(-1, 3, 3)
+    m = TPGMM(3, 3, 3, dtype=D64).fit(Xf, init_labels=time_bins(Xf[:, 0, 0], 3), warn_not_converged=False)
+    stiff = torch.diag_embed(torch.tensor([[100.0, 50.0], [20.0, 80.0], [10.0, 10.0]], dtype=D64))  # (K, 2, 2)
+    yield m, A, b, stiff
+    torch.set_num_threads(n)
+
+
+def test_in_frames_under_vmap_equals_time_varying_frames(fitted):
+    m, A, b, _ = fitted
+    q = torch.linspace(0, 1, 5, dtype=D64)[:, None]
+    with tp.validate_args(False):
+        mu, cov = m.in_frames(A, b).regress(q.expand(4, 5, 1), [0])  # frames batched (4,) in one call
+        vmu, vcov = torch.func.vmap(lambda a, c: m.in_frames(a, c).regress(q, [0]))(A, b)
+        # value checks of the frames are skipped: a singular A is not refused
+        check_frames(torch.zeros(1, 3, 3, dtype=D64), torch.zeros(1, 3, dtype=D64))
+    torch.testing.assert_close(vmu, mu)
+    torch.testing.assert_close(vcov, cov)
+    with pytest.raises(ValueError, match="invertible"):
+        check_frames(torch.zeros(1, 3, 3, dtype=D64), torch.zeros(1, 3, dtype=D64))
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+def test_compile_frames_to_gmr_with_stiffness_fullgraph(fitted):
+    """The per-step call of a TP-GMM controller whose frames move (paper 003's assembly): new frames,
+    the product mixture, GMR and the blended stiffness in one graph."""
+    m, A, b, stiff = fitted
+    torch._dynamo.reset()
+
+    def step(a, c, t):
+        return m.in_frames(a, c).regressor([0], stiffness=stiff).regress_with_stiffness(t)
+
+    t = torch.tensor([[0.3]], dtype=D64)
+    try:
+        with tp.validate_args(False):
+            compiled = torch.compile(step, fullgraph=True, backend="eager")
+            for i in (0, 1):  # other frames, the same graph
+                for x, y in zip(compiled(A[i], b[i], t), step(A[i], b[i], t)):
+                    torch.testing.assert_close(x, y)
+    finally:
+        torch._dynamo.reset()

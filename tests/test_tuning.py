@@ -299,3 +299,56 @@ def test_reference_protocol_takes_goal_phase_and_length_from_the_demonstration()
     assert float((x_ref[-1] - own).norm()) < float((x_pri[-1] - own).norm())
     with pytest.raises(ValueError, match="protocol"):
         tuning.PHRIPTauTuner(ph, DT, protocol="oracle")
+
+
+def test_the_tuner_trains_a_parametrised_copy_and_copies_nothing_into_buffers():
+    """The tuned tensors of ``tuner.model`` are constrained by torch.nn.utils.parametrize (the raw values
+    are the optimiser's parameters); an optimiser step changes the model at once, nothing is settled into
+    buffers, and to_dmp() / dmp / pickle hand back plain DMPs with the same values."""
+    import copy
+    import pickle
+
+    from torch.nn.utils import parametrize
+
+    demos, goals, hidden = hidden_demos(n=3)
+    start = tp.DMP(2, 12, alpha=80.0, beta=2 * 80**0.5, dtype=D64, learnable=("alpha_s",))
+    with torch.no_grad():
+        start.weights.copy_(hidden.weights)
+    tuner = tuning.DMPTuner(start, tune=("alpha", "tau", "width"), critical_damping=True, tau=0.9, dt=DT)
+    m = tuner.model
+    for owner, name in ((m, "alpha"), (m, "tau"), (m.basis, "width"), (m, "beta")):
+        assert parametrize.is_parametrized(owner, name)
+    assert tuner.raw["alpha"] is m.parametrizations.alpha.original  # one parameter, two names
+    untouched = {n: b for n, b in m.named_buffers() if n in ("x0", "goal", "weights", "basis.centers")}
+    opt = torch.optim.SGD(tuner.raw.parameters(), lr=1e-3)
+    before = float(tuner.loss(demos, goals).detach())
+    for _ in range(3):
+        opt.zero_grad()
+        tuner.loss(demos, goals).backward()
+        opt.step()
+    v = {k: t.detach() for k, t in tuner.values().items()}
+    with torch.no_grad():
+        assert float(v["alpha"]) != 80.0 and float(tuner.loss(demos, goals)) < before
+    torch.testing.assert_close(m.alpha, 1e-3 + torch.exp(tuner.raw["alpha"]))  # read through the parametrisation
+    torch.testing.assert_close(v["beta"], 2 * torch.sqrt(v["alpha"]), rtol=1e-14, atol=0)  # the tie follows
+    assert all(b is dict(m.named_buffers())[n] for n, b in untouched.items())  # the same tensors, never replaced
+    plain = tuner.to_dmp()
+    assert type(plain) is tp.DMP and not parametrize.is_parametrized(plain)
+    assert isinstance(plain.alpha_s, torch.nn.Parameter) and plain.alpha_s.requires_grad  # learnable, as given
+    assert {n for n, _ in plain.named_buffers()} == {n for n, _ in start.named_buffers()}
+    for name in ("alpha", "beta", "tau"):
+        torch.testing.assert_close(getattr(plain, name), v[name])
+    torch.testing.assert_close(plain.basis.width, v["width"])
+    x_plain, _, _ = plain.rollout(demos[:, 0], goals, steps=demos.shape[1], dt=DT)
+    torch.testing.assert_close(x_plain, tuner(demos[:, 0], goals, demos.shape[1]).detach(), rtol=1e-13, atol=1e-13)
+    for again in (copy.deepcopy(tuner), pickle.loads(pickle.dumps(tuner))):  # parametrised modules do not pickle
+        assert again.tuned() == tuner.tuned()
+        assert again.raw["alpha"] is again.model.parametrizations.alpha.original
+        with torch.no_grad():
+            torch.testing.assert_close(again.loss(demos, goals), tuner.loss(demos, goals), rtol=0, atol=0)
+    assert parametrize.is_parametrized(tuner.model, "alpha")  # still usable after the copies
+    d = tp.DMP(2, 12, dtype=D64, learnable=("alpha",))
+    param = d.alpha
+    tuning.apply_tuned(d, {"alpha": 77.0, "width": plain.basis.width.tolist()})  # load_state_dict: in place
+    assert d.alpha is param and float(d.alpha.detach()) == 77.0
+    torch.testing.assert_close(d.basis.width, plain.basis.width)

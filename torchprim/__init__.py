@@ -8,6 +8,7 @@ import importlib as _importlib
 
 from . import data, gaussian
 from ._validation import get_validate_args, set_validate_args, validate_args
+from ._learnable import LowerCholesky, Simplex, is_learnable, make_fixed, make_learnable
 from .data import Demonstrations
 from .basis import GaussianBasis
 from .gaussian import (
@@ -43,6 +44,12 @@ __all__ = [
     "set_validate_args",
     "get_validate_args",
     "validate_args",
+    # learnable state (torchprim._learnable): parametrizations and the switch of any model's tensors
+    "LowerCholesky",
+    "Simplex",
+    "make_learnable",
+    "make_fixed",
+    "is_learnable",
     # Gaussian algebra (torchprim.gaussian)
     "gaussian",
     "NumericalWarning",

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from . import gaussian as G
-from ._checks import as_real
+from ._checks import as_real, validating
 
 __all__ = ["GaussianBasis"]
 
@@ -40,6 +40,9 @@ class GaussianBasis(nn.Module):
             ``s``, see :func:`torchprim.dmp.canonical_basis`); ``margin`` is then ignored.
         learnable: names among ``("centers", "width")`` to hold as ``nn.Parameter`` (declared here,
             at construction); the others are buffers.  Both are differentiable either way.
+
+    The NaN check of the phases (and of tensor ``centers`` / ``width`` here) runs only while validation
+    is on (:func:`torchprim.set_validate_args`): with it off, evaluating the basis makes no host sync.
     """
 
     def __init__(
@@ -62,15 +65,16 @@ class GaussianBasis(nn.Module):
             centers = torch.linspace(-margin, 1.0 + margin, n_basis, dtype=dtype)  # (N,)
         else:
             centers = torch.as_tensor(centers, dtype=dtype)
-            if centers.shape != (n_basis,) or not bool(torch.isfinite(centers).all()):
+            if centers.shape != (n_basis,) or (validating() and not bool(torch.isfinite(centers).all())):
                 raise ValueError(f"centers must be {n_basis} finite values; given shape {tuple(centers.shape)}")
         if width is None:
             spacing = (1.0 + 2.0 * margin) / (n_basis - 1) if n_basis > 1 else 1.0
             width = spacing**2
+        number = not torch.is_tensor(width)  # a Python number is checked always, a tensor's values while validating
         width = torch.as_tensor(width, dtype=dtype)
         if width.dim() > 1 or (width.dim() == 1 and width.shape[0] != n_basis):
             raise ValueError(f"width must be a float or ({n_basis},); given shape {tuple(width.shape)}")
-        if not bool((width > 0).all()) or not bool(torch.isfinite(width).all()):
+        if (number or validating()) and (not bool((width > 0).all()) or not bool(torch.isfinite(width).all())):
             raise ValueError(f"width must be finite and > 0; given {width.tolist()}")
         self.n_basis = n_basis
         self.normalized = normalized
@@ -90,7 +94,7 @@ class GaussianBasis(nn.Module):
     def _log_terms(self, z: Tensor):
         """``log b (..., T, N)``, ``z - c (..., T, N)`` and the widths ``h``."""
         z = as_real(z, "phase z") if torch.is_tensor(z) and z.is_floating_point() else as_real(z, "phase z", like=self.centers)
-        if not bool(torch.isfinite(z).all()):
+        if validating() and not bool(torch.isfinite(z).all()):  # a value check (host sync): see torchprim._validation
             raise ValueError("phase z contains NaN or inf")
         h = self.width.to(z)
         diff = z.unsqueeze(-1) - self.centers.to(z)  # (..., T, N)

@@ -1,6 +1,10 @@
 """Controllers: joint PD with gravity compensation, Cartesian impedance, hybrid force/motion.
 
 All are plain torch functions of their inputs, batched over leading dims, and differentiable.
+The NaN / inf / sign checks of tensor inputs run only while validation is on
+(:func:`torchprim.set_validate_args`); with it off a step makes no host sync and no data-dependent
+branch (the hybrid controller's saturation is a ``torch.where``), so ``torch.compile(fullgraph=True)``
+traces :meth:`PD.__call__`, :meth:`CartesianImpedance.torque` and :meth:`HybridForceMotion.step` whole.
 
 * :class:`PD`: ``tau = K_p (q_d - q) + K_d (qd_d - qd) + g(q)`` -- the position controller of
   paper 002 (Baxter's position mode) and the backup controller of paper 000.
@@ -21,15 +25,24 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from ._checks import as_real, check_dtype, describe, positive_int, real_number
+from ._checks import as_real, check_dtype, describe, positive_int, real_number, validating
+from ._checks import broadcast_shapes as _broadcast_shapes  # torch's costs ~8 us a call
 
 __all__ = ["PD", "CartesianImpedance", "HybridForceMotion", "selection_matrix"]
 
 
+def _project(S: Tensor, v: Tensor) -> Tensor:
+    """``S v`` for ``S (D, D)`` and ``v (..., D)`` in one kernel (``mv`` for one vector, else ``v S^T``),
+    instead of unsqueeze / matmul / squeeze: a control step is a few dozen such tiny ops."""
+    return torch.mv(S, v) if v.dim() == 1 else v @ S.mT
+
+
 def _gain(g, name: str, like: Optional[Tensor] = None) -> Tensor:
-    """A gain tensor: scalar, ``(n,)`` (diagonal) or ``(..., n, n)``; finite, non-negative unless a full matrix."""
+    """A gain tensor: scalar, ``(n,)`` (diagonal) or ``(..., n, n)``; finite, non-negative unless a full
+    matrix (checked always for a Python number, while validating for a tensor)."""
+    number = isinstance(g, numbers.Real) and not isinstance(g, bool)
     t = as_real(g, name, like=like) if like is not None else as_real(g, name)
-    if not bool(torch.isfinite(t).all()) or (t.dim() < 2 and bool((t < 0).any())):
+    if (number or validating()) and (not bool(torch.isfinite(t).all()) or (t.dim() < 2 and bool((t < 0).any()))):
         raise ValueError(f"{name} must be finite and >= 0; given {t.tolist() if t.numel() < 10 else tuple(t.shape)}")
     return t
 
@@ -41,7 +54,7 @@ def _apply_gain(K: Tensor, e: Tensor, name: str) -> Tensor:
         if K.shape[-2:] != (n, n):
             raise ValueError(f"{name} must be ({n}, {n}) to act on (..., {n}); given {tuple(K.shape)}")
         try:
-            torch.broadcast_shapes(K.shape[:-2], e.shape[:-1])
+            _broadcast_shapes(K.shape[:-2], e.shape[:-1])
         except RuntimeError:
             raise ValueError(f"the batch dims of {name} {tuple(K.shape[:-2])} do not broadcast against those of the "
                              f"state {tuple(e.shape[:-1])}") from None
@@ -64,11 +77,11 @@ def _vectors(n: Optional[int], like: Optional[Tensor] = None, **named) -> list:
             n = t.shape[-1]
         if t.dim() < 1 or t.shape[-1] != n:
             raise ValueError(f"{name} must be (..., {n}); given {tuple(t.shape)}")
-        if not bool(torch.isfinite(t).all()):
+        if validating() and not bool(torch.isfinite(t).all()):  # a value check (host sync)
             raise ValueError(f"{name} contains NaN or inf")
         out.append(t)
     try:
-        torch.broadcast_shapes(*[t.shape for t in out])
+        _broadcast_shapes(*[t.shape for t in out])
     except RuntimeError:
         raise ValueError(f"batch dims of {list(named)} do not broadcast: {[tuple(t.shape) for t in out]}") from None
     return out
@@ -124,9 +137,9 @@ class CartesianImpedance:
             named["f_ff"] = f_ff
         vals = dict(zip(named, _vectors(None, **named)))
         x = vals["x"]
-        xd_des = vals.get("xd_des", torch.zeros_like(x))
+        e_d = -vals["xd"] if xd_des is None else vals["xd_des"] - vals["xd"]  # xd_des = 0 by default
         K = self.stiffness.to(x) if stiffness is None else _gain(stiffness, "stiffness", x)
-        F = _apply_gain(K, vals["x_des"] - x, "stiffness") + _apply_gain(self.damping.to(x), xd_des - vals["xd"], "damping")
+        F = _apply_gain(K, vals["x_des"] - x, "stiffness") + _apply_gain(self.damping.to(x), e_d, "damping")
         if f_ff is not None:
             F = F + vals["f_ff"]
         return F
@@ -137,14 +150,14 @@ class CartesianImpedance:
         J = as_real(jacobian, "jacobian", like=F)
         if J.dim() < 2 or J.shape[-2] != F.shape[-1] or J.shape[-1] < 1:
             raise ValueError(f"jacobian must be (..., {F.shape[-1]}, n) with n >= 1; given {tuple(J.shape)}")
-        if not bool(torch.isfinite(J).all()):
+        if validating() and not bool(torch.isfinite(J).all()):
             raise ValueError("jacobian contains NaN or inf")
         shapes = [J.shape[:-2], F.shape[:-1]]
         if gravity is not None:
             g = _vectors(J.shape[-1], F, gravity=gravity)[0]
             shapes.append(g.shape[:-1])
         try:
-            torch.broadcast_shapes(*shapes)
+            _broadcast_shapes(*shapes)
         except RuntimeError:
             raise ValueError(f"batch dims of jacobian {tuple(J.shape[:-2])}, the state {tuple(F.shape[:-1])}"
                              + (f" and gravity {tuple(g.shape[:-1])}" if gravity is not None else "") + " do not broadcast") from None
@@ -163,7 +176,7 @@ def selection_matrix(direction, dim: int = 3) -> Tensor:
     """
     dim = positive_int(dim, "dim")
     n = as_real(direction, "direction")
-    if n.shape != (dim,) or not bool(torch.isfinite(n).all()) or not bool((n != 0).any()):
+    if n.shape != (dim,) or (validating() and (not bool(torch.isfinite(n).all()) or not bool((n != 0).any()))):
         raise ValueError(f"direction must be a finite, non-zero ({dim},) vector; given {n.tolist() if n.numel() < 10 else tuple(n.shape)}")
     n = n / n.abs().max()  # first to unit max-norm: the 2-norm of 1e200 entries would overflow
     n = n / n.norm()
@@ -205,7 +218,7 @@ class HybridForceMotion:
 
     def __init__(self, selection, kp, ki, dt: float, damping: float = 0.0, max_offset: Optional[float] = None) -> None:
         S = as_real(selection, "selection")
-        if S.dim() != 2 or S.shape[0] != S.shape[1] or S.shape[0] < 1 or not bool(torch.isfinite(S).all()):
+        if S.dim() != 2 or S.shape[0] != S.shape[1] or S.shape[0] < 1 or (validating() and not bool(torch.isfinite(S).all())):
             raise ValueError(f"selection must be a finite square (D, D) matrix with D >= 1; given {tuple(S.shape)}")
         dt = real_number(dt, "dt", positive=True)
         damping = real_number(damping, "damping", nonnegative=True)
@@ -240,7 +253,7 @@ class HybridForceMotion:
         floating = torch.is_tensor(x_ref) and check_dtype(x_ref, "x_ref").is_floating_point()
         like = x_ref if floating else self.S  # dtype follows the reference
         x_ref, f_des, f_meas = _vectors(d, like, x_ref=x_ref, f_des=f_des, f_meas=f_meas)
-        batch = torch.broadcast_shapes(x_ref.shape[:-1], f_des.shape[:-1], f_meas.shape[:-1])
+        batch = _broadcast_shapes(x_ref.shape[:-1], f_des.shape[:-1], f_meas.shape[:-1])
         if self.integral is None or self.integral.dtype != x_ref.dtype:
             if self.integral is not None and tuple(batch) != self._batch:
                 raise ValueError(f"batch dims {tuple(batch)} differ from the controller state's {self._batch}; call reset()")
@@ -251,20 +264,24 @@ class HybridForceMotion:
                 self.integral, self.offset, self.offset_rate = (t.to(x_ref) for t in (self.integral, self.offset, self.offset_rate))
         elif tuple(batch) != self._batch:
             raise ValueError(f"batch dims {tuple(batch)} differ from the controller state's {self._batch}; call reset()")
-        e = (self.S @ (f_des - f_meas).unsqueeze(-1)).squeeze(-1)  # force error along S
-        integral = self.integral + e * self.dt
-        u = self.kp * e + self.ki * integral  # PI output: an acceleration of the offset
-        rate = self.offset_rate + (u - self.damping * self.offset_rate) * self.dt  # first integration
-        offset = self.offset + rate * self.dt  # second integration: a position
-        if self.max_offset is not None:
-            Sx = (self.S @ offset.unsqueeze(-1)).squeeze(-1)
-            norm = Sx.norm(dim=-1, keepdim=True)  # the offset along S (not per world axis)
+        # fused forms (add / sub with alpha, addcmul) of the same updates: each op of a ~40 us step counts
+        S, dt = self.S, self.dt
+        e = _project(S, f_des - f_meas)  # force error along S
+        integral = torch.add(self.integral, e, alpha=dt)
+        u = torch.addcmul(self.kp * e, self.ki, integral)  # PI output k_p e + k_i int e: an acceleration of the offset
+        acc = u if self.damping == 0.0 else torch.sub(u, self.offset_rate, alpha=self.damping)  # u - c dx'
+        rate = torch.add(self.offset_rate, acc, alpha=dt)  # first integration
+        offset = torch.add(self.offset, rate, alpha=dt)  # second integration: a position
+        if self.max_offset is not None:  # branch-free saturation (torch.where): no host sync, one compiled graph
+            norm = torch.linalg.vector_norm(_project(S, offset), dim=-1, keepdim=True)  # the offset along S (not per world axis)
             saturated = norm > self.max_offset
-            offset = torch.where(saturated, offset * (self.max_offset / norm.clamp_min(1e-300)), offset)
-            rate = torch.where(saturated, torch.zeros_like(rate), rate)
+            # clamp_min: no 0 * inf in the gradient of the branch where does not take; torch.div(number, t)
+            # is one kernel where `number / t` is two (reciprocal, mul)
+            offset = torch.where(saturated, offset * torch.div(self.max_offset, norm.clamp_min(1e-300)), offset)
+            rate = torch.where(saturated, 0.0, rate)
             integral = torch.where(saturated, self.integral, integral)  # conditional integration: no wind-up
-        out = x_ref + (self.S @ offset.unsqueeze(-1)).squeeze(-1)
-        if not bool(torch.isfinite(out).all()):  # state left as it was: the caller can reset and retune
+        out = x_ref + _project(S, offset)
+        if validating() and not bool(torch.isfinite(out).all()):  # state left as it was: the caller can reset and retune
             raise ValueError(f"the force loop overflowed {out.dtype} (offset not finite): kp, ki or the force error are "
                              f"beyond what dt = {self.dt:g} can integrate; reduce the gains or set max_offset")
         self.integral, self.offset_rate, self.offset = integral, rate, offset

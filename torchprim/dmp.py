@@ -24,14 +24,16 @@ DMP on one canonical system with one ``tau`` so they stay synchronised (paper 00
 from __future__ import annotations
 
 import math
+import numbers
 from typing import List, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
 
 from . import gaussian as G
-from ._checks import as_real, check_finite, positive_int, real_number
+from ._checks import as_real, check_dtype, check_finite, describe, positive_int, real_number, validating
 from .basis import GaussianBasis
+from ._checks import broadcast_shapes as _broadcast_shapes  # torch's costs ~8 us a call: a rollout makes up to five
 from .data.demonstrations import check_times, check_timing, unpack, unpack_groups
 from .phase import canonical_phase
 
@@ -75,10 +77,37 @@ def _amplitude(goal: Tensor, x0: Tensor) -> Tensor:
     return torch.where(amp.abs() > 1e-10, amp, torch.ones_like(amp))
 
 
+def _is_number(x) -> bool:
+    """A real Python / NumPy scalar (not a bool): its value is on the host already, so it is checked always."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
 def _positive(x, name: str, like: Tensor) -> Tensor:
+    """``x`` as a tensor of ``like``'s dtype and device, finite and ``> 0``: a Python number is checked
+    always (no sync), a tensor's values only while validation is on (they stay on the device and flow
+    through ``torch.func`` transforms: a ``tau`` per batch member under ``vmap``)."""
+    if _is_number(x):
+        v = float(x)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be finite and > 0; given {v}")
+        return torch.tensor(v, dtype=like.dtype, device=like.device)
     t = as_real(x, name, like=like)
-    if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
+    if validating() and (not bool(torch.isfinite(t).all()) or not bool((t > 0).all())):
         raise ValueError(f"{name} must be finite and > 0; given {t.tolist() if t.numel() < 10 else tuple(t.shape)}")
+    return t
+
+
+def _step_size(dt, like: Tensor):
+    """``dt`` as a Python float (a number) or a 0-d tensor (a tensor, kept on the device, no ``.item()``);
+    ``> 0`` and finite (checked always for a number, while validating for a tensor)."""
+    if not torch.is_tensor(dt):
+        return real_number(dt, "dt", positive=True)
+    if dt.numel() != 1 or dt.dim() > 1 or dt.dtype == torch.bool:  # what real_number refuses
+        raise TypeError(f"dt must be a number; given {describe(dt)}")
+    check_dtype(dt, "dt")
+    t = as_real(dt, "dt", like=like).reshape(())
+    if validating() and not (bool(torch.isfinite(t)) and bool(t > 0)):
+        raise ValueError(f"dt must be finite and > 0; given {float(t)}")
     return t
 
 
@@ -99,7 +128,8 @@ class DMP(nn.Module):
             declare as ``nn.Parameter`` here, at construction (the rest are buffers); every one is
             differentiable either way.  To tune constrained values without changing the module, pass
             them for one call with ``torch.func.functional_call(dmp, {"alpha": a, "basis.width": w}, args)``
-            (``forward`` is :meth:`rollout`); :mod:`torchprim.tuning` does so.
+            (``forward`` is :meth:`rollout`), or constrain a copy with ``torch.nn.utils.parametrize``
+            (:mod:`torchprim.tuning` does).
 
     State: ``weights (D, N)`` (DoF-major rows), ``alpha``, ``beta``, ``alpha_s``, the basis
     ``centers`` / ``width``, and defaults from the last fit: ``x0 (D,)``, ``goal (D,)``, ``tau ()``.
@@ -353,9 +383,13 @@ class DMP(nn.Module):
 
         Args:
             x0: start ``(..., D)``; goal: ``(..., D)``; default the fitted ones.
-            tau: duration (temporal scaling) ``(...)`` or scalar, ``> 0``; default the fitted one.
-            steps: number of samples returned (``steps - 1`` integration steps); default covers ``tau``.
-            dt: step ``> 0``; default ``tau / (steps - 1)`` or 0.01.
+            tau: duration (temporal scaling) ``(...)`` or scalar, ``> 0``; default the fitted one.  A
+                tensor stays a tensor (no ``.item()``): it may be one member's ``()`` under ``vmap``, and
+                the rollout is differentiable in it.
+            steps: number of samples returned (``steps - 1`` integration steps); default covers ``tau``
+                (read from ``tau`` on the host: give ``steps`` under ``torch.func`` / ``torch.compile``).
+            dt: step ``> 0``, a number or a ``()`` tensor; default ``tau / (steps - 1)`` (a tensor,
+                differentiable in ``tau``) or 0.01.
             weights: ``(..., D, N)`` instead of the module's.
             v0: initial velocity ``x'(0)`` ``(..., D)`` in real time units (as the returned ``xd``); default 0.
             t0: start time ``>= 0`` on the canonical system, scalar or ``(...)`` (continue a movement
@@ -372,6 +406,12 @@ class DMP(nn.Module):
         at once.  A step that is unstable for the gains (spectral radius of the step map > 1, e.g.
         Euler with ``dt`` near ``tau / sqrt(K)``) is refused with a ``ValueError`` naming the
         largest stable ``dt``, instead of returning a diverging trajectory.
+
+        With validation off (:func:`torchprim.set_validate_args`) the value checks (NaN / inf in the
+        inputs, the stability of the step) are skipped: with ``steps`` given the rollout then makes no
+        host sync and no data-dependent branch, so ``torch.func.vmap`` / ``grad`` / ``jacrev`` run
+        through it (over ``goal``, ``tau``, ``weights``, ``x0``, ``start``, ...) and
+        ``torch.compile(fullgraph=True)`` traces it without a graph break.
         """
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}; given {integrator!r}")
@@ -382,18 +422,19 @@ class DMP(nn.Module):
         if dt is None and steps is None:
             dt = 0.01
         if dt is None:
-            dt_t = tau / (steps - 1)
-            if dt_t.dim() > 0:
+            dt = tau / (steps - 1)  # a 0-d tensor: no host sync, and differentiable in tau
+            if dt.dim() > 0:
                 raise ValueError("give dt explicitly when tau is batched")
-            dt = float(dt_t)
-        dt = real_number(dt, "dt", positive=True)
-        if steps is None:
-            n = float(tau.max()) / dt
+        else:
+            dt = _step_size(dt, ref)
+        if steps is None:  # the step count is a Python int read from tau's value: one host sync (give steps to avoid it)
+            n = float(tau.max()) / float(dt)
             if not n < MAX_STEPS:
                 raise ValueError(f"tau / dt = {n:.3g} steps exceeds {MAX_STEPS}; give steps, or check the units of tau and dt")
             steps = int(math.floor(n + 1e-9)) + 1
         if steps > MAX_STEPS:
             raise ValueError(f"steps = {steps} exceeds {MAX_STEPS}")
+        check = validating()  # the value checks below (NaN / inf, stability) read values on the host
         D = self.n_dof
         x0 = self.x0 if x0 is None else as_real(x0, "x0", like=ref)
         goal = self.goal if goal is None else as_real(goal, "goal", like=ref)
@@ -401,10 +442,10 @@ class DMP(nn.Module):
         for name, t_, shape in (("x0", x0, (D,)), ("goal", goal, (D,)), ("weights", w, (D, self.n_basis))):
             if t_.dim() < len(shape) or tuple(t_.shape[-len(shape):]) != shape:
                 raise ValueError(f"{name} must be (..., {', '.join(map(str, shape))}); given {tuple(t_.shape)}")
-            if not bool(torch.isfinite(t_).all()):
+            if check and not bool(torch.isfinite(t_).all()):
                 raise ValueError(f"{name} contains NaN or inf")
         try:
-            batch = torch.broadcast_shapes(x0.shape[:-1], goal.shape[:-1], w.shape[:-2], tau.shape)
+            batch = _broadcast_shapes(x0.shape[:-1], goal.shape[:-1], w.shape[:-2], tau.shape)
         except RuntimeError:
             raise ValueError(f"batch dims of x0 {tuple(x0.shape)}, goal {tuple(goal.shape)}, weights "
                              f"{tuple(w.shape)} and tau {tuple(tau.shape)} do not broadcast") from None
@@ -413,29 +454,36 @@ class DMP(nn.Module):
             v = torch.zeros(batch + (D,), dtype=ref.dtype, device=ref.device)
         else:
             v = as_real(v0, "v0", like=ref)
-            if v.dim() < 1 or v.shape[-1] != D or not bool(torch.isfinite(v).all()):
+            if v.dim() < 1 or v.shape[-1] != D or (check and not bool(torch.isfinite(v).all())):
                 raise ValueError(f"v0 must be finite (..., {D}); given {tuple(v.shape)}")
             try:
-                batch = torch.broadcast_shapes(batch, v.shape[:-1])
+                batch = _broadcast_shapes(batch, v.shape[:-1])
             except RuntimeError:
                 raise ValueError(f"v0 batch dims {tuple(v.shape[:-1])} do not broadcast against {tuple(batch)}") from None
             v = (v * tau_b).expand(batch + (D,))  # the scaled velocity tau x' the integrator carries
         n_eval = steps if integrator == "euler" else 2 * steps - 1  # rk4 needs half steps
         h = dt if integrator == "euler" else dt / 2
-        t0 = as_real(t0, "t0", like=ref)
-        if not bool(torch.isfinite(t0).all()) or bool((t0 < 0).any()):
-            raise ValueError("t0 must be finite and >= 0")
-        try:
-            batch = torch.broadcast_shapes(batch, t0.shape)
-        except RuntimeError:
-            raise ValueError(f"t0 batch dims {tuple(t0.shape)} do not broadcast against {tuple(batch)}") from None
+        grid = torch.arange(n_eval, dtype=ref.dtype, device=ref.device) * h  # (S,) evaluation times from t0
+        if _is_number(t0):  # a Python start time: checked on the host as it is, added as a number
+            t0 = float(t0)
+            if not (math.isfinite(t0) and t0 >= 0):
+                raise ValueError("t0 must be finite and >= 0")
+            t = grid + t0 if t0 != 0.0 else grid  # (S,)
+        else:
+            t0 = as_real(t0, "t0", like=ref)
+            if check and (not bool(torch.isfinite(t0).all()) or bool((t0 < 0).any())):
+                raise ValueError("t0 must be finite and >= 0")
+            try:
+                batch = _broadcast_shapes(batch, t0.shape)
+            except RuntimeError:
+                raise ValueError(f"t0 batch dims {tuple(t0.shape)} do not broadcast against {tuple(batch)}") from None
+            t = t0.unsqueeze(-1) + grid  # (..., S)
         v = v.expand(batch + (D,))
-        t = t0.unsqueeze(-1) + torch.arange(n_eval, dtype=ref.dtype, device=ref.device) * h  # (..., S)
         s = canonical_phase(t, tau, self.alpha_s)  # (..., S)
         f = self.forcing(s, w)  # (..., S, D) forcing at every evaluation time
         if not (isinstance(scale, (int, float)) and scale == 1.0):
             sc = as_real(scale, "scale", like=ref)
-            if not bool(torch.isfinite(sc).all()) or (sc.dim() > 0 and sc.shape[-1] not in (1, D)):
+            if (sc.dim() > 0 and sc.shape[-1] not in (1, D)) or (check and not bool(torch.isfinite(sc).all())):
                 raise ValueError(f"scale must be finite, a scalar or (..., {D}); given {tuple(sc.shape)}")
             f = f * (sc.unsqueeze(-2) if sc.dim() > 0 else sc)  # (..., 1, D) against the step axis
         s = s.unsqueeze(-1)  # (..., S, 1)
@@ -443,10 +491,10 @@ class DMP(nn.Module):
         inv_tau = 1.0 / tau_b  # (..., 1)
         if start is not None:
             st = as_real(start, "start", like=ref)
-            if st.dim() < 1 or st.shape[-1] != D or not bool(torch.isfinite(st).all()):
+            if st.dim() < 1 or st.shape[-1] != D or (check and not bool(torch.isfinite(st).all())):
                 raise ValueError(f"start must be finite (..., {D}); given {tuple(st.shape)}")
             try:
-                batch = torch.broadcast_shapes(batch, st.shape[:-1])
+                batch = _broadcast_shapes(batch, st.shape[:-1])
             except RuntimeError:
                 raise ValueError(f"start batch dims {tuple(st.shape[:-1])} do not broadcast against {tuple(batch)}") from None
             v = v.expand(batch + (D,))
@@ -462,34 +510,73 @@ class DMP(nn.Module):
         unit = torch.eye(5, dtype=ref.dtype, device=ref.device).reshape((5, 5) + (1,) * (inv_tau.dim()))  # (5, 5, 1.., 1)
         ux, uv, u0, u1, u2 = unit.unbind(0)  # each (5, 1.., 1): one unit input per row
         px, pv = step(ux, uv, u0, u1, u2, kx, kv, inv_tau, dt)  # (5, ..., D or 1): responses to x, v, d0, d1, d2
-        _check_stable(px[0], px[1], pv[0], pv[1], dt, tau, integrator)
+        if check:
+            _check_stable(px[0], px[1], pv[0], pv[1], dt, tau, integrator)
         stride = 1 if integrator == "euler" else 2
         drive_t = drive.movedim(-2, 0).contiguous()  # (S, ..., D): each step reads one contiguous block
         d0 = drive_t[0: stride * (steps - 1): stride]  # (steps-1, ..., D) drive at t_k
+        # out of place throughout: torch.func.vmap refuses an in-place update of a tensor that does not
+        # depend on a vmapped input by one that does (v += ... when only the start is batched), and has no
+        # batching rule for addcmul_ (a slow per-member fallback with a warning)
         bx, bv = d0 * px[2], d0 * pv[2]  # (steps-1, ..., D)
         if integrator == "rk4":
             d1, d2 = drive_t[1: 2 * steps - 2: 2], drive_t[2: 2 * steps - 1: 2]  # t_k + dt/2, t_k + dt
-            bx = bx.addcmul_(d1, px[3]).addcmul_(d2, px[4])
-            bv = bv.addcmul_(d1, pv[3]).addcmul_(d2, pv[4])
-        p00, p01, p10, p11 = px[0], px[1], pv[0], pv[1]
-        xs, vs = [x], [v]
-        for k in range(steps - 1):
-            x, v = (torch.addcmul(bx[k], p00, x).addcmul_(p01, v),
-                    torch.addcmul(bv[k], p10, x).addcmul_(p11, v))
-            xs.append(x)
-            vs.append(v)
-        X = torch.stack(xs, -2)  # (..., steps, D)
-        V = torch.stack(vs, -2)
+            bx = torch.addcmul(torch.addcmul(bx, d1, px[3]), d2, px[4])
+            bv = torch.addcmul(torch.addcmul(bv, d1, pv[3]), d2, pv[4])
+        X, V = _integrate(px[0], px[1], pv[0], pv[1], x, v, bx, bv)  # (..., steps, D)
         # x'' = v' / tau at each sample (the first RK4 stage, as the integrator saw it), for all samples at
-        # once in three fused passes: (drive - k_x x - k_v v) / tau^2
+        # once in three passes: (drive - k_x x - k_v v) / tau^2
         it = inv_tau.unsqueeze(-2)  # (..., 1, 1)
-        kx_t, kv_t = torch.as_tensor(kx, dtype=ref.dtype, device=ref.device), torch.as_tensor(kv, dtype=ref.dtype, device=ref.device)
-        A = torch.addcmul(drive[..., 0: stride * (steps - 1) + 1: stride, :], kx_t, X, value=-1.0)
-        A = A.addcmul_(kv_t, V, value=-1.0).mul_(it * it)  # (..., steps, D)
+        A = torch.addcmul(drive[..., 0: stride * (steps - 1) + 1: stride, :], kx, X, value=-1.0)
+        A = torch.addcmul(A, kv, V, value=-1.0) * (it * it)  # (..., steps, D)
         return X, V * it, A  # x' = v / tau
 
 
-def _check_stable(p00: Tensor, p01: Tensor, p10: Tensor, p11: Tensor, dt: float, tau: Tensor, integrator: str) -> None:
+# The recursion z_k = P z_{k-1} + e_k (z = (x, v), e_0 = z_0, e_k = b_{k-1}) is a linear scan.  Run step by
+# step it costs four small kernels per step: at 7 DoF x 100 steps about 400 launches, ~1 ms of pure
+# overhead on a CPU.  As an inclusive Hillis-Steele scan (z_k = sum_j P^(k-j) e_j, in ceil(log2 S) rounds
+# of z[s:] += P^s z[:-s], P^s squared each round) it is ~16 kernels per round over the whole (S, ..., D)
+# block: 3x faster at 7 x 100, 17x at 7 x 1000 (measured here, one thread), equal to rounding (~1e-15
+# relative in float64: the same sums in another order).  Its work grows as S log S instead of S, so a
+# large batch per step (memory-bound, no launch overhead to save) keeps the loop.  Both are plain
+# out-of-place torch ops: vmap, autograd and torch.compile go through either.
+_SCAN_BUDGET = 2048  # elements per step x rounds below which the scan wins (crossover ~2-4k here)
+
+
+def _integrate(p00: Tensor, p01: Tensor, p10: Tensor, p11: Tensor, x: Tensor, v: Tensor, bx: Tensor, bv: Tensor):
+    """States ``(X, V)``, each ``(..., steps, D)``, of ``(x, v)_{k+1} = P (x, v)_k + (bx_k, bv_k)`` from
+    ``x, v (..., D)`` (the full batch), ``P`` entries broadcasting against them, ``bx, bv (steps-1, ..., D)``."""
+    steps = bx.shape[0] + 1
+    rounds = (steps - 1).bit_length()  # ceil(log2(steps)) doubling rounds cover every step
+    if steps < 8 or x.numel() * rounds > _SCAN_BUDGET:
+        xs, vs = [x], [v]
+        for k in range(steps - 1):  # out of place (~10 % slower than addcmul_ at large batches): vmap has no
+            x, v = (torch.addcmul(torch.addcmul(bx[k], p00, x), p01, v),  # batching rule for addcmul_
+                    torch.addcmul(torch.addcmul(bv[k], p10, x), p11, v))
+            xs.append(x)
+            vs.append(v)
+        return torch.stack(xs, -2), torch.stack(vs, -2)
+    shape = (steps - 1,) + tuple(x.shape)
+
+    def full(b: Tensor) -> Tensor:  # b may lack batch dims that x has (a batched start): align them after the step axis
+        return b[(slice(None),) + (None,) * (x.dim() + 1 - b.dim())].expand(shape)
+
+    ex = torch.cat([x.unsqueeze(0), full(bx)], 0)  # (steps, ..., D): e_0 = x_0, e_k = bx_{k-1}
+    ev = torch.cat([v.unsqueeze(0), full(bv)], 0)
+    q00, q01, q10, q11 = p00, p01, p10, p11  # P^s
+    s = 1
+    while s < steps:  # after the round with shift s, ex[k] sums P^(k-j) e_j over j > k - 2s
+        ax, av = ex[:-s], ev[:-s]
+        ex = torch.cat([ex[:s], ex[s:] + torch.addcmul(q00 * ax, q01, av)], 0)
+        ev = torch.cat([ev[:s], ev[s:] + torch.addcmul(q10 * ax, q11, av)], 0)
+        s *= 2
+        if s < steps:  # P^(2s) = P^s P^s
+            q00, q01, q10, q11 = (torch.addcmul(q00 * q00, q01, q10), torch.addcmul(q00 * q01, q01, q11),
+                                  torch.addcmul(q10 * q00, q11, q10), torch.addcmul(q10 * q01, q11, q11))
+    return ex.movedim(0, -2), ev.movedim(0, -2)
+
+
+def _check_stable(p00: Tensor, p01: Tensor, p10: Tensor, p11: Tensor, dt, tau: Tensor, integrator: str) -> None:
     """Refuse a step map ``P = [[p00, p01], [p10, p11]]`` (per DoF / batch member) with spectral radius > 1.
 
     The continuous DMP is a damped linear system, so every growth of the discrete one is the step's
@@ -543,7 +630,7 @@ class CoupledDMP(nn.Module):
         for name, d in (("motion", motion), ("force", force)):
             if not isinstance(d, DMP):
                 raise TypeError(f"{name} must be a DMP; given {type(d).__name__}")
-        if float(motion.alpha_s) != float(force.alpha_s):
+        if validating() and float(motion.alpha_s) != float(force.alpha_s):  # a value check (host sync)
             raise ValueError(f"motion and force DMPs must share alpha_s; given {float(motion.alpha_s)} and {float(force.alpha_s)}")
         self.motion, self.force = motion, force
 

@@ -17,6 +17,12 @@ batch-innermost layout (no index tensors per step).  On the CPU, up to 8 pairs, 
 ``r v >= 100,000`` cells, run pair by pair in NumPy with a scalar backtracking loop; other batches
 and other devices run batched in torch.  Both give the textbook program's values bitwise (the same
 operations in the same order).
+
+torch.func: soft-DTW's ``autograd.Function`` has ``setup_context`` and ``vmap`` rules, so ``grad``,
+``jacrev`` and ``vmap`` work through :func:`soft_dtw`; the DTW distance's path search runs as a
+non-differentiable step inside them (:class:`_DTWSearch`), so ``grad`` / ``jacrev`` of
+``dtw(...).distance`` work too (and ``vmap`` with ``return_path=False``).  ``vmap`` needs validation off
+(``torchprim.validate_args(False)``): the NaN / range scan reads the data on the host.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import as_real, check_flag, describe, positive_int, real_number
+from ._checks import as_real, check_flag, describe, positive_int, real_number, validating
 
 __all__ = ["dtw", "DTWResult", "soft_dtw", "soft_phase", "phase_from_path", "pairwise_cost"]
 
@@ -49,7 +55,9 @@ class DTWResult(NamedTuple):
 
 def _check_pair(reference: Tensor, observed: Tensor):
     """Both sequences as real tensors of one dtype with broadcast batch dims, and ``max |x|`` over
-    both (a Python float: one host sync that also proves every entry finite)."""
+    both (a Python float: one host sync that also proves every entry finite).  With validation off
+    the scan is skipped and ``None`` comes back instead: no finiteness check and no range rescaling
+    (see :func:`_range_scale`), so the data must be in range."""
     a = as_real(reference, "reference")
     b = as_real(observed, "observed", like=a)
     if a.dim() < 2 or b.dim() < 2 or a.shape[-1] != b.shape[-1] or a.shape[-1] < 1:
@@ -63,14 +71,17 @@ def _check_pair(reference: Tensor, observed: Tensor):
         raise ValueError(f"batch dims {tuple(a.shape[:-2])} and {tuple(b.shape[:-2])} do not broadcast") from None
     if batch.numel() == 0:
         raise ValueError(f"the batch is empty: reference {tuple(a.shape)}, observed {tuple(b.shape)}")
-    big = float(torch.maximum(a.detach().abs().amax(), b.detach().abs().amax()))  # NaN if any entry is NaN
-    if not math.isfinite(big):
-        raise ValueError("reference / observed contain NaN or inf")
+    big = None
+    if validating():
+        big = float(torch.maximum(a.detach().abs().amax(), b.detach().abs().amax()))  # NaN if any entry is NaN
+        if not math.isfinite(big):
+            raise ValueError("reference / observed contain NaN or inf")
     return a.expand(batch + a.shape[-2:]), b.expand(batch + b.shape[-2:]), big
 
 
-def _range_scale(big: float, dtype: torch.dtype, dim: int, length: int) -> Optional[float]:
-    """A power of two ``s`` to multiply both sequences by before squaring, or ``None`` when none is needed.
+def _range_scale(big: Optional[float], dtype: torch.dtype, dim: int, length: int) -> Optional[float]:
+    """A power of two ``s`` to multiply both sequences by before squaring, or ``None`` when none is
+    needed (or ``big`` is ``None``: validation is off and the data were not scanned).
 
     The squared costs (``<= 4 max|x|^2 D`` per cell) and their sums along a path (``< r + v``
     cells) must neither overflow nor underflow: for data near ``1e30`` in float32 the squared
@@ -78,6 +89,8 @@ def _range_scale(big: float, dtype: torch.dtype, dim: int, length: int) -> Optio
     power of two is exact outside the subnormal range, so it changes no bit of a result that the
     unscaled computation gets right; it is skipped anyway whenever the data are in range
     (``1e-12 <~ max|x| <~ 1e16`` in float32, ``1e-138 <~ max|x| <~ 1e151`` in float64)."""
+    if big is None:
+        return None
     fi = torch.finfo(dtype)
     hi = math.sqrt(fi.max / (4.0 * dim * length)) / 4.0
     lo = math.sqrt(fi.tiny) / fi.eps  # differences of eps * max|x| still square to normal numbers
@@ -93,7 +106,7 @@ def _unscale(x: Tensor, s: Optional[float], squared: bool, what: str) -> Tensor:
     if s is None:
         return x
     out = x / (s * s) if squared else x / s
-    if not bool(torch.isfinite(out.detach()).all()):
+    if validating() and not bool(torch.isfinite(out.detach()).all()):
         hint = "rescale the sequences" + (" or use float64" if x.dtype == torch.float32 else "")
         raise ValueError(f"the {what} overflows {x.dtype} (its value is beyond {torch.finfo(x.dtype).max:.3g}); {hint}")
     return out
@@ -106,7 +119,9 @@ def pairwise_cost(reference: Tensor, observed: Tensor, squared: bool = False) ->
     the ``(..., r, v, D)`` differences (600 MB for 100 pairs of 500 x 3 samples); exact and
     differentiable (soft-DTW's gradient flows through it).  Data whose squares would overflow or
     underflow are rescaled by a power of two first (exact); a cost that does not fit the dtype
-    itself raises a ``ValueError``.
+    itself raises a ``ValueError``.  With validation off neither the scan for NaN / inf nor the
+    rescaling runs (both read the data on the host): the data must then lie within about
+    ``1e-12 .. 1e16`` (float32) or ``1e-138 .. 1e151`` (float64) in magnitude.
 
     Raises:
         TypeError: non-numeric, complex or half-precision input.
@@ -226,9 +241,9 @@ def _backtrack_one(D, i: int, v: int):
         dg = D[i - 1, j - 1] if (i > 1 and j > 1) else inf
         up = D[i - 1, j] if i > 1 else inf
         lf = D[i, j - 1] if j > 1 else inf
-        if dg <= up and dg <= lf:
+        if i > 1 and j > 1 and dg <= up and dg <= lf:
             i, j = i - 1, j - 1
-        elif up <= lf:
+        elif i > 1 and (j == 1 or up <= lf):  # on the first column only up is possible (also with NaN costs)
             i -= 1
         else:
             j -= 1
@@ -270,6 +285,64 @@ def _backtrack_batch(D: Tensor, end: Tensor, v: int):
     return I, J, A, rho_idx
 
 
+def _search(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, need_cells: bool):
+    """The dynamic program and the path search of :func:`dtw` on ``(B, r, D), (B, v, D)`` (no autograd):
+    ``dist (B,)``, 1-based ``end (B,)``, ``rho_idx (B, v)`` and, with ``need_cells``, the 1-based path
+    cells from the start ``(B, L, 2)`` padded with 0 and their counts ``(B,)`` (else ``(B, 0, 2)`` and
+    zeros).  Host code by design (NumPy pair by pair, or the batched torch sweep with its host-side
+    early exit); :class:`_DTWSearch` runs it inside ``torch.func`` transforms."""
+    r, v = a3.shape[-2], b3.shape[-2]
+    Bn, dev = a3.shape[0], a3.device
+    pairwise = Bn <= _NUMPY_MAX_PAIRS or r * v >= _NUMPY_MIN_CELLS
+    if a3.device.type == "cpu" and pairwise and a3.dtype in (torch.float32, torch.float64):
+        dist, end, rho_idx, members = _dtw_numpy(a3, b3, squared, open_end)
+    else:
+        D = _accumulate(_cost_layout(a3, b3, squared))  # (r + 1, v + 1, B)
+        if open_end:
+            end = D[1:, v].argmin(0) + 1  # (B,) 1-based reference index
+        else:
+            end = torch.full((Bn,), r, dtype=torch.long, device=D.device)
+        dist = D[end, v, torch.arange(Bn, device=D.device)]  # (B,)
+        I, J, A, rho_idx = _backtrack_batch(D, end, v)
+        members = None
+        if need_cells:
+            members = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0) for n in range(Bn)]
+    if need_cells:
+        cells = torch.nn.utils.rnn.pad_sequence([m.to(dev) for m in members], batch_first=True)  # (B, L, 2), 0 = pad
+        counts = torch.tensor([m.shape[0] for m in members], dtype=torch.long, device=dev)
+    else:
+        cells, counts = torch.zeros((Bn, 0, 2), dtype=torch.long, device=dev), torch.zeros(Bn, dtype=torch.long, device=dev)
+    return dist.to(dev), end.to(dev), rho_idx.to(dev), cells, counts
+
+
+class _DTWSearch(torch.autograd.Function):
+    """:func:`_search` as a function of the sequences whose outputs are all non-differentiable (the
+    distance's gradient is added along the path by :func:`dtw`).  As an ``autograd.Function`` it
+    receives plain tensors inside ``torch.func.grad`` / ``jacrev`` (so the host code runs there), and
+    its ``vmap`` rule folds the vmapped dimension into the batch (the search is batched already)."""
+
+    @staticmethod
+    def forward(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, need_cells: bool):
+        return _search(a3.detach(), b3.detach(), squared, open_end, need_cells)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.mark_non_differentiable(*output)
+
+    @staticmethod
+    def backward(ctx, *grads):
+        return None, None, None, None, None
+
+    @staticmethod
+    def vmap(info, in_dims, a3, b3, squared, open_end, need_cells):
+        n = info.batch_size
+        a, b = (t.movedim(d, 0) if d is not None else t.expand((n,) + t.shape) for t, d in zip((a3, b3), in_dims[:2]))
+        Bn = a.shape[1]
+        out = _DTWSearch.apply(a.reshape((n * Bn,) + a.shape[2:]), b.reshape((n * Bn,) + b.shape[2:]), squared,
+                               open_end, need_cells)
+        return tuple(t.reshape((n, Bn) + t.shape[1:]) for t in out), (0, 0, 0, 0, 0)
+
+
 def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_path: bool = True,
         squared: bool = False) -> DTWResult:
     """Multi-dimensional DTW of ``observed`` against ``reference`` with the warping path.
@@ -287,6 +360,12 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         cost along the path, bitwise the textbook dynamic program.  It is differentiable almost
         everywhere w.r.t. both sequences: its gradient is that of the costs summed along the optimal
         path (the path itself is piecewise constant); :func:`soft_dtw` is the smooth alternative.
+
+    The path search is host code (it reads the accumulated costs), run as a non-differentiable
+    step, so ``torch.func.grad`` / ``jacrev`` of the distance work, and ``torch.func.vmap`` works
+    with ``return_path=False`` and validation off (the paths are a list of different lengths).
+    With validation off the inputs are not scanned for NaN / inf nor rescaled when their squares
+    would overflow (see :func:`pairwise_cost`).
     """
     open_end, return_path, squared = (check_flag(open_end, "open_end"), check_flag(return_path, "return_path"),
                                       check_flag(squared, "squared"))
@@ -299,22 +378,8 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         a3, b3 = a3 * scale, b3 * scale
     Bn = a3.shape[0]
     grad = torch.is_grad_enabled() and (a3.requires_grad or b3.requires_grad)
-    pairwise = Bn <= _NUMPY_MAX_PAIRS or r * v >= _NUMPY_MIN_CELLS
-    if a3.device.type == "cpu" and pairwise and a3.dtype in (torch.float32, torch.float64):
-        dist, end, rho_idx, members = _dtw_numpy(a3, b3, squared, open_end)
-    else:
-        D = _accumulate(_cost_layout(a3, b3, squared))  # (r + 1, v + 1, B)
-        if open_end:
-            end = D[1:, v].argmin(0) + 1  # (B,) 1-based reference index
-        else:
-            end = torch.full((Bn,), r, dtype=torch.long, device=D.device)
-        dist = D[end, v, torch.arange(Bn, device=D.device)]  # (B,)
-        I, J, A, rho_idx = _backtrack_batch(D, end, v)
-        members = None
-        if return_path or grad:
-            members = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0) for n in range(Bn)]
+    dist, end, rho_idx, cells, counts = _DTWSearch.apply(a3, b3, squared, open_end, return_path or grad)
     if grad:  # value bitwise from D, gradient of the costs along each optimal path (only its cells)
-        cells = torch.nn.utils.rnn.pad_sequence([m.to(a3.device) for m in members], batch_first=True)  # (B, L, 2), 0 = pad
         valid = cells[..., 0] > 0  # (B, L)
         rows = torch.arange(Bn, device=a3.device)[:, None]
         idx = (cells - 1).clamp_min(0)
@@ -323,7 +388,9 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         on_path = torch.where(valid, cost, torch.zeros_like(cost)).sum(-1)  # (B,)
         dist = dist + (on_path - on_path.detach())
     dist = _unscale(dist, scale, squared, "DTW distance")
-    paths = [(m - 1).cpu() for m in members] if return_path else None  # 0-based (L, 2)
+    paths = None
+    if return_path:  # 0-based (L, 2) per pair
+        paths = [(cells[n, :c] - 1).cpu() for n, c in enumerate(counts.tolist())]
     rho = rho_idx.to(a3.dtype) / r  # eq. 9
     phase = (rho_idx - 1).to(a3.dtype) / max(r - 1, 1)
     return DTWResult(dist.reshape(batch), end.reshape(batch) - 1, paths, rho.reshape(batch + (v,)), phase.reshape(batch + (v,)))
@@ -338,6 +405,9 @@ def phase_from_path(path: Tensor, v: int, r: int) -> Tensor:
 
     Returns:
         ``rho (v,)`` in the default dtype (0 for observed samples the path does not visit).
+
+    The index range check is a value check (skipped with validation off); the loop over the path is
+    host code.
     """
     v, r = positive_int(v, "v"), positive_int(r, "r")
     if path is None or isinstance(path, (str, bytes)):
@@ -350,7 +420,7 @@ def phase_from_path(path: Tensor, v: int, r: int) -> Tensor:
         raise TypeError(f"path must hold integer indices; given {path.dtype}")
     if path.dim() != 2 or path.shape[-1] != 2:
         raise ValueError(f"path must be (L, 2) index pairs (reference, observed); given {tuple(path.shape)}")
-    if path.numel() and (bool((path < 0).any()) or int(path[:, 0].max()) >= r or int(path[:, 1].max()) >= v):
+    if validating() and path.numel() and (bool((path < 0).any()) or int(path[:, 0].max()) >= r or int(path[:, 1].max()) >= v):
         raise ValueError(f"path indices must satisfy 0 <= i < r = {r} and 0 <= j < v = {v}; given i in "
                          f"[{int(path[:, 0].min())}, {int(path[:, 0].max())}], j in [{int(path[:, 1].min())}, {int(path[:, 1].max())}]")
     rho = torch.zeros(v, dtype=torch.get_default_dtype())
@@ -393,10 +463,18 @@ class _SoftDTW(torch.autograd.Function):
     backward propagates ``E`` with each cell's softmin weights recomputed from ``R`` as a
     normalised softmax.  (The textbook backward ``exp((R_succ - R - C_succ) / gamma)`` divides a
     difference of large, rounded numbers by ``gamma``: for ``gamma = 1e-30`` it overflows to
-    ``inf`` and the gradient is NaN.)"""
+    ``inf`` and the gradient is NaN.)
+
+    ``torch.func``: ``forward`` / ``setup_context`` are split (the accumulated ``R`` is a second,
+    non-differentiable output), and the in-place sweeps are not vmappable, so ``vmap`` folds the
+    vmapped dimension into the batch ``B`` (the sweeps are batched already: each member's values are
+    those of its own call) -- here and in the backward's :class:`_SoftDTWAlignment`.  The backward
+    is first order only: a second derivative (``create_graph=True``, ``torch.func.grad`` of
+    ``grad``) raises in :class:`_SoftDTWAlignment` (it silently lacked the alignment's derivative
+    before); :func:`soft_phase` differentiates twice through the out-of-place recursion instead."""
 
     @staticmethod
-    def forward(ctx, C: Tensor, gamma: float) -> Tensor:
+    def forward(C: Tensor, gamma: float):
         Bn, r, v = C.shape
         W = v + 2
         Ct = C.detach().permute(1, 2, 0).contiguous()  # (r, v, B)
@@ -413,15 +491,41 @@ class _SoftDTW(torch.autograd.Function):
             lse = torch.sum(b, 0, out=sbuf[:n]).log_()  # >= 0
             out = torch.add(m, lse, alpha=-gamma, out=Rf[s: e: st])  # softmin = m - gamma log sum
             out.add_(Cf[c0: c0 + (n - 1) * cs + 1: cs])
-        ctx.save_for_backward(R)
-        ctx.gamma = gamma
-        return R[r, v].clone()
+        return R[r, v].clone(), R
 
     @staticmethod
-    @torch.autograd.function.once_differentiable  # the hand-written backward is first order only
-    def backward(ctx, grad_out: Tensor):
+    def setup_context(ctx, inputs, output):
+        # R stays a differentiable output (never used downstream; its gradient is ignored), so that a
+        # second derivative reaches _SoftDTWAlignment.backward and raises instead of silently dropping
+        # the alignment's own derivative
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(output[1])
+        ctx.gamma = inputs[1]
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor, _grad_R):
+        # first order only: with create_graph the alignment is on the tape through R, and its
+        # backward raises (once_differentiable would not: the cost matrix's own chain is differentiable)
+        if grad_out is None:  # only R was "used" (grads are not materialised): nothing flows back
+            return None, None
         (R,) = ctx.saved_tensors
-        gamma = ctx.gamma
+        return grad_out[:, None, None] * _SoftDTWAlignment.apply(R, ctx.gamma), None
+
+    @staticmethod
+    def vmap(info, in_dims, C, gamma):
+        n = info.batch_size
+        C = C.movedim(in_dims[0], 0) if in_dims[0] is not None else C.expand((n,) + C.shape)  # (n, B, r, v)
+        Bn, r, v = C.shape[1:]
+        value, R = _SoftDTW.apply(C.reshape(n * Bn, r, v), gamma)
+        return (value.reshape(n, Bn), R.reshape(r + 2, v + 2, n, Bn)), (0, 2)
+
+
+class _SoftDTWAlignment(torch.autograd.Function):
+    """The expected alignment ``E = d softDTW / d C`` ``(B, r, v)`` from the accumulated ``R (r + 2,
+    v + 2, B)`` (the backward of :class:`_SoftDTW`, as a function with a ``vmap`` rule)."""
+
+    @staticmethod
+    def forward(R: Tensor, gamma: float) -> Tensor:
         r, v, Bn = R.shape[0] - 2, R.shape[1] - 2, R.shape[2]
         W = v + 2
         # softmin weights of every cell's predecessors (diag, up, left), all cells at once:
@@ -440,7 +544,24 @@ class _SoftDTW(torch.autograd.Function):
             out = torch.mul(Ef[s + W: e + W: st], Pu[s + W: e + W: st], out=Ef[s: e: st])
             out.addcmul_(Ef[s + 1: e + 1: st], Pl[s + 1: e + 1: st]).addcmul_(Ef[s + W + 1: e + W + 1: st],
                                                                               Pd[s + W + 1: e + W + 1: st])
-        return grad_out[:, None, None] * E[1: r + 1, 1: v + 1].permute(2, 0, 1), None
+        return E[1: r + 1, 1: v + 1].permute(2, 0, 1)  # (B, r, v)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        pass
+
+    @staticmethod
+    def backward(ctx, grad_E):
+        raise RuntimeError("soft_dtw is differentiable once: its hand-written backward has no derivative "
+                           "(differentiate the out-of-place recursion of torchprim.dtw._soft_dtw_autograd for "
+                           "higher orders)")
+
+    @staticmethod
+    def vmap(info, in_dims, R, gamma):
+        n = info.batch_size
+        R = R.movedim(in_dims[0], 2) if in_dims[0] is not None else R.unsqueeze(2).expand(R.shape[:2] + (n,) + R.shape[2:])
+        E = _SoftDTWAlignment.apply(R.reshape(R.shape[:2] + (-1,)), gamma)  # (n B, r, v)
+        return E.reshape((n, -1) + E.shape[1:]), 0
 
 
 def _gamma(gamma) -> float:
@@ -473,14 +594,18 @@ def soft_dtw(reference: Tensor, observed: Tensor, gamma: float = 0.1) -> Tensor:
     DTW value on squared costs as ``gamma -> 0``, its gradient to that of the hard-DTW path (the
     recursions are stable for any ``gamma > 0``).  Can be negative (it is not a distance).
 
+    ``torch.func.grad`` / ``jacrev`` / ``vmap`` work (vmap with validation off, whose value checks
+    read the data on the host); the value and gradient are the batched call's, bitwise.
+
     Raises:
         TypeError: non-numeric, complex or half-precision input, a ``gamma`` that is not a number.
         ValueError: shapes, empty sequences, NaN / inf, ``gamma`` not finite and > 0, a value that
-            overflows the dtype (e.g. a huge ``gamma``: the value is about ``-gamma log(#paths)``).
+            overflows the dtype (e.g. a huge ``gamma``: the value is about ``-gamma log(#paths)``);
+            the NaN / inf and overflow checks only with validation on.
     """
     a, b, C, g, s = _soft_inputs(reference, observed, gamma)
-    out = _SoftDTW.apply(C, g)
-    if s is None and not bool(torch.isfinite(out.detach()).all()):
+    out = _SoftDTW.apply(C, g)[0]
+    if s is None and validating() and not bool(torch.isfinite(out.detach()).all()):
         raise ValueError(f"the soft-DTW value overflows {out.dtype} (gamma = {g:g}; about -gamma log(#paths))")
     return _unscale(out, s, True, "soft-DTW value").reshape(a.shape[:-2])
 

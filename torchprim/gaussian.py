@@ -13,6 +13,10 @@ Conventions
 * Jitter is added in exactly one helper, :func:`psd_safe_cholesky`, only to the batch members
   whose factorisation failed, and every time it is added a :class:`NumericalWarning` reports how
   much and to how many members.
+* Value checks (finite entries, positive noise, positive definiteness, the values of index
+  tensors) run only while validation is on (``torchprim.set_validate_args``); with it off every
+  function here is free of host synchronisation, so ``torch.func`` transforms and
+  ``torch.compile(fullgraph=True)`` go through.  Shape and type checks always run.
 """
 
 from __future__ import annotations
@@ -204,10 +208,11 @@ def _noise_matrix(noise: Optional[NoiseLike], noise_cov: Optional[Tensor], m: in
         noise_cov = as_real(noise_cov, "noise_cov", like=like)
         if noise_cov.dim() < 2 or noise_cov.shape[-2:] != (m, m):
             raise ValueError(f"noise_cov must be (..., {m}, {m}); given {tuple(noise_cov.shape)}")
-        if not bool(torch.isfinite(noise_cov).all()):
-            raise ValueError("noise_cov contains NaN or inf")
-        if not bool((noise_cov.diagonal(dim1=-2, dim2=-1) > 0).all()):
-            raise ValueError("noise_cov must have a positive diagonal")
+        if validating():
+            if not bool(torch.isfinite(noise_cov).all()):
+                raise ValueError("noise_cov contains NaN or inf")
+            if not bool((noise_cov.diagonal(dim1=-2, dim2=-1) > 0).all()):
+                raise ValueError("noise_cov must have a positive diagonal")
         return noise_cov
     if isinstance(noise, (int, float, bool, complex, str)) or noise is None:
         noise = real_number(noise, "noise", positive=True)
@@ -216,7 +221,7 @@ def _noise_matrix(noise: Optional[NoiseLike], noise_cov: Optional[Tensor], m: in
         raise ValueError(
             f"noise must be a scalar or variances of shape (..., {m}); given {tuple(noise.shape)}"
         )
-    if not bool(torch.isfinite(noise).all()) or not bool((noise > 0).all()):
+    if validating() and (not bool(torch.isfinite(noise).all()) or not bool((noise > 0).all())):
         raise ValueError("noise variances must be finite and > 0; given non-positive or non-finite values")
     if noise.dim() == 0:
         noise = noise.expand(m)
@@ -254,7 +259,7 @@ def _innovation(
         index = torch.as_tensor(index, device=mean.device)
         if index.dim() != 1 or index.dtype not in (torch.int64, torch.int32):
             raise ValueError(f"index must be a 1-D integer tensor; given {tuple(index.shape)} {index.dtype}")
-        if index.numel() == 0 or bool((index < 0).any()) or bool((index >= n).any()):
+        if index.numel() == 0 or (validating() and (bool((index < 0).any()) or bool((index >= n).any()))):
             raise ValueError(f"index entries must lie in [0, {n}); given {index.tolist()}")
         Hmu = mean[..., index]  # (..., m)
         HS = cov[..., index, :]  # (..., m, n)
@@ -323,7 +328,7 @@ def _whiten(Hmu: Tensor, L: Tensor, y) -> Tuple[Tensor, Tensor]:
     y = as_real(y, "observation y", like=Hmu)
     if y.dim() < 1 or y.shape[-1] != m:
         raise ValueError(f"observation y must be (..., {m}); given {tuple(y.shape)}")
-    if not bool(torch.isfinite(y).all()):
+    if validating() and not bool(torch.isfinite(y).all()):
         raise ValueError("observation y contains NaN or inf")
     try:
         torch.broadcast_shapes(y.shape[:-1], Hmu.shape[:-1], L.shape[:-2])
@@ -446,19 +451,20 @@ def lowrank_marginal_log_likelihood(mean: Tensor, scale_tril: Tensor, y: Tensor,
     scale_tril = as_real(scale_tril, "scale_tril", like=mean)
     H = as_real(H, "H", like=mean)
     r = as_real(noise, "noise", like=mean)
-    if not bool((r > 0).all() & torch.isfinite(r).all()):
+    if validating() and not bool((r > 0).all() & torch.isfinite(r).all()):
         raise ValueError("lowrank_marginal_log_likelihood needs finite noise variances > 0 (use marginal_log_likelihood)")
     y = as_real(y, "observation y", like=mean)
     if y.shape[-1] != H.shape[-2] or r.shape[-1] != H.shape[-2] or mean.shape[-1] != H.shape[-1]:
         raise ValueError(f"need y (..., m), H (..., m, n), noise (..., m), mean (..., n); given {tuple(y.shape)}, "
                          f"{tuple(H.shape)}, {tuple(r.shape)}, {tuple(mean.shape)}")
-    if not bool(torch.isfinite(y).all()):
+    if validating() and not bool(torch.isfinite(y).all()):
         raise ValueError("observation y contains NaN or inf")
     isr = r.rsqrt()  # (..., m)
     G = isr.unsqueeze(-1) * (H @ scale_tril)  # (..., m, n)
     n = G.shape[-1]
     M = G.transpose(-1, -2) @ G + torch.eye(n, dtype=G.dtype, device=G.device)  # (..., n, n)
-    K = torch.linalg.cholesky(M)  # M >= I: always positive definite
+    # M >= I: always positive definite (cholesky_ex: no error check, hence no host sync, with validation off)
+    K = torch.linalg.cholesky(M) if validating() else torch.linalg.cholesky_ex(M)[0]
     u = isr * (y - (H @ mean.unsqueeze(-1)).squeeze(-1))  # (..., m)
     # u^T (I + G G^T)^{-1} u = |u - G a|^2 + |a|^2 with a = M^{-1} G^T u: a sum of squares, free of
     # the cancellation in |u|^2 - |K^{-1} G^T u|^2 when the noise is small against H Sigma H^T
@@ -470,13 +476,34 @@ def lowrank_marginal_log_likelihood(mean: Tensor, scale_tril: Tensor, y: Tensor,
     return -0.5 * (quad + logdet + m * math.log(2 * math.pi))
 
 
+def _python_index(idx):
+    """``idx`` as a list of Python ints when it is given as Python ints (an int, a list / tuple / range of
+    ints), else ``None`` (a tensor or an array: its values are a value check)."""
+    if isinstance(idx, bool):
+        return None
+    if isinstance(idx, int):
+        return [idx]
+    if isinstance(idx, (list, tuple, range)) and all(isinstance(i, int) and not isinstance(i, bool) for i in idx):
+        return list(idx)
+    return None
+
+
 def _as_index(idx, n: int, what: str, device) -> Tensor:
+    """Distinct indices in ``[0, n)`` as a ``(K,)`` long tensor on ``device``.
+
+    Indices given as Python ints are checked in Python (structural: no tensor is read); the range and
+    distinctness of an index *tensor* are value checks, skipped with validation off.
+    """
+    py = _python_index(idx)
+    if py is not None and py and all(0 <= i < n for i in py) and len(set(py)) == len(py):
+        return torch.tensor(py, dtype=torch.long, device=device)
     idx = torch.as_tensor(idx, device=device)
     if idx.dim() == 0:
         idx = idx.unsqueeze(0)
     if idx.dim() != 1 or idx.numel() == 0 or idx.is_floating_point() or idx.dtype == torch.bool:
         raise ValueError(f"{what} must be a non-empty list of ints in [0, {n}); given {idx.tolist()}")
-    if bool((idx < 0).any()) or bool((idx >= n).any()) or idx.unique().numel() != idx.numel():
+    if (py is not None or validating()) and (
+            bool((idx < 0).any()) or bool((idx >= n).any()) or idx.unique().numel() != idx.numel()):
         raise ValueError(f"{what} must be distinct ints in [0, {n}); given {idx.tolist()}")
     return idx.long()
 
@@ -512,15 +539,25 @@ def conditional_factors(mean: Tensor, cov: Tensor, in_dims, out_dims=None) -> Co
     if cov.shape[-1] != n:
         raise ValueError(f"cov must be (..., {n}, {n}) to match mean; given {tuple(cov.shape)}")
     i = _as_index(in_dims, n, "in_dims", mean.device)
-    if out_dims is None:
+    py_i = _python_index(in_dims)
+    py_o = _python_index(out_dims) if out_dims is not None else None
+    if out_dims is None and py_i is not None:  # the complement in Python: no nonzero (a data-dependent shape)
+        o = torch.tensor([k for k in range(n) if k not in set(py_i)], dtype=torch.long, device=mean.device)
+        if o.numel() == 0:
+            raise ValueError("out_dims is empty: in_dims already covers every dimension")
+    elif out_dims is None:
         keep = torch.ones(n, dtype=torch.bool, device=mean.device)
         keep[i] = False
-        o = keep.nonzero(as_tuple=True)[0]
+        o = keep.nonzero(as_tuple=True)[0]  # an index tensor: its complement needs its values
         if o.numel() == 0:
             raise ValueError("out_dims is empty: in_dims already covers every dimension")
     else:
         o = _as_index(out_dims, n, "out_dims", mean.device)
-    if bool(torch.isin(o, i).any()):
+    if py_i is not None and (out_dims is None or py_o is not None):
+        overlap = bool(set(py_i) & set(py_o)) if py_o is not None else False
+    else:
+        overlap = validating() and bool(torch.isin(o, i).any())
+    if overlap:
         raise ValueError(f"in_dims {i.tolist()} and out_dims {o.tolist()} overlap")
     S_in = cov[..., i, :]  # (..., I, n)
     L = psd_safe_cholesky(S_in[..., i], name="input covariance")  # (..., I, I)
@@ -584,6 +621,8 @@ def _check_stack(means: Tensor, covs: Tensor, what: str) -> Tuple[int, int]:
 def _check_weights(weights: Tensor, k: int, what: str) -> None:
     if weights.dim() < 1 or weights.shape[-1] != k:
         raise ValueError(f"{what}: weights must be (..., {k}); given {tuple(weights.shape)}")
+    if not validating():
+        return
     if not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()):
         raise ValueError(f"{what}: weights must be finite and >= 0")
     if bool((weights.sum(-1) <= 0).any()):
@@ -707,7 +746,9 @@ def from_samples(samples: Tensor, cov_reg: float = 0.0, *, name: str = "weight c
         # the scale vanishes in rounding), so it is raised to 10 eps of the dtype
         reg = max(float(cov_reg), 10.0 * torch.finfo(samples.dtype).eps)
         cov = cov + (reg * scale)[..., None, None] * eye
-    return mean, psd_safe_cholesky(cov, name=name)
+    # LAPACK hands back a column-major factor; a fitted model stores it row-major, as a freshly
+    # constructed one (and load_state_dict) does, so the two give bit-identical read-outs
+    return mean, psd_safe_cholesky(cov, name=name).contiguous()
 
 
 def ridge_solve(gram: Tensor, rhs: Tensor, ridge: float = 0.0, *, name: str = "Gram matrix") -> Tensor:

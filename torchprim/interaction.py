@@ -26,11 +26,11 @@ from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
 from . import gaussian as G
-from ._checks import as_real, check_generator, positive_int, real_number
+from ._checks import as_real, check_flag, check_generator, positive_int, real_number, validating
 from ._state import BatchedState, GaussianState
 from .mixture import GaussianMixture, ModelSelection, select_n_components
 from .data.demonstrations import padded_phases, unpack_groups
-from .promp import ProMP, _check_broadcast, _pad_demos
+from .promp import ProMP, WeightsLike, _check_broadcast, _pad_demos, noise_tensor, weight_gaussian
 
 __all__ = [
     "InteractionProMP",
@@ -52,6 +52,10 @@ class InteractionProMP(GaussianState):
         width, margin: basis settings (shared).
         ridge: per-demo least-squares ridge.
         cov_reg: relative regulariser of the weight covariance (see :class:`ProMP`).
+        learnable: hold ``mean`` and ``scale_tril`` as parameters (see :meth:`learnable_`).
+
+    ``forward`` is :meth:`mean_trajectory` (of the controlled agent by default); the read-outs take
+    ``weights=`` over the stacked weights ``(..., W)`` to replace the model's distribution.
 
     State (buffers): ``mean (..., W)``, ``scale_tril (..., W, W)`` with
     ``W = n_observed N_o + n_controlled N_c`` (observed block first), ``noise_var (..., n_o + n_c)``,
@@ -62,8 +66,9 @@ class InteractionProMP(GaussianState):
 
     def __init__(self, n_observed: int, n_controlled: int, n_basis: int, n_basis_controlled: Optional[int] = None, *,
                  width: Optional[float] = None, margin: float = 0.0, ridge: float = 1e-6, cov_reg: float = 1e-6,
-                 dtype: Optional[torch.dtype] = None) -> None:
+                 dtype: Optional[torch.dtype] = None, learnable: bool = False) -> None:
         super().__init__()
+        check_flag(learnable, "learnable")
         n_basis_controlled = n_basis if n_basis_controlled is None else positive_int(n_basis_controlled, "n_basis_controlled")
         self.observed = ProMP(n_observed, n_basis, width=width, margin=margin, ridge=ridge, cov_reg=cov_reg, dtype=dtype)
         self.controlled = ProMP(n_controlled, n_basis_controlled, ridge=ridge, cov_reg=cov_reg, dtype=dtype,
@@ -75,6 +80,8 @@ class InteractionProMP(GaussianState):
         # p(alpha) is unknown (NaN) until a fit with dt
         self.register_buffer("alpha_mean", torch.full((), float("nan"), dtype=dtype))
         self.register_buffer("alpha_std", torch.full((), float("nan"), dtype=dtype))
+        if learnable:
+            self.learnable_()
 
     # ------------------------------------------------------------------ sizes and state
 
@@ -191,7 +198,7 @@ class InteractionProMP(GaussianState):
         batch = _check_broadcast(self.batch_shape, y.shape[:-2], "observed (..., T_obs, C)")
         _check_broadcast(batch, z.shape[:-1], "z_obs (..., T_obs)")
         H = self.observation_matrix(z, d)  # (..., m, W)
-        nz = as_real(noise, "noise", like=self.mean)
+        nz = noise_tensor(noise, self.mean)
         try:
             nz = nz.expand(nz.shape[:-2] + y.shape[-2:]) if nz.dim() >= 2 else nz.expand(y.shape[-2:])
         except RuntimeError:
@@ -221,13 +228,52 @@ class InteractionProMP(GaussianState):
         """
         return self.condition_with_evidence(z_obs, observed, noise, dofs)[0]
 
-    def marginal(self, z: Tensor, agent: str = "controlled", **kwargs) -> MultivariateNormal:
-        """Per-step marginals of one agent: batch ``batch_shape + (T,)``, event ``(C,)`` (see :meth:`ProMP.marginal`)."""
+    def _agent_base(self, agent: str) -> ProMP:
+        """One agent's ProMP with this model's observation noise, for read-outs with ``weights=`` (its own
+        Gaussian is not used, so none is factorised)."""
+        if agent not in AGENTS:
+            raise ValueError(f"agent must be one of {AGENTS}; given {agent!r}")
+        d = self.observed.n_dof
+        if agent == "observed":
+            return self.observed._shallow_copy(noise_var=self.noise_var[..., :d])
+        return self.controlled._shallow_copy(noise_var=self.noise_var[..., d:])
+
+    def _agent_weights(self, agent: str, weights: WeightsLike, need_tril: bool = True):
+        """The block of one agent of a ``weights=`` over the stacked weights ``(..., W)``, as the
+        agent's :class:`ProMP` read-outs take it (point weights, or ``(mean, scale_tril)``)."""
+        if agent not in AGENTS:
+            raise ValueError(f"agent must be one of {AGENTS}; given {agent!r}")
+        mean, L = weight_gaussian(weights, self.n_weights, self.mean)
+        no = self.n_observed_weights
+        sl = slice(0, no) if agent == "observed" else slice(no, self.n_weights)
+        if L is None or not need_tril:
+            return mean[..., sl]
+        # the observed (leading) block's factor is the leading block of L; the controlled one's is refactorised
+        Lb = L[..., sl, sl] if agent == "observed" else G.psd_safe_cholesky(
+            (L @ L.transpose(-1, -2))[..., sl, sl], name=f"{agent} weight covariance")
+        return mean[..., sl], Lb
+
+    def marginal(self, z: Tensor, agent: str = "controlled", *, weights: Optional[WeightsLike] = None,
+                 **kwargs) -> MultivariateNormal:
+        """Per-step marginals of one agent: batch ``batch_shape + (T,)``, event ``(C,)`` (see :meth:`ProMP.marginal`).
+
+        ``weights``: a distribution over the stacked weights ``(..., W)`` (point weights, ``(mean,
+        scale_tril)`` or a ``MultivariateNormal``) read out instead of the model's."""
+        if weights is not None:
+            return self._agent_base(agent).marginal(z, weights=self._agent_weights(agent, weights), **kwargs)
         return self.agent(agent).marginal(z, **kwargs)
 
-    def mean_trajectory(self, z: Tensor, agent: str = "controlled", **kwargs) -> Tensor:
-        """Mean trajectory of one agent ``(..., T, C)``."""
+    def mean_trajectory(self, z: Tensor, agent: str = "controlled", *, weights: Optional[WeightsLike] = None,
+                        **kwargs) -> Tensor:
+        """Mean trajectory of one agent ``(..., T, C)``; ``weights`` as in :meth:`marginal`."""
+        if weights is not None:
+            return self._agent_base(agent).mean_trajectory(z, weights=self._agent_weights(agent, weights, False), **kwargs)
         return self.agent(agent).mean_trajectory(z, **kwargs)
+
+    def forward(self, z: Tensor, agent: str = "controlled", *, weights: Optional[WeightsLike] = None,
+                **kwargs) -> Tensor:
+        """The model as a layer: :meth:`mean_trajectory` of one agent (stacked weights -> trajectory ``(..., T, C)``)."""
+        return self.mean_trajectory(z, agent, weights=weights, **kwargs)
 
     def predict(self, z_obs: Tensor, observed: Tensor, z: Tensor, noise=1e-4, dofs=None
                 ) -> Tuple[MultivariateNormal, MultivariateNormal]:
@@ -479,10 +525,14 @@ def estimate_speed(
     if not isinstance(model, InteractionProMP):
         raise TypeError(f"model must be an InteractionProMP; given a {type(model).__name__}")
     dtype, device = model.mean.dtype, model.mean.device
-    am = float(model.alpha_mean) if alpha_mean is None else real_number(alpha_mean, "alpha_mean", finite=False)
-    sd = float(model.alpha_std) if alpha_std is None else real_number(alpha_std, "alpha_std", finite=False)
-    if not (am > 0 and math.isfinite(am)) or not (sd >= 0 and math.isfinite(sd)):
-        raise ValueError(f"p(alpha) needs alpha_mean > 0 and alpha_std >= 0; given {am}, {sd} (fit with dt, or pass them)")
+    # p(alpha): Python numbers are checked always; the model's (tensors) only while validating
+    am = model.alpha_mean if alpha_mean is None else real_number(alpha_mean, "alpha_mean", finite=False)
+    sd = model.alpha_std if alpha_std is None else real_number(alpha_std, "alpha_std", finite=False)
+    numbers = not torch.is_tensor(am) and not torch.is_tensor(sd)
+    if numbers or validating():
+        a_, s_ = float(am), float(sd)
+        if not (a_ > 0 and math.isfinite(a_)) or not (s_ >= 0 and math.isfinite(s_)):
+            raise ValueError(f"p(alpha) needs alpha_mean > 0 and alpha_std >= 0; given {a_}, {s_} (fit with dt, or pass them)")
     n_samples = positive_int(n_samples, "n_samples")
     check_generator(generator)
     if generator is None:
@@ -496,7 +546,8 @@ def estimate_speed(
     if t_obs.dim() != 1 or t_query.dim() != 1 or t_obs.numel() == 0 or t_query.numel() == 0:
         raise ValueError(f"t_obs and t_query must be non-empty 1-D times; given shapes {tuple(t_obs.shape)}, "
                          f"{tuple(t_query.shape)}")
-    if not bool(torch.isfinite(t_obs).all() & (t_obs >= 0).all()) or not bool(torch.isfinite(t_query).all() & (t_query >= 0).all()):
+    if validating() and (not bool(torch.isfinite(t_obs).all() & (t_obs >= 0).all())
+                         or not bool(torch.isfinite(t_query).all() & (t_query >= 0).all())):
         raise ValueError("t_obs and t_query must be finite times >= 0 (seconds from the movement's start)")
     y = as_real(observed, "observed", like=model.mean)
     if y.dim() < 2 or y.shape[-2] != t_obs.shape[0]:

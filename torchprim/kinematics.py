@@ -21,7 +21,7 @@ from typing import NamedTuple, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor
 
-from ._checks import FLOAT_DTYPES, as_real, check_finite, check_flag, describe, positive_int, real_number
+from ._checks import FLOAT_DTYPES, as_real, check_finite, check_flag, describe, positive_int, real_number, validating
 
 __all__ = ["Kinematics", "IKResult", "rotation_error"]
 
@@ -202,7 +202,8 @@ def _rotation_error(R_target: Tensor, R: Tensor) -> Tensor:
     scale = torch.where(small, 0.5 + angle**2 / 12.0, angle / (2.0 * torch.where(small, torch.ones_like(sin), sin)))
     out = scale.unsqueeze(-1) * v
     near_pi = angle > math.pi - 1e-4  # vee(E - E^T) ~ 2 sin(angle) a is tiny: take the axis from E + E^T
-    if bool(near_pi.any()):
+    # with validation off branch-free (always computed, selected by where): no host read of the angle
+    if not validating() or bool(near_pi.any()):
         # (E + E^T) / 2 = cos I + (1 - cos) a a^T: its best-conditioned column is a multiple of a
         B = (E + E.transpose(-1, -2)) / 2.0 - cos[..., None, None] * torch.eye(3, dtype=E.dtype, device=E.device)
         col = B.diagonal(dim1=-2, dim2=-1).argmax(-1)  # (...,)
@@ -324,7 +325,7 @@ class Kinematics:
             q = q.to(self.device)
         if q.dim() < 1 or q.shape[-1] != self.n_joints:
             raise ValueError(f"{name} must be (..., {self.n_joints}) for joints {self.joint_names}; given {tuple(q.shape)}")
-        if not bool(torch.isfinite(q).all()):
+        if validating() and not bool(torch.isfinite(q).all()):
             raise ValueError(f"{name} contains NaN or inf")
         return q.reshape(-1, self.n_joints), q.shape[:-1]
 
@@ -389,12 +390,15 @@ class Kinematics:
         Raises:
             TypeError: non-numeric / complex / half-precision tensors, numbers that are not numbers.
             ValueError: shapes, NaN / inf, non-positive ``rot_weight`` / ``tol`` / ``damping`` /
-                ``step``, ``max_iter < 1``, improper rotations, or an iteration that diverges.
+                ``step``, ``max_iter < 1``, improper rotations, a singular damped system, or an
+                iteration that diverges (the value checks -- NaN / inf, rotations, singular, diverged
+                -- only with validation on).  The iteration itself stops on the host once every
+                target has converged.
         """
         target = as_real(target, "target", dtype=self.dtype)
         if self.device is not None:
             target = target.to(self.device)
-        if target.dim() < 1 or target.shape[-1] != 3 or not bool(torch.isfinite(target).all()):
+        if target.dim() < 1 or target.shape[-1] != 3 or (validating() and not bool(torch.isfinite(target).all())):
             raise ValueError(f"target must be finite (..., 3); given {tuple(target.shape)}")
         rot_weight = real_number(rot_weight, "rot_weight", positive=True)
         max_iter = positive_int(max_iter, "max_iter")
@@ -407,10 +411,11 @@ class Kinematics:
             rotation = as_real(rotation, "rotation", dtype=self.dtype)
             if self.device is not None:
                 rotation = rotation.to(self.device)
-            if rotation.dim() < 2 or rotation.shape[-2:] != (3, 3) or not bool(torch.isfinite(rotation).all()):
+            if rotation.dim() < 2 or rotation.shape[-2:] != (3, 3) or (validating() and not bool(torch.isfinite(rotation).all())):
                 raise ValueError(f"rotation must be finite (..., 3, 3); given {tuple(rotation.shape)}")
             eye3 = torch.eye(3, dtype=self.dtype, device=self.device)
-            if float((rotation @ rotation.transpose(-1, -2) - eye3).abs().max()) > 1e-6 or bool((torch.linalg.det(rotation) < 0).any()):
+            if validating() and (float((rotation @ rotation.transpose(-1, -2) - eye3).abs().max()) > 1e-6
+                                 or bool((torch.linalg.det(rotation) < 0).any())):
                 raise ValueError("rotation must hold proper rotation matrices (R R^T = I, det R = +1)")
         if q0 is None:
             finite = torch.isfinite(self.lower) & torch.isfinite(self.upper) & (self.upper > self.lower)
@@ -454,7 +459,7 @@ class Kinematics:
                 J = torch.cat([J[:, :3], rot_weight * J[:, 3:]], 1)
             A = J @ J.transpose(-1, -2) + damping**2 * eye
             L, info = torch.linalg.cholesky_ex(A)
-            if bool((info > 0).any()):  # lambda^2 below the resolution of J J^T at a singularity
+            if validating() and bool((info > 0).any()):  # lambda^2 below the resolution of J J^T at a singularity
                 raise ValueError(f"IK: J J^T + damping^2 I is singular for {int((info > 0).sum())} target(s) (damping = "
                                  f"{damping:g} is below the resolution of J J^T); increase damping")
             dq = (J.transpose(-1, -2) @ torch.cholesky_solve(e.unsqueeze(-1), L)).squeeze(-1)
@@ -462,7 +467,7 @@ class Kinematics:
             if respect_limits:
                 q = torch.where(lim, torch.minimum(torch.maximum(q, self.lower), self.upper), q)
         err = residual(q).norm(dim=-1)
-        if not bool(torch.isfinite(err).all()):
+        if validating() and not bool(torch.isfinite(err).all()):
             raise ValueError(f"IK diverged to non-finite joint values for {int((~torch.isfinite(err)).sum())} target(s); "
                              f"reduce step ({step:g}) or increase damping ({damping:g})")
         return IKResult(q.reshape(batch + (self.n_joints,)), (err < tol).reshape(batch), err.reshape(batch), it)

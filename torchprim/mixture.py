@@ -37,9 +37,10 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
+from . import _learnable
 from . import gaussian as G
 from ._checks import (FLOAT_DTYPES, as_real, check_dtype, check_finite, check_flag, check_generator, describe,
-                      positive_int, real_number)
+                      positive_int, real_number, validating)
 from ._state import BatchedState
 from .data.demonstrations import Demonstrations, stack_samples
 
@@ -159,7 +160,7 @@ def _check_reg_scale(reg_scale, batch: torch.Size, like: Tensor) -> Optional[Ten
         except RuntimeError:
             raise ValueError(f"reg_scale must broadcast to the data's batch dims {tuple(batch)}; given "
                              f"{tuple(s.shape)}") from None
-        if not bool((torch.isfinite(s) & (s > 0)).all()):
+        if validating() and not bool((torch.isfinite(s) & (s > 0)).all()):
             raise ValueError("reg_scale must be finite and > 0")
         return s
     return torch.tensor(real_number(reg_scale, "reg_scale", positive=True), dtype=like.dtype, device=like.device)
@@ -169,7 +170,7 @@ def _check_init_means(init_means, k: int, f: int, batch: torch.Size, like: Tenso
     init = as_real(init_means, "init_means", like=like)
     if init.dim() < 2 or init.shape[-2:] != (k, f):
         raise ValueError(f"init_means must be (..., {k}, {f}); given {tuple(init.shape)}")
-    if not bool(torch.isfinite(init).all()):
+    if validating() and not bool(torch.isfinite(init).all()):
         raise ValueError("init_means contain NaN or inf")
     try:
         if torch.broadcast_shapes(init.shape[:-2], batch) != batch:
@@ -189,7 +190,7 @@ def _check_labels(init_labels, shape: torch.Size, k: int, device: torch.device) 
         raise TypeError(f"init_labels must be integers of shape {tuple(shape)}; given {describe(init_labels)}") from None
     if labels.shape != shape or labels.is_floating_point() or labels.is_complex() or labels.dtype == torch.bool:
         raise ValueError(f"init_labels must be integers of shape {tuple(shape)}; given {describe(labels)}")
-    if bool((labels < 0).any()) or bool((labels >= k).any()):
+    if validating() and (bool((labels < 0).any()) or bool((labels >= k).any())):
         raise ValueError(f"init_labels must lie in [0, {k})")
     return labels.long()
 
@@ -293,7 +294,8 @@ def _frame_read_out(x: Tensor, loc: Tensor, tril: Tensor, mixing: Tensor, *, pos
 
     ``x (..., P, n, D)``, ``loc (..., P, K, D)``, ``tril (..., P, K, D, D)``, ``mixing (..., K)``: a
     product over ``P`` frames (a plain mixture is ``P = 1``).  The plain evaluation is used when
-    every squared distance is finite (one host sync, as the input check); otherwise the
+    every squared distance is finite (one host sync, as the input check) or validation is off
+    (then always: no host sync, see :meth:`GaussianMixture.responsibilities`); otherwise the
     differences to component ``k`` are multiplied by ``g_k / c_j <= 1`` before the solve (see
     :func:`_whitening_scale`) and the distances restored in :func:`_scaled_mahalanobis`.
     """
@@ -308,7 +310,9 @@ def _frame_read_out(x: Tensor, loc: Tensor, tril: Tensor, mixing: Tensor, *, pos
         return white.pow(2).sum(-2).sum(-3)
 
     maha = mahalanobis(x.unsqueeze(-3) - loc.unsqueeze(-2))
-    if bool(torch.isfinite(maha).all()):  # the usual case
+    # the usual case; with validation off always (no host sync): a distance that overflows gives a
+    # log density of -inf (right) and, where it overflows for every component, NaN posterior logits
+    if not validating() or bool(torch.isfinite(maha).all()):
         return -0.5 * maha + bias if posterior else -0.5 * maha + bias - const
     g = tril.detach().diagonal(dim1=-2, dim2=-1).abs().amin(-1).amin(-2)  # (..., K) smallest diagonal
     c = _whitening_scale(x.detach().abs().amax((-3, -1)), _model_scale(loc, g))  # (..., n)
@@ -477,9 +481,14 @@ def m_step(
     weights = nk / total  # (..., K)
     empty = nk < 1e-8 * total  # (..., K)
     n_empty = empty.sum(-1)
-    if bool(empty.any()):
-        if log_lik is None or data_cov is None:
+    can_reseed = log_lik is not None and data_cov is not None
+    if validating():
+        reseed = bool(empty.any())  # one host sync per M step
+        if reseed and not can_reseed:
             raise ValueError("m_step: log_lik and data_cov are needed to re-seed empty components")
+    else:  # branch-free: the re-seeded values are computed always and picked where a component is empty
+        reseed = can_reseed
+    if reseed:
         worst = torch.topk(-log_lik, min(k, n), dim=-1).indices  # (..., min(K, n)) worst-explained first
         rank = (torch.cumsum(empty.long(), -1) - 1).clamp(0, worst.shape[-1] - 1)  # (..., K)
         batch = torch.broadcast_shapes(rank.shape[:-1], worst.shape[:-1], x.shape[:-2])
@@ -488,10 +497,32 @@ def m_step(
         means = torch.where(empty.unsqueeze(-1), seed, means)
         dc = data_cov if covariance_type == "full" else torch.diag_embed(data_cov.diagonal(dim1=-2, dim2=-1))
         cov = torch.where(empty[..., None, None], (dc + reg * eye).unsqueeze(-3).expand_as(cov), cov)
-        weights = torch.where(empty, torch.full_like(weights, 1.0 / n), weights)
-        weights = weights / weights.sum(-1, keepdim=True)
-    L = G.psd_safe_cholesky(cov, name="component covariance")
+        reseeded = torch.where(empty, torch.full_like(weights, 1.0 / n), weights)
+        weights = torch.where(empty.any(-1, keepdim=True), reseeded / reseeded.sum(-1, keepdim=True), weights)
+    L = _covariance_factor(cov)
     return weights, means, L, n_empty
+
+
+def _covariance_factor(cov: Tensor) -> Tensor:
+    """Cholesky factors ``(..., K, D, D)`` of M-step covariances.
+
+    With validation on, :func:`torchprim.gaussian.psd_safe_cholesky` (jitter retries with a warning,
+    a ``ValueError`` when they fail).  With validation off it has no retry, so this is branch-free
+    instead (no host sync): members whose plain factorisation fails are factorised again with the
+    largest jitter ``psd_safe_cholesky`` tries (``100 * default_jitter`` times their mean ``|diag|``),
+    so EM does not turn into NaN on a covariance that is singular to rounding (``reg_covar = 0``, a
+    component with fewer samples than dimensions).  Members that factorise are unchanged, and the
+    mask comes from a detached factorisation, so gradients only see the matrix actually factorised.
+    """
+    if validating():
+        return G.psd_safe_cholesky(cov, name="component covariance")
+    cov = G.symmetrize(cov)
+    ok = torch.linalg.cholesky_ex(cov.detach())[1] == 0  # (..., K)
+    scale = cov.detach().diagonal(dim1=-2, dim2=-1).abs().mean(-1)  # (..., K) each member's own scale
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    jitter = (100.0 * G.default_jitter(cov.dtype)) * scale
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    return torch.linalg.cholesky_ex(torch.where(ok[..., None, None], cov, cov + jitter[..., None, None] * eye))[0]
 
 
 def _data_covariance(x: Tensor, sw: Tensor) -> Tensor:
@@ -564,13 +595,13 @@ def _sample_weights(shape: torch.Size, weights: Optional[Tensor], like: Tensor) 
     if sw.shape != shape and sw.shape != shape[-1:]:
         alt = f" (or ({shape[-1]},))" if len(shape) > 1 else ""
         raise ValueError(f"sample_weight must be {tuple(shape)}{alt} matching the data; given {tuple(sw.shape)}")
-    if not bool(torch.isfinite(sw).all()) or bool((sw < 0).any()) or bool((sw.sum(-1) <= 0).any()):
+    if validating() and (not bool(torch.isfinite(sw).all()) or bool((sw < 0).any()) or bool((sw.sum(-1) <= 0).any())):
         raise ValueError("sample weights must be finite, >= 0, with a positive sum")
     return sw.expand(shape)
 
 
 def _warn_not_converged(res: EMResult, enabled: bool, max_iter: int, tol: float, who: str) -> None:
-    if enabled and not bool(res.converged.all()):
+    if enabled and validating() and not bool(res.converged.all()):  # a value check: reads the flags
         bad = int((~res.converged).sum())
         warnings.warn(f"{who}.fit: {bad} of {res.converged.numel()} member(s) did not converge in "
                       f"max_iter = {max_iter} iterations (tol = {tol})", RuntimeWarning, stacklevel=3)
@@ -635,7 +666,7 @@ def run_em(
     data_cov = data_cov_fn(xr, swr)
     var = data_cov[0].diagonal(dim1=-2, dim2=-1)  # (..., D) per-dimension data variance
     const = var <= 1e-12 * var.amax(-1, keepdim=True).clamp_min(torch.finfo(var.dtype).tiny)
-    if bool(const.any()):
+    if validating() and bool(const.any()):  # a diagnostic that reads values: skipped with validation off
         dims = sorted(set(const.nonzero()[:, -1].tolist()))
         warnings.warn(f"dimension(s) {dims} of the data are (nearly) constant; their variance comes only from "
                       f"the covariance regularisation", RuntimeWarning, stacklevel=3)
@@ -705,7 +736,16 @@ class GaussianMixture(BatchedState):
     State (buffers, ``state_dict`` round-trips including batched mixtures): ``mixing (..., K)``,
     ``loc (..., K, D)``, ``scale_tril (..., K, D, D)``.  Read them as :attr:`mixing_weights`,
     :attr:`means`, :attr:`covariances`; set them with :meth:`set_parameters` (e.g. for GMR on a
-    mixture learned elsewhere).
+    mixture learned elsewhere).  ``forward(x)`` is :meth:`log_prob` (a mixture is a density layer).
+
+    Learnable (``learnable=True`` or :meth:`learnable_`): ``loc`` becomes an ``nn.Parameter``,
+    ``scale_tril`` a parameter constrained to a Cholesky factor and ``mixing`` one constrained to
+    the simplex (:mod:`torchprim._learnable`, through ``torch.nn.utils.parametrize``), so
+    ``torch.optim`` on ``parameters()`` -- e.g. on the negative log-likelihood ``-gmm(x).mean()`` --
+    keeps every covariance positive definite and the mixing weights non-negative, summing to one.
+    The read-outs that take the mixture as a whole (:meth:`log_prob`, :meth:`responsibilities`,
+    :meth:`sample`, GMR) also take ``mixture=(mixing_weights, means, scale_tril)`` instead of the
+    model's own parameters (e.g. a mixture density network's output).
 
     Args:
         n_components: ``K >= 1``.
@@ -726,6 +766,7 @@ class GaussianMixture(BatchedState):
             (restarts run batched).
         kmeans_iter: ``>= 0`` Lloyd iterations after k-means++ seeding.
         dtype: ``torch.float32`` / ``torch.float64`` of the initial buffers (a fit follows the data).
+        learnable: hold the state as (constrained) parameters, see :meth:`learnable_`.
 
     Raises:
         TypeError: an argument of the wrong type (e.g. ``n_components=2.0``, a string ``tol``).
@@ -746,9 +787,11 @@ class GaussianMixture(BatchedState):
         n_init: int = 3,
         kmeans_iter: int = 10,
         dtype: Optional[torch.dtype] = None,
+        learnable: bool = False,
     ) -> None:
         super().__init__()
         k, d = positive_int(n_components, "n_components"), positive_int(dim, "dim")
+        check_flag(learnable, "learnable")
         opts = _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter)
         dtype = _model_dtype(dtype)
         self.n_components, self.dim = k, d
@@ -759,6 +802,89 @@ class GaussianMixture(BatchedState):
         self.register_buffer("mixing", torch.full((k,), 1.0 / k, dtype=dtype))
         self.register_buffer("loc", torch.zeros(k, d, dtype=dtype))
         self.register_buffer("scale_tril", torch.eye(d, dtype=dtype).expand(k, d, d).clone())
+        if learnable:
+            self.learnable_()
+
+    # ------------------------------------------------------------------ learnable state
+
+    def learnable_(self, flag: bool = True) -> "GaussianMixture":
+        """Hold the mixture as parameters (``flag=True``) or as buffers again; returns ``self``.
+
+        Learnable: ``loc`` is a free ``nn.Parameter``; ``scale_tril`` is parametrised by
+        :class:`torchprim._learnable.LowerCholesky` (an unconstrained matrix read as a lower-triangular
+        factor with a softplus diagonal) and ``mixing`` by :class:`torchprim._learnable.Simplex` (logits
+        read through a softmax), so any optimiser step keeps the covariances positive definite and the
+        mixing weights on the simplex.  The current values are kept.  ``fit`` / :meth:`set_parameters`
+        still work (they assign values, through the parametrisations' exact inverses; a fit converts
+        the parameters to the data's dtype first); ``state_dict`` then holds the unconstrained tensors
+        (``parametrizations.scale_tril.original``, ``parametrizations.mixing.original``) and loads
+        into a mixture made learnable the same way.  Only ``covariance_type="full"``: a learnable
+        factor is full, so a ``"diag"`` mixture is refused (``ValueError``).
+        """
+        check_flag(flag, "flag")
+        if not flag:
+            _learnable.make_fixed(self)
+            return self
+        if self.covariance_type != "full":
+            raise ValueError("learnable_ needs covariance_type='full' (a learnable Cholesky factor is full); "
+                             f"given {self.covariance_type!r}")
+        _learnable.make_learnable(self, free=("loc",), tril=("scale_tril",), simplex=("mixing",))
+        return self
+
+    @property
+    def learnable(self) -> bool:
+        """Whether the mixture is held as parameters (see :meth:`learnable_`)."""
+        return _learnable.is_learnable(self)
+
+    def _assign(self, mixing: Tensor, loc: Tensor, scale_tril: Tensor) -> None:
+        """Set the state (a fit, :meth:`set_parameters`); a learnable model takes the values' dtype and
+        device first (its parameters are converted, their identity kept)."""
+        if not self.learnable:
+            # the buffers directly: nn.Module.__setattr__ inspects register_buffer's signature on
+            # every buffer assignment, which torch.compile cannot trace (TPGMM.in_frames per step)
+            self._buffers.update(mixing=mixing, loc=loc, scale_tril=scale_tril)
+            return
+        if self.loc.dtype != loc.dtype or self.loc.device != loc.device:
+            self.to(dtype=loc.dtype, device=loc.device)
+        self.mixing, self.loc, self.scale_tril = mixing, loc, scale_tril
+
+    def _given(self, mixture) -> "GaussianMixture":
+        """``self``, or a mixture holding the given ``(mixing_weights (..., K), means (..., K, D),
+        scale_tril (..., K, D, D))`` (the ``mixture=`` of the read-outs; differentiable, converted to
+        the model's dtype).  Shapes are always checked; non-negative weights and a lower-triangular
+        factor with a positive diagonal only while validating.  The weights are normalised."""
+        if mixture is None:
+            return self
+        if isinstance(mixture, MixtureSameFamily) and isinstance(mixture.component_distribution, MultivariateNormal):
+            mixture = (mixture.mixture_distribution.probs, mixture.component_distribution.loc,
+                       mixture.component_distribution.scale_tril)
+        if not isinstance(mixture, (tuple, list)) or len(mixture) != 3:
+            raise TypeError("mixture must be (mixing_weights (..., K), means (..., K, D), scale_tril (..., K, D, D)) or "
+                            f"a MixtureSameFamily of MultivariateNormal; given {describe(mixture)}")
+        k, d = self.n_components, self.dim
+        w, mu, L = (as_real(t, name, like=self.loc) for t, name in zip(mixture, ("mixing_weights", "means", "scale_tril")))
+        if (w.dim() < 1 or w.shape[-1] != k or mu.dim() < 2 or mu.shape[-2:] != (k, d) or L.dim() < 3
+                or L.shape[-3:] != (k, d, d)):
+            raise ValueError(f"mixture must be mixing_weights (..., {k}), means (..., {k}, {d}), scale_tril (..., {k}, "
+                             f"{d}, {d}); given {tuple(w.shape)}, {tuple(mu.shape)}, {tuple(L.shape)}")
+        try:
+            torch.broadcast_shapes(w.shape[:-1], mu.shape[:-2], L.shape[:-3])
+        except RuntimeError:
+            raise ValueError(f"mixture batch dims {tuple(w.shape[:-1])}, {tuple(mu.shape[:-2])}, {tuple(L.shape[:-3])} "
+                             f"do not broadcast") from None
+        for name, t in (("mixing_weights", w), ("means", mu), ("scale_tril", L)):
+            check_finite(t, name)
+        if validating():
+            if bool((w < 0).any()) or bool((w.sum(-1) <= 0).any()):
+                raise ValueError("mixing_weights must be >= 0 with a positive sum")
+            if bool((L.triu(1) != 0).any()) or not bool((L.diagonal(dim1=-2, dim2=-1) > 0).all()):
+                raise ValueError("scale_tril must be lower triangular with a positive diagonal (a Cholesky factor)")
+        return self._shallow_copy(mixing=w / w.sum(-1, keepdim=True), loc=mu, scale_tril=L)
+
+    def forward(self, x: Tensor, *, mixture=None) -> Tensor:
+        """``log p(x_j)`` per sample, ``(..., n, D) -> (..., n)``: :meth:`log_prob` (the negative
+        log-likelihood ``-gmm(x).mean()`` is the loss to learn a mixture by gradient descent)."""
+        return self.log_prob(x, mixture=mixture)
 
     # ------------------------------------------------------------------ parameters
 
@@ -787,6 +913,8 @@ class GaussianMixture(BatchedState):
         Mixing weights must be non-negative (they are normalised); covariances symmetric positive
         definite (diagonal for ``covariance_type="diag"``).  Everything is checked before anything
         is assigned.  Differentiable: gradients flow from later read-outs to the given tensors.
+        With validation off (``torchprim.set_validate_args(False)``) only shapes and types are
+        checked (works under ``torch.func.vmap``).
 
         Raises:
             TypeError: non-numeric, complex or half-precision input.
@@ -805,7 +933,7 @@ class GaussianMixture(BatchedState):
             )
         for name, t in (("mixing_weights", mixing_weights), ("means", means), ("covariances", covariances)):
             check_finite(t, name)
-        if bool((mixing_weights < 0).any()) or bool((mixing_weights.sum(-1) <= 0).any()):
+        if validating() and (bool((mixing_weights < 0).any()) or bool((mixing_weights.sum(-1) <= 0).any())):
             raise ValueError("mixing_weights must be >= 0 with a positive sum")
         try:
             torch.broadcast_shapes(mixing_weights.shape[:-1], means.shape[:-2], covariances.shape[:-3])
@@ -813,16 +941,15 @@ class GaussianMixture(BatchedState):
             raise ValueError(f"batch dims of mixing_weights {tuple(mixing_weights.shape[:-1])}, means "
                              f"{tuple(means.shape[:-2])} and covariances {tuple(covariances.shape[:-3])} do not "
                              f"broadcast") from None
-        asym = (covariances - covariances.transpose(-1, -2)).abs().amax((-1, -2))
-        if bool((asym > 1e-8 * covariances.abs().amax((-1, -2)).clamp_min(torch.finfo(means.dtype).tiny)).any()):
-            raise ValueError("covariances must be symmetric")
-        if self.covariance_type == "diag" and bool((covariances != torch.diag_embed(
-                covariances.diagonal(dim1=-2, dim2=-1))).any()):
-            raise ValueError("covariance_type='diag' needs diagonal covariances; build a 'full' mixture instead")
+        if validating():  # value checks (host syncs); the factorisation below is symmetrised either way
+            asym = (covariances - covariances.transpose(-1, -2)).abs().amax((-1, -2))
+            if bool((asym > 1e-8 * covariances.abs().amax((-1, -2)).clamp_min(torch.finfo(means.dtype).tiny)).any()):
+                raise ValueError("covariances must be symmetric")
+            if self.covariance_type == "diag" and bool((covariances != torch.diag_embed(
+                    covariances.diagonal(dim1=-2, dim2=-1))).any()):
+                raise ValueError("covariance_type='diag' needs diagonal covariances; build a 'full' mixture instead")
         L = G.psd_safe_cholesky(covariances, name="component covariance")  # raises before anything is set
-        self.mixing = mixing_weights / mixing_weights.sum(-1, keepdim=True)
-        self.loc = means
-        self.scale_tril = L
+        self._assign(mixing_weights / mixing_weights.sum(-1, keepdim=True), means, L)
         return self
 
     @classmethod
@@ -893,6 +1020,11 @@ class GaussianMixture(BatchedState):
             differentiable: keep the autograd graph through the EM iterations.
             warn_not_converged: warn when some member hit ``max_iter``.
 
+        With validation off (``torchprim.set_validate_args(False)``) the data's values are not
+        checked (NaN propagates) and no warning is given; EM keeps its stopping test (one host sync
+        per iteration), re-seeds empty components and factorises covariances that are singular to
+        rounding (with jitter) branch-free: the same fit as with validation on.
+
         Raises:
             TypeError: non-numeric / complex / half data, a ``generator`` that is not a Generator.
             ValueError: bad shapes, NaN/inf, negative weights, ``K`` > number of samples.  A fit
@@ -932,8 +1064,8 @@ class GaussianMixture(BatchedState):
             params = (w_, centre.unsqueeze(-2) + sc * mu, sc.unsqueeze(-1) * L)
             res = _unstandardise_result(res, sw, s, self.dim)
         # warn before assigning: with warnings as errors a fit that raises leaves the model as it was
-        _warn_not_converged(res, warn_not_converged, self.max_iter, self.tol, type(self).__name__)
-        self.mixing, self.loc, self.scale_tril = params
+        _warn_not_converged(res, warn_not_converged, self.max_iter, self.tol, _learnable.original_class(self).__name__)
+        self._assign(*params)
         self.fit_result = res
         return self
 
@@ -945,18 +1077,23 @@ class GaussianMixture(BatchedState):
         return _frame_read_out(x.unsqueeze(-3), self.loc.unsqueeze(-3), self.scale_tril.unsqueeze(-4), self.mixing,
                                posterior=posterior)
 
-    def log_prob(self, x: Tensor) -> Tensor:
-        """``log p(x_j)`` per sample: ``(..., n, D) -> (..., n)`` (``-inf``, never NaN, beyond the float range)."""
-        return torch.logsumexp(self._read_out(x, False), dim=-2)
+    def log_prob(self, x: Tensor, *, mixture=None) -> Tensor:
+        """``log p(x_j)`` per sample: ``(..., n, D) -> (..., n)`` (``-inf``, never NaN, beyond the float range).
 
-    def responsibilities(self, x: Tensor) -> Tensor:
+        ``mixture``: optional ``(mixing_weights (..., K), means (..., K, D), scale_tril (..., K, D, D))``
+        (or a ``MixtureSameFamily`` of ``MultivariateNormal``) evaluated instead of the model's own.
+        """
+        return torch.logsumexp(self._given(mixture)._read_out(x, False), dim=-2)
+
+    def responsibilities(self, x: Tensor, *, mixture=None) -> Tensor:
         """Posterior ``p(k | x_j)``: ``(..., n, D) -> (..., n, K)`` (log-space softmax).
 
         Finite everywhere: where every squared Mahalanobis distance overflows the dtype, the
         component with the smallest distance gets 1 (components tied at float precision share by
-        weight and determinant).
+        weight and determinant) -- with validation on; with it off there is no host sync, and such
+        a point gets NaN.  ``mixture``: as :meth:`log_prob`.
         """
-        return G.softmax(self._read_out(x, True).transpose(-1, -2))
+        return G.softmax(self._given(mixture)._read_out(x, True).transpose(-1, -2))
 
     def _n_samples(self, x: Tensor) -> int:
         if x.shape[-2] == 0:
@@ -989,16 +1126,19 @@ class GaussianMixture(BatchedState):
                                   validate_args=False)
         return MixtureSameFamily(Categorical(probs=self.mixing.expand(batch + (k,))), comp, validate_args=False)
 
-    def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Tensor:
+    def sample(self, n: int, generator: Optional[torch.Generator] = None, *, mixture=None) -> Tensor:
         """Draw ``n >= 1`` samples per mixture: ``(n, *batch_shape, D)``.
 
         ``generator``: a ``torch.Generator`` on the model's device.  The drawn components come from
-        :meth:`sample_with_components`.
+        :meth:`sample_with_components`.  ``mixture``: as :meth:`log_prob`.
         """
-        return self.sample_with_components(n, generator)[0]
+        return self.sample_with_components(n, generator, mixture=mixture)[0]
 
-    def sample_with_components(self, n: int, generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Tensor]:
+    def sample_with_components(self, n: int, generator: Optional[torch.Generator] = None, *,
+                               mixture=None) -> Tuple[Tensor, Tensor]:
         """Draw ``n >= 1`` samples per mixture and their components: ``(x (n, ..., D), component (n, ...))``."""
+        if mixture is not None:
+            return self._given(mixture).sample_with_components(n, generator)
         n = positive_int(n, "n")
         generator = _check_generator(generator, self.loc.device)
         batch = self.batch_shape
@@ -1012,25 +1152,33 @@ class GaussianMixture(BatchedState):
 
     # ------------------------------------------------------------------ GMR
 
-    def regressor(self, in_dims, out_dims=None) -> "GMR":
-        """A :class:`GMR` predictor for ``p(x_O | x_I)`` with every factorisation done once."""
-        return GMR(self, in_dims, out_dims)
+    def regressor(self, in_dims, out_dims=None, *, stiffness: Optional[Tensor] = None, mixture=None) -> "GMR":
+        """A :class:`GMR` predictor for ``p(x_O | x_I)`` with every factorisation done once.
 
-    def conditional_mixture(self, x_in: Tensor, in_dims, out_dims=None) -> Tuple[Tensor, Tensor, Tensor]:
+        ``stiffness (..., K, D, D)``: optional per-component stiffness for
+        :meth:`GMR.regress_with_stiffness` (the per-step call of the paper-003 controller).
+        ``mixture``: as :meth:`log_prob`.
+        """
+        return GMR(self._given(mixture), in_dims, out_dims, stiffness=stiffness)
+
+    def conditional_mixture(self, x_in: Tensor, in_dims, out_dims=None, *, mixture=None) -> Tuple[Tensor, Tensor, Tensor]:
         """The full conditional mixture ``p(x_O | x_I)`` (paper 003 eqs. 13-16).
 
         Returns ``(h (..., Q, K), means (..., Q, K, O), covariances (..., K, O, O))`` for queries
         ``x_in (..., Q, I)``; ``h`` are the input responsibilities used to blend stiffness.
         """
-        return self.regressor(in_dims, out_dims).conditional_mixture(x_in)
+        return self.regressor(in_dims, out_dims, mixture=mixture).conditional_mixture(x_in)
 
-    def regress(self, x_in: Tensor, in_dims, out_dims=None) -> Tuple[Tensor, Tensor]:
+    def regress(self, x_in: Tensor, in_dims, out_dims=None, *, mixture=None) -> Tuple[Tensor, Tensor]:
         """Gaussian mixture regression: conditional mean ``(..., Q, O)`` and covariance ``(..., Q, O, O)``.
 
         ``x_in (..., Q, I)``: ``Q`` queries per mixture (paper 003 eq. 17: the moment-matched
         conditional mixture).  ``in_dims`` / ``out_dims``: ints or sequences of ints in ``[0, D)``.
+        ``mixture``: as :meth:`log_prob`.  With validation off it works under ``torch.func.vmap``
+        (over queries, or over the parameters of a batch of mixtures through
+        :meth:`from_parameters`) and ``torch.compile(fullgraph=True)``.
         """
-        return self.regressor(in_dims, out_dims)(x_in)
+        return self.regressor(in_dims, out_dims, mixture=mixture)(x_in)
 
     def extra_repr(self) -> str:
         return (f"n_components={self.n_components}, dim={self.dim}, covariance_type={self.covariance_type!r}, "
@@ -1041,50 +1189,194 @@ class GMR:
     """Gaussian mixture regression with per-component factorisations cached (per-step control).
 
     Built by :meth:`GaussianMixture.regressor`; holds the ``ConditionalFactors`` of every component
-    (Cholesky of ``Sigma_II``, regression gain, conditional covariance), so a call costs one batched
-    triangular solve, a softmax and a moment match.  It is a snapshot: rebuild it after the mixture
-    changes.  Queries far outside the data keep finite responsibilities (the component broadest
-    towards the query takes over), never NaN.
+    (Cholesky of ``Sigma_II``, regression gain, conditional covariance), so a call costs a few small
+    matrix products, a softmax and a moment match (paper 003 eqs. 13-17).  It is a snapshot:
+    rebuild it after the mixture changes.  Queries far outside the data keep finite
+    responsibilities (the component broadest towards the query takes over), never NaN -- while
+    validation is on; with it off (``torchprim.set_validate_args(False)``) a call has no host sync
+    and no data-dependent branch (``torch.func.vmap`` and ``torch.compile(fullgraph=True)`` work),
+    and a query whose squared Mahalanobis distance overflows the dtype for *every* component
+    (farther than ~1e150 standard deviations in float64, ~1e19 in float32) gives NaN instead.
+
+    ``stiffness (..., K, D, D)``: optional per-component stiffness ``K^P_i`` (paper 003 eqs. 10-12,
+    :func:`torchprim.stiffness.estimate_stiffness`), checked once here and blended by
+    :meth:`regress_with_stiffness` with the input responsibilities, ``K^P_t = sum_i h_i K^P_i``
+    (the per-step call of the paper-003 controller).
     """
 
-    def __init__(self, gmm: GaussianMixture, in_dims, out_dims=None) -> None:
+    def __init__(self, gmm: GaussianMixture, in_dims, out_dims=None, *, stiffness: Optional[Tensor] = None) -> None:
         if not isinstance(gmm, GaussianMixture):
             raise TypeError(f"GMR needs a GaussianMixture; given {describe(gmm)}")
         in_dims = _dims_arg(in_dims, "in_dims")
         out_dims = None if out_dims is None else _dims_arg(out_dims, "out_dims")
         # components as a batch dim: means (..., K, D), covariances (..., K, D, D); a query dim is
         # inserted before K so x_in (..., Q, 1, I) broadcasts against (..., 1, K, I)
-        self.factors = G.conditional_factors(gmm.loc.unsqueeze(-3), gmm.covariances.unsqueeze(-4), in_dims, out_dims)
+        self.factors = f = G.conditional_factors(gmm.loc.unsqueeze(-3), gmm.covariances.unsqueeze(-4), in_dims, out_dims)
         self.log_weights = _log(gmm.mixing).unsqueeze(-2)  # (..., 1, K)
-        diag = self.factors.scale_tril_in.diagonal(dim1=-2, dim2=-1)  # (..., 1, K, I)
+        diag = f.scale_tril_in.diagonal(dim1=-2, dim2=-1)  # (..., 1, K, I)
         self._bias = self.log_weights - diag.log().sum(-1)  # (..., 1, K) log pi_k - log|L_k|, once
         self._g = diag.detach().abs().amin(-1)  # (..., 1, K) smallest diagonal (see _whitening_scale)
-        self._scale = _model_scale(self.factors.mean_in, self._g.squeeze(-2))  # (...)
-        self.n_in = self.factors.mean_in.shape[-1]
+        self._scale = _model_scale(f.mean_in, self._g.squeeze(-2))  # (...)
+        k, i, o = f.mean_in.shape[-2], f.mean_in.shape[-1], f.mean_out.shape[-1]
+        self.n_components, self.n_in, self.n_out = k, i, o
+        self._batch = f.mean_in.shape[:-3]  # the mixture's batch dims
+        self._dtype, self._device = dtype, device = f.mean_in.dtype, f.mean_in.device
+        # The per-step form.  A control step asks for one query: there the Python cost of each torch
+        # call (a few µs) outweighs the arithmetic, so the K triangular solves and the K regression
+        # gains are applied as two block-diagonal matrix products of the stacked differences
+        # (x - mu_k).  The inverse factors L_k^-1 are formed once, here, by a triangular solve: the
+        # inverse of a Cholesky factor (condition sqrt(cond Sigma_II)) applied to the differences,
+        # never Sigma_II^-1; the results agree with the solve to rounding (the gmr-oracle tests).
+        # Beyond K * I = 64 the block matrices waste too much work and the batched solve is used.
+        self._block = k * i <= 64
+        self._mu = f.mean_in.flatten(-2)  # (..., 1, K*I)
+        self._mo = f.mean_out.flatten(-2)  # (..., 1, K*O)
+        self._plain = not self._batch  # one mixture: 2-D queries take fused multiply-adds (addmm, baddbmm)
+        self._cov = f.cov_out.squeeze(-4).flatten(-2)  # (..., K, O*O) blended by h @ _cov
+        if self._block:
+            eye_i = torch.eye(i, dtype=dtype, device=device)
+            Linv = torch.linalg.solve_triangular(f.scale_tril_in, eye_i.expand(f.scale_tril_in.shape), upper=False)
+            Linv = Linv.squeeze(-4)  # (..., K, I, I)
+            blocks = torch.eye(k, dtype=dtype, device=device).reshape(k, 1, k, 1)  # (K, 1, K, 1) selects a = b
+            # white_a = L_a^-1 (x - mu_a) and mean_a = mu_O,a + gain_a^T white_a as row vectors:
+            # [..., a*I + p, b*I + q] = delta_ab (L_a^-T)[p, q], [..., a*I + p, b*O + r] = delta_ab (L_a^-T gain_a)[p, r]
+            self._W = (blocks * Linv.mT.unsqueeze(-2)).reshape(self._batch + (k * i, k * i))  # (..., K*I, K*I)
+            # x (Q, I) @ E (I, K*I) copies x once per component exactly (products with 1 and 0), so
+            # addmm(-mu, x, E) is x - mu_k to the same rounding as a subtraction, in one call
+            self._E = torch.eye(i, dtype=dtype, device=device).repeat(1, k)  # (I, K*I)
+            self._neg_mu = -self._mu
+            Bt = Linv.mT @ f.gain.squeeze(-4)  # (..., K, I, O)
+            self._B = (blocks * Bt.unsqueeze(-2)).reshape(self._batch + (k * i, k * o))  # (..., K*I, K*O)
+            # -|white_a|^2 / 2 summed per component: (..., Q, K*I) squares @ (K*I, K)
+            self._S = -0.5 * torch.eye(k, dtype=dtype, device=device).repeat_interleave(i, dim=0)
+        self._stiffness = None if stiffness is None else self._check_stiffness(stiffness)
+        self._stiffness_dim = None if stiffness is None else int(math.isqrt(self._stiffness.shape[-1]))
 
-    def conditional_mixture(self, x_in: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        """``(h (..., Q, K), means (..., Q, K, O), covariances (..., K, O, O))`` for ``x_in (..., Q, I)``."""
+    # ------------------------------------------------------------------ checks
+
+    def _check_x(self, x_in) -> Tensor:
         f = self.factors
-        x_in = _check_data(x_in, "x_in", (self.n_in,), None, like=f.mean_in, what="Q", batch=f.mean_in.shape[:-3])
-        white = G._solve_lower_vec(f.scale_tril_in, x_in.unsqueeze(-2) - f.mean_in)  # (..., Q, K, I)
-        maha = white.pow(2).sum(-1)  # (..., Q, K)
-        if bool(torch.isfinite(maha).all()):  # the usual case (one host sync, as the input check)
-            mean = f.mean_out + torch.einsum("...i,...io->...o", white, f.gain)  # (..., Q, K, O)
-            h = G.softmax(self._bias - 0.5 * maha)  # (..., Q, K)  paper 003 eq. 16
-            return h, mean, f.cov_out.squeeze(-4)
-        # far queries: whiten the differences times g_k / c <= 1 so neither they nor their squares overflow
-        c = _whitening_scale(x_in.detach().abs().amax(-1), self._scale).unsqueeze(-1)  # (..., Q, 1)
+        if (self._plain and torch.is_tensor(x_in) and x_in.dtype == self._dtype and x_in.device == self._device
+                and x_in.dim() >= 2 and x_in.shape[-1] == self.n_in):  # the per-step case, same checks
+            return check_finite(x_in, "x_in")
+        # any batch dims broadcast against a mixture without any: skip the check there
+        return _check_data(x_in, "x_in", (self.n_in,), None, like=f.mean_in, what="Q",
+                           batch=self._batch if len(self._batch) else None)
+
+    def _check_stiffness(self, stiffness) -> Tensor:
+        """``stiffness (..., K, D, D)`` -> flattened ``(..., K, D*D)`` (the same checks as
+        :func:`torchprim.stiffness.blend_stiffness`: shapes always, finite while validating)."""
+        s = as_real(stiffness, "stiffness", like=self.factors.mean_in)
+        k = self.n_components
+        if s.dim() < 3 or s.shape[-1] != s.shape[-2] or s.shape[-3] != k or s.shape[-1] < 1:
+            raise ValueError(f"stiffness must be (..., {k}, D, D), one per component; given {tuple(s.shape)}")
+        try:
+            torch.broadcast_shapes(s.shape[:-3], self._batch)
+        except RuntimeError:
+            raise ValueError(f"stiffness batch dims {tuple(s.shape[:-3])} do not broadcast against the mixture's "
+                             f"{tuple(self._batch)}") from None
+        check_finite(s, "stiffness")
+        return s.flatten(-2)
+
+    # ------------------------------------------------------------------ the step
+
+    def _logits(self, x: Tensor) -> Tuple[Tensor, Tensor]:
+        """Posterior logits ``log pi_k + log N(x; mu_I,k, Sigma_II,k)`` up to a constant ``(..., Q, K)``
+        and component means ``(..., Q, K, O)`` for checked queries ``x (..., Q, I)``."""
+        f, k = self.factors, self.n_components
+        if not self._block:
+            white = G._solve_lower_vec(f.scale_tril_in, x.unsqueeze(-2) - f.mean_in)  # (..., Q, K, I)
+            mean = f.mean_out + (white.unsqueeze(-2) @ f.gain).squeeze(-2)  # (..., Q, K, O)
+            return self._bias - 0.5 * white.pow(2).sum(-1), mean  # (..., Q, K)  paper 003 eq. 16
+        if self._plain and x.dim() == 2:  # one mixture, (Q, I) queries: fused multiply-adds
+            diff = torch.addmm(self._neg_mu, x, self._E)  # (Q, K*I) x - mu_k, stacked
+            white = torch.mm(diff, self._W)  # (Q, K*I)  L_k^-1 (x - mu_k)
+            mean = torch.addmm(self._mo, diff, self._B)  # (Q, K*O)  paper 003 eq. 14
+            if self.n_in == 1:  # (Q, K): log pi_k - log|L_k| - |white_k|^2 / 2, paper 003 eq. 16
+                logits = torch.addcmul(self._bias, white, white, value=-0.5)
+            else:
+                logits = torch.addmm(self._bias, white * white, self._S)
+            return logits, mean.view(x.shape[0], k, self.n_out)
+        diff = x.repeat((1,) * (x.dim() - 1) + (k,)) - self._mu  # (..., Q, K*I)
+        white = diff @ self._W  # (..., Q, K*I)
+        mean = diff @ self._B + self._mo  # (..., Q, K*O)
+        logits = (white * white) @ self._S + self._bias  # (..., Q, K)
+        return logits, mean.unflatten(-1, (k, self.n_out))
+
+    def _posterior(self, x: Tensor) -> Tuple[Tensor, Tensor]:
+        """``(h (..., Q, K), component means (..., Q, K, O))``; the far-query evaluation (one host
+        sync) only while validating."""
+        logits, mean = self._logits(x)
+        if validating() and not bool(torch.isfinite(logits).all()):
+            return self._far(x)
+        return G.softmax(logits), mean
+
+    def _far(self, x: Tensor) -> Tuple[Tensor, Tensor]:
+        """Queries whose distance overflows: whiten the differences times ``g_k / c <= 1`` so neither
+        they nor their squares overflow (see :func:`_whitening_scale`)."""
+        f = self.factors
+        c = _whitening_scale(x.detach().abs().amax(-1), self._scale).unsqueeze(-1)  # (..., Q, 1)
         sc = (self._g / c).clamp_min(torch.finfo(c.dtype).tiny).unsqueeze(-1)  # (..., Q, K, 1) <= 1
-        white = G._solve_lower_vec(f.scale_tril_in, x_in.unsqueeze(-2) * sc - f.mean_in * sc)  # (..., Q, K, I) scaled
+        white = G._solve_lower_vec(f.scale_tril_in, x.unsqueeze(-2) * sc - f.mean_in * sc)  # (..., Q, K, I) scaled
         mean = f.mean_out + torch.einsum("...i,...io->...o", white, f.gain) / sc  # (..., Q, K, O)
         maha, finite, log_maha = _scaled_mahalanobis(white.pow(2).sum(-1), c, self._g)  # (..., Q, K)
         h = G.softmax(_posterior_logits(maha, finite, log_maha, self._bias, -1))  # (..., Q, K)
-        return h, mean, f.cov_out.squeeze(-4)
+        return h, mean
+
+    def _moments(self, h: Tensor, mean: Tensor) -> Tuple[Tensor, Tensor]:
+        """Moment match (paper 003 eq. 17, paper 001 eqs. 15-16): ``h (..., Q, K)``, component means
+        ``(..., Q, K, O)`` -> ``(mean (..., Q, O), cov (..., Q, O, O))``; ``h`` sums to one (softmax)."""
+        o = self.n_out
+        if h.dim() == 2 and self._cov.dim() == 2:  # (Q, K): bmm / mm / baddbmm skip matmul's broadcasting
+            q = h.shape[0]
+            hr = h.unsqueeze(-2)  # (Q, 1, K)
+            m = torch.bmm(hr, mean)  # (Q, 1, O)
+            d = mean - m  # (Q, K, O) centred: no cancellation of large means
+            blend = torch.mm(h, self._cov).view(q, o, o)  # (Q, O, O) sum_k h_k Sigma_k
+            # half of sum_k h_k (Sigma_k + d_k d_k^T) (scalings by 1/2 are exact); + its transpose: symmetric
+            half = torch.baddbmm(blend, d.mT * hr, d, beta=0.5, alpha=0.5)
+            return m.view(q, o), half + half.mT
+        hc = h.unsqueeze(-1)  # (..., Q, K, 1)
+        m = hc.mT @ mean  # (..., Q, 1, O)
+        d = mean - m  # (..., Q, K, O)
+        cov = (h @ self._cov).unflatten(-1, (o, o)) + (d * hc).mT @ d  # (..., Q, O, O)
+        return m.squeeze(-2), 0.5 * (cov + cov.mT)
+
+    def conditional_mixture(self, x_in: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """``(h (..., Q, K), means (..., Q, K, O), covariances (..., K, O, O))`` for ``x_in (..., Q, I)``."""
+        h, mean = self._posterior(self._check_x(x_in))
+        return h, mean, self.factors.cov_out.squeeze(-4)
 
     def __call__(self, x_in: Tensor) -> Tuple[Tensor, Tensor]:
         """Conditional mean ``(..., Q, O)`` and covariance ``(..., Q, O, O)`` (paper 003 eq. 17)."""
-        h, mean, cov = self.conditional_mixture(x_in)
-        return G.moment_match(h, mean, cov.unsqueeze(-4))
+        return self._moments(*self._posterior(self._check_x(x_in)))
+
+    def regress_with_stiffness(self, x_in: Tensor, stiffness: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
+        """One control step of paper 003: GMR and the blended stiffness from the same responsibilities.
+
+        Args:
+            x_in: ``(..., Q, I)`` queries (the time or phase, a sensed wrench).
+            stiffness: per-component ``K^P_i (..., K, D, D)``; default the one given to
+                :meth:`GaussianMixture.regressor` (checked once there; given here it is checked per call).
+
+        Returns:
+            ``(mean (..., Q, O), cov (..., Q, O, O), K^P_t (..., Q, D, D))`` with
+            ``K^P_t = sum_i h_i(x_in) K^P_i`` -- the attractor of eq. 17 and the stiffness of the
+            impedance law ``x'' = K^P_t (y_t - x_t) - K^V x'_t + f^e_t`` (eq. 2).
+
+        In a control loop run it with validation off and, where no gradient is needed, under
+        ``torch.inference_mode()``: at one query the call is ~20 small torch ops, each dominated by
+        dispatch overhead, and autograd's bookkeeping is about a quarter of it.
+        """
+        s = self._stiffness if stiffness is None else self._check_stiffness(stiffness)
+        if s is None:
+            raise ValueError("regress_with_stiffness needs per-component stiffness: give stiffness= here or to "
+                             "GaussianMixture.regressor(in_dims, out_dims, stiffness=...)")
+        h, mean = self._posterior(self._check_x(x_in))
+        mean, cov = self._moments(h, mean)
+        d = self._stiffness_dim if stiffness is None else int(math.isqrt(s.shape[-1]))
+        blend = torch.mm(h, s) if h.dim() == 2 and s.dim() == 2 else h @ s  # (..., Q, D*D)  sum_i h_i K^P_i
+        return mean, cov, blend.view(blend.shape[:-1] + (d, d))
 
 
 # ----------------------------------------------------------------------------------------------

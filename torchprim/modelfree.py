@@ -31,14 +31,15 @@ from __future__ import annotations
 import math
 from typing import Callable, NamedTuple, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from . import gaussian as G
-from ._checks import as_real, check_finite, check_generator, positive_int, real_number
+from ._checks import as_real, check_generator, positive_int, real_number, validating
 from ._state import GaussianState
 from .basis import GaussianBasis
-from .control import PD
+from .control import PD, _apply_gain
 from .data.demonstrations import check_timing, padded_phases, unpack_groups
 from .phase import phase_grid
 from .promp import _pad_demos
@@ -116,7 +117,7 @@ class ModelFreeProMP(GaussianState):
         if z.dim() < 1:
             raise ValueError(f"phases z must be (..., T); given a scalar")
         speed = (1.0 / self.duration) if phase_speed is None else as_real(phase_speed, "phase_speed", like=z)
-        if not bool((speed > 0).all() & torch.isfinite(speed).all()):
+        if validating() and not bool((speed > 0).all() & torch.isfinite(speed).all()):
             raise ValueError(f"phase_speed must be finite and > 0; given {speed.tolist() if speed.numel() < 10 else tuple(speed.shape)}")
         return self._features(z, speed)
 
@@ -329,6 +330,15 @@ class ModelFreeController(nn.Module):
         support: ``(p_in, p_out)`` chi-square probabilities where the blend starts and ends.
         z_grid: optional ``(G,)`` phases at which the gains are precomputed (buffers); calls then
             interpolate linearly between grid points (fast per-step use).  ``None``: exact per call.
+
+    The grid controller is the per-step one.  Its torch path (batches, autograd, any device) has,
+    with validation off (``torchprim.validate_args(False)``), no host synchronisation and no
+    data-dependent Python branch, so it works under ``torch.func`` transforms and compiles with
+    ``torch.compile(fullgraph=True)``.  One step of one state on the CPU (a 0-d ``z``, ``(D,)``
+    ``q, qd``, nothing to differentiate or trace) runs in NumPy instead: the same law, several times
+    faster per call (torch's per-operation dispatch dominates a 7-DoF step), equal to the torch path
+    up to rounding, not bitwise.  With validation on a call also checks that the state (and the
+    gravity term) are finite; construction checks that ``z_grid`` increases.
     """
 
     def __init__(self, model: ModelFreeProMP, backup: Optional[PD] = None, *, gravity=None,
@@ -340,72 +350,127 @@ class ModelFreeController(nn.Module):
         self.model, self.backup, self.gravity, self.phase_speed = model, backup, gravity, phase_speed
         X = model.n_state
         self.c_in, self.c_out = _chi2_quantile(p_in, X), _chi2_quantile(p_out, X)
+        self._c_span = self.c_out - self.c_in  # the blend's width in d^2 (a Python float, as computed per call before)
+        self._pd_cache = None  # the backup gains in the state's dtype / device, see _pd_gains
         self.register_buffer("grid", None)
+        self.register_buffer("_table", None, persistent=False)
         if z_grid is not None:
             zg = as_real(z_grid, "z_grid", like=model.mean)
-            if zg.dim() != 1 or zg.numel() < 2 or not bool((zg[1:] > zg[:-1]).all()):
+            if zg.dim() != 1 or zg.numel() < 2 or (validating() and not bool((zg[1:] > zg[:-1]).all())):
                 raise ValueError("z_grid must be increasing phases (G,) with G >= 2")
             g = model.gains(zg, phase_speed)
             self.grid = zg
             for name, t in zip(_GRID, g):
                 self.register_buffer(f"grid_{name}", t)
-            # the same gains packed in one (G, P) table, so a call interpolates them with one gather and
-            # one lerp instead of five.  The buffers above stay the source (state_dict, in-place edits,
-            # .to()): the table is rebuilt whenever one of them was replaced or written to.
             self._pack_grid()
 
-    def _grid_key(self) -> tuple:
-        """Identity and version of every grid buffer: it changes on replacement, ``.to()``, in-place writes."""
-        return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in (getattr(self, f"grid_{n}") for n in _GRID))
+    # ------------------------------------------------------------------ the interpolation table
 
     def _pack_grid(self) -> None:
-        g = [getattr(self, f"grid_{name}") for name in _GRID]
-        self._shapes = [tuple(t.shape[1:]) for t in g]
-        self._packed = torch.cat([t.reshape(t.shape[0], -1) for t in g], -1)  # (G, P)
-        self._packed_key = self._grid_key()
+        """Build the per-segment table ``(G + 1, 2 P + 2)`` from the grid buffers.
 
-    def _grid_table(self) -> Tensor:
-        if self._packed_key != self._grid_key():
-            self._pack_grid()
-        return self._packed
+        Row ``i`` (the ``searchsorted(grid, z, right=True)`` index of a phase) holds, for the
+        segment ``[z_{i-1}, z_i]``, the gains packed at both ends ``(P,), (P,)`` (the
+        :class:`FeedbackGains` fields flattened in order), ``z_{i-1}`` and ``z_i - z_{i-1}``: a call
+        reads one row instead of five buffers at two grid points.  Rows ``0`` and ``G`` repeat the
+        first and last segments, which is what clamping the index to ``[1, G - 1]`` gave (so no
+        clamp per call).  The buffers stay the source (``state_dict``, in-place edits, ``.to()``):
+        the table is rebuilt whenever one of them was replaced or written to (:meth:`_fresh_table`).
+        """
+        bufs = self._buffers
+        g = [bufs[f"grid_{name}"] for name in _GRID]
+        zg = bufs["grid"]
+        self._shapes = [tuple(t.shape[1:]) for t in g]
+        self._sizes = [math.prod(s) for s in self._shapes]
+        flat = torch.cat([t.reshape(t.shape[0], -1) for t in g], -1)  # (G, P)
+        seg = torch.cat([flat[:-1], flat[1:], zg[:-1, None], (zg[1:] - zg[:-1])[:, None]], -1)  # (G - 1, 2P + 2)
+        self._table = torch.cat([seg[:1], seg, seg[-1:]], 0)  # (G + 1, 2P + 2)
+        P = flat.shape[-1]
+        self._row_split = [P, P, 1, 1]
+        self._z_lo, self._z_hi = float(zg[0]), float(zg[-1])  # clamp bounds (exact: Python floats are float64)
+        self._table_key = tuple((t, t._version) for t in g + [zg])
+        self._table_dtype, self._table_device = self._table.dtype, self._table.device
+        self._n_dof = self.model.n_dof
+        self._np = None  # the same table as NumPy views, for the CPU step (_numpy_step)
+        if self._table.device.type == "cpu" and not self._table.requires_grad:
+            U, X = self._shapes[0]
+            offs = [sum(self._sizes[: n + 1]) for n in range(len(self._sizes))]  # ends of K, k, cov, mean_x, L
+            tn = self._table.detach().numpy()
+            _trsv(tn.dtype)  # look the BLAS routine up now, not in the first control step
+            self._np = (tn, zg.detach().numpy(), tn.dtype.type(self._z_lo), tn.dtype.type(self._z_hi), P, offs, (U, X))
+
+    def _fresh_table(self) -> Tensor:
+        """The table, rebuilt first if a grid buffer was replaced (``.to()``, assignment) or written to
+        in place (``load_state_dict``, ``mul_``).  Under ``torch.compile`` the check is skipped (it
+        reads tensor versions, which a graph cannot): the compiled call reads the table buffer as
+        it is, so after editing the grid buffers call the controller once eagerly to rebuild it."""
+        if not torch.compiler.is_compiling():
+            bufs = self._buffers
+            names = _GRID_BUFFERS
+            for name, (t, v) in zip(names, self._table_key):
+                if bufs[name] is not t or t._version != v:
+                    self._pack_grid()
+                    break
+        return self._buffers["_table"]
+
+    def _interpolate(self, z: Tensor, table: Optional[Tensor] = None) -> Tensor:
+        """Packed gains ``(..., P)`` at phases ``z (...)``, linear between grid points (clamped to the grid)."""
+        table = self._fresh_table() if table is None else table
+        zc = z.clamp(self._z_lo, self._z_hi)
+        i = torch.searchsorted(self._buffers["grid"], zc if zc.is_contiguous() else zc.contiguous(), right=True)
+        # one row per phase, i in [1, G] for finite z; embedding gathers for any index shape (a 0-d index
+        # into table[i] would read the index on the host)
+        lo, hi, z0, dz = torch.embedding(table, i).split_with_sizes(self._row_split, -1)  # (..., P) x 2, (..., 1) x 2
+        # grid[i-1] <= zc <= grid[i] and rounding is monotone, so a lies in [0, 1] without a clamp
+        a = ((zc.unsqueeze(-1) if zc.dim() else zc) - z0) / dz  # (..., 1)
+        return torch.lerp(lo, hi, a)  # (..., P) linear in the phase
+
+    def _unpack(self, flat: Tensor) -> list:
+        """The :class:`FeedbackGains` fields of packed gains ``(..., P)``."""
+        parts = flat.split_with_sizes(self._sizes, -1)
+        return [t.view(t.shape[:-1] + shape) for t, shape in zip(parts, self._shapes)]
 
     def gains(self, z: Tensor) -> FeedbackGains:
         """Gains at ``z (...)``: exact, or interpolated on the precomputed grid."""
-        z = as_real(z, "z", like=self.model.mean)
-        if self.grid is None:
-            return self.model.gains(z, self.phase_speed)
-        zc = z.clamp(self.grid[0], self.grid[-1])
-        i = torch.searchsorted(self.grid, zc.contiguous(), right=True).clamp(1, self.grid.numel() - 1)
-        z0, z1 = self.grid[i - 1], self.grid[i]
-        a = ((zc - z0) / (z1 - z0)).clamp(0.0, 1.0)  # (...)
-        table = self._grid_table()  # (G, P)
-        flat = torch.lerp(table[i - 1], table[i], a.unsqueeze(-1))  # (..., P) linear in the phase
-        out, start = [], 0
-        for shape in self._shapes:
-            size = math.prod(shape)
-            out.append(flat[..., start: start + size].reshape(z.shape + shape))
-            start += size
-        return FeedbackGains(*out)
+        if self._buffers["grid"] is None:
+            return self.model.gains(_as_like(z, "z", self.model.mean), self.phase_speed)
+        table = self._fresh_table()
+        return FeedbackGains(*self._unpack(self._interpolate(_as_like(z, "z", table), table)))
 
-    def _state(self, q, qd, f) -> Tensor:
+    # ------------------------------------------------------------------ the control law
+
+    def _state(self, q, qd, f, like: Optional[Tensor] = None) -> Tensor:
+        """The state ``x = [q, qd, f] (..., X)`` in ``like``'s dtype and device (default the model's)."""
         m = self.model
-        q = as_real(q, "q", like=m.mean)
-        parts = [q, as_real(qd, "qd", like=m.mean)]
+        like = m.mean if like is None else like
+        if (not m.n_force and isinstance(q, Tensor) and isinstance(qd, Tensor) and q.dim() == 1 and q.shape == qd.shape
+                and q.dtype == like.dtype == qd.dtype and q.device == like.device == qd.device):
+            # one state, already in the model's dtype and device (a control loop): as below without the detours
+            x = torch.cat((q, qd))
+            if x.shape[0] != m.n_state:
+                raise ValueError(f"state [q, qd, f] must have {m.n_state} entries; given {x.shape[0]}")
+            if validating() and not bool(torch.isfinite(x).all()):
+                raise ValueError("state contains NaN or inf")
+            return x
+        parts = [_as_like(q, "q", like), _as_like(qd, "qd", like)]
         if m.n_force:
             if f is None:
                 raise ValueError(f"the model has n_force = {m.n_force}: pass f (..., {m.n_force})")
-            parts.append(as_real(f, "f", like=m.mean))
+            parts.append(_as_like(f, "f", like))
         if any(t.dim() < 1 for t in parts):
             raise ValueError(f"q, qd (and f) must be (..., D) vectors; given shapes {[tuple(t.shape) for t in parts]}")
-        try:
-            batch = torch.broadcast_shapes(*[t.shape[:-1] for t in parts])
-        except RuntimeError:
-            raise ValueError(f"the batch dims of q, qd (and f) do not broadcast; given shapes "
-                             f"{[tuple(t.shape) for t in parts]}") from None
-        x = torch.cat([t.expand(batch + t.shape[-1:]) for t in parts], -1)  # (..., X)
+        batch = parts[0].shape[:-1]
+        if any(t.shape[:-1] != batch for t in parts[1:]):  # the common case (one shape) skips broadcast_shapes
+            try:
+                batch = torch.broadcast_shapes(*[t.shape[:-1] for t in parts])
+            except RuntimeError:
+                raise ValueError(f"the batch dims of q, qd (and f) do not broadcast; given shapes "
+                                 f"{[tuple(t.shape) for t in parts]}") from None
+            parts = [t.expand(batch + t.shape[-1:]) for t in parts]
+        x = torch.cat(parts, -1)  # (..., X)
         if x.shape[-1] != m.n_state:
             raise ValueError(f"state [q, qd, f] must have {m.n_state} entries; given {x.shape[-1]}")
-        if not bool(torch.isfinite(x).all()):
+        if validating() and not bool(torch.isfinite(x).all()):
             raise ValueError("state contains NaN or inf")
         return x
 
@@ -415,10 +480,38 @@ class ModelFreeController(nn.Module):
         return self._weight(g, self._state(q, qd, f))
 
     def _weight(self, g: FeedbackGains, x: Tensor) -> Tensor:
-        white = torch.linalg.solve_triangular(g.scale_tril_x, (x - g.mean_x).unsqueeze(-1), upper=False).squeeze(-1)
-        d2 = white.pow(2).sum(-1)  # squared Mahalanobis distance under p(x_t)
-        s = ((d2 - self.c_in) / (self.c_out - self.c_in)).clamp(0.0, 1.0)
-        return 1.0 - s * s * (3.0 - 2.0 * s)  # 1 near the demos, 0 far away, C1-smooth in between
+        return self._blend_weight(g.scale_tril_x, g.mean_x, x)
+
+    def _blend_weight(self, L: Tensor, mean_x: Tensor, x: Tensor, dx: Optional[Tensor] = None) -> Tensor:
+        """``w (...)`` from the state ``x (..., X)`` (or its offset ``dx = x - mean_x``) under ``N(mean_x, L L^T)``."""
+        dx = x - mean_x if dx is None else dx
+        white = torch.linalg.solve_triangular(L, dx.unsqueeze(-1), upper=False)  # (..., X, 1)
+        d2 = white.pow(2).sum((-2, -1))  # squared Mahalanobis distance under p(x_t)
+        s = ((d2 - self.c_in) / self._c_span).clamp(0.0, 1.0)
+        return torch.rsub(s * s * torch.rsub(s, 3.0, alpha=2.0), 1.0)  # 1 - s^2 (3 - 2 s): 1 near the demos, 0 far, C1 between
+
+    def _pd_gains(self, like: Tensor):
+        """The backup's ``kp, kd`` in ``like``'s dtype and device, converted once (not per call) while
+        the PD keeps the same gain tensors and they are not written to; for scalar or diagonal gains
+        also ``-[kp, kd]`` as one ``(2 D,)`` vector (else ``None``), see :meth:`forward`."""
+        kp, kd = self.backup.kp, self.backup.kd
+        if torch.compiler.is_compiling():  # versions cannot be read in a graph; the casts fuse there
+            return kp.to(like), kd.to(like), self._pd_vector(kp.to(like), kd.to(like))
+        c = self._pd_cache
+        if (c is None or c[0] is not kp or c[1] is not kd or c[2] != kp._version or c[3] != kd._version
+                or c[4].dtype != like.dtype or c[4].device != like.device):
+            kpc, kdc = kp.to(like), kd.to(like)
+            v = self._pd_vector(kpc, kdc)
+            vn = v.detach().numpy() if v is not None and v.device.type == "cpu" else None  # for _numpy_step
+            c = self._pd_cache = (kp, kd, kp._version, kd._version, kpc, kdc, v, vn)
+        return c[4], c[5], c[6]
+
+    def _pd_vector(self, kp: Tensor, kd: Tensor) -> Optional[Tensor]:
+        D = self.model.n_dof
+        if kp.dim() >= 2 or kd.dim() >= 2 or (kp.dim() == 1 and kp.shape[0] not in (1, D)) or \
+                (kd.dim() == 1 and kd.shape[0] not in (1, D)):
+            return None  # full matrices (or a shape error _apply_gain reports): the general law
+        return torch.cat([kp.expand(D), kd.expand(D)]).neg()  # (2 D,)
 
     def forward(self, z: Tensor, q: Tensor, qd: Tensor, f: Optional[Tensor] = None, *, sample: bool = False,
                 generator: Optional[torch.Generator] = None) -> Tensor:
@@ -426,23 +519,141 @@ class ModelFreeController(nn.Module):
 
         ``sample=True`` draws from ``N(K x + k, Sigma_u|x)`` (the stochastic controller); otherwise its mean.
         """
-        g = self.gains(z)
-        x = self._state(q, qd, f)
-        u = (g.K @ x.unsqueeze(-1)).squeeze(-1) + g.k  # (..., U)
+        m = self.model
+        if self._buffers["grid"] is None:  # exact gains per call
+            K, k, cov, mean_x, L = self.gains(z)
+            x = self._state(q, qd, f)
+        else:  # the per-step path: one table row, one lerp (the values of gains(z)), see _interpolate
+            table = self._fresh_table()
+            if not sample:
+                u = self._numpy_step(z, q, qd, f)
+                if u is not None:
+                    return u
+            z = _as_like(z, "z", table)
+            x = self._state(q, qd, f, table)
+            K, k, cov, mean_x, L = self._interpolate(z, table).split_with_sizes(self._sizes, -1)
+            K, L = K.view(z.shape + self._shapes[0]), L.view(z.shape + self._shapes[4])
+            if sample:
+                cov = cov.view(z.shape + self._shapes[2])
+        if K.dim() == 2 and x.dim() == 1:  # one state: a matrix-vector product (bitwise the batched form)
+            u = K @ x + k  # (U,)
+        else:
+            u = (K @ x.unsqueeze(-1)).squeeze(-1) + k  # (..., U)
         if sample:
-            Lu = G.psd_safe_cholesky(g.cov, name="control covariance")
+            Lu = G.psd_safe_cholesky(cov, name="control covariance")
             eps = torch.randn(u.shape, dtype=u.dtype, generator=generator).to(u.device)
             u = u + (Lu @ eps.unsqueeze(-1)).squeeze(-1)
         if self.backup is None:
             return u
-        D = self.model.n_dof
-        q_t, qd_t = g.mean_x[..., :D], g.mean_x[..., D: 2 * D]  # track the ProMP mean
-        qq = x[..., :D]
-        grav = self.gravity(qq) if self.gravity is not None else None
-        if grav is not None:
-            grav = torch.as_tensor(grav, dtype=qq.dtype, device=qq.device)
-            if grav.shape[-1:] != (D,) or not bool(torch.isfinite(grav).all()):
+        D = m.n_dof
+        grav = None
+        if self.gravity is not None:
+            grav = torch.as_tensor(self.gravity(x[..., :D]), dtype=x.dtype, device=x.device)
+            if grav.shape[-1:] != (D,) or (validating() and not bool(torch.isfinite(grav).all())):
                 raise ValueError(f"gravity(q) must return finite (..., {D}); given {tuple(grav.shape)}")
-        u_pd = self.backup._torque(qq, x[..., D: 2 * D], q_t, qd_t, grav)  # x was checked by _state
-        w = self._weight(g, x).unsqueeze(-1)
-        return w * u + (1.0 - w) * u_pd
+        # the backup PD tracking the ProMP mean: kp (q_t - q) + kd (qd_t - qd) (+ g(q)), PD._torque's law
+        # on checked tensors, with the gains cast once
+        kp, kd, neg_gains = self._pd_gains(x)
+        dx = x - mean_x  # (..., X), also the Mahalanobis offset
+        if neg_gains is not None:  # scalar / diagonal gains: kp (q_t - q) = (-kp) (q - q_t) exactly, one product
+            e = dx if dx.shape[-1] == 2 * D else dx[..., : 2 * D]  # [q - q_t, qd - qd_t]
+            u_pd = (neg_gains * e).view(e.shape[:-1] + (2, D)).sum(-2)  # (..., D)
+        else:
+            u_pd = _apply_gain(kp, -dx[..., :D], "kp") + _apply_gain(kd, -dx[..., D: 2 * D], "kd")
+        if grav is not None:
+            u_pd = u_pd + grav
+        w = self._blend_weight(L, mean_x, x, dx)
+        w = w.unsqueeze(-1) if w.dim() else w
+        return w * u + torch.rsub(w, 1.0) * u_pd
+
+    def _numpy_step(self, z, q, qd, f) -> Optional[Tensor]:
+        """:meth:`forward` for one control step on the CPU, in NumPy / BLAS, or ``None`` where it does not apply.
+
+        A 1 kHz loop calls the controller once per period with one state, and there torch's dispatch
+        (about a microsecond or more per operation, ~30 of them) costs far more than the arithmetic
+        on 7-DoF vectors; NumPy's per-operation overhead is a fraction of it (the reason the DTW
+        sweep runs in NumPy for small pairs).  Same law, same operations up to rounding: the
+        result agrees with the torch path to a few ulps (BLAS kernels and the lerp formula differ),
+        not bitwise.  It applies to a 0-d phase and one ``(D,)`` state (and ``(F,)`` forces) on the
+        CPU in the grid's dtype, without ``sample``, with a scalar / diagonal backup PD or none, and
+        only where nothing is differentiated or traced: autograd (an input or the grid that requires
+        grad), forward-mode AD, ``torch.func`` transforms and ``torch.compile`` all take the torch path.
+        Reads the NumPy views of the table, so :meth:`_fresh_table` must have run first (forward does).
+        """
+        if torch.compiler.is_compiling() or not _NUMPY_STEP:
+            return None
+        np_ = self._np
+        if np_ is None:
+            return None
+        parts = (z, q, qd) if f is None else (z, q, qd, f)
+        dtype, D, grad = self._table_dtype, self._n_dof, torch.is_grad_enabled()
+        for t in parts:
+            if not isinstance(t, Tensor) or t.dtype != dtype or not t.is_cpu or (grad and t.requires_grad):
+                return None
+        if z.dim() != 0 or q.dim() != 1 or q.shape != qd.shape or q.shape[0] != D or (f is not None and f.dim() != 1):
+            return None
+        if getattr(torch.autograd.forward_ad, "_current_level", 0) != -1:  # inside a dual level: keep the tangents
+            return None
+        neg = None
+        if self.backup is not None:
+            neg = self._pd_gains(q)[2]
+            if neg is None:  # full gain matrices: the general law
+                return None
+            neg = self._pd_cache[7]
+        try:  # tensors inside torch.func transforms have no storage: the torch path
+            zn, xs = z.numpy()[()], [t.numpy() for t in parts[1:]]
+        except RuntimeError:
+            return None
+        table, grid, z_lo, z_hi, P, offs, (U, X) = np_
+        x = np.concatenate(xs)  # (X,)
+        if x.shape[0] != X:
+            return None  # the torch path reports the shape error
+        if validating() and not np.isfinite(x).all():
+            raise ValueError("state contains NaN or inf")
+        zc = min(max(zn, z_lo), z_hi)
+        row = table[grid.searchsorted(zc, side="right")]  # the segment's row, see _pack_grid
+        lo = row[:P]
+        flat = lo + ((zc - row[2 * P]) / row[2 * P + 1]) * (row[P: 2 * P] - lo)  # (P,) linear in the phase
+        u = flat[: offs[0]].reshape(U, X) @ x + flat[offs[0]: offs[1]]  # K x + k
+        if neg is None:
+            return torch.from_numpy(u)
+        grav = None
+        if self.gravity is not None:
+            grav = torch.as_tensor(self.gravity(q), dtype=q.dtype, device=q.device)
+            if grav.shape[-1:] != (D,) or (validating() and not bool(torch.isfinite(grav).all())):
+                raise ValueError(f"gravity(q) must return finite (..., {D}); given {tuple(grav.shape)}")
+        dx = x - flat[offs[2]: offs[3]]  # x - mean_x
+        u_pd = neg[:D] * dx[:D] + neg[D:] * dx[D: 2 * D]  # kp (q_t - q) + kd (qd_t - qd)
+        if grav is not None:
+            if grav.requires_grad and torch.is_grad_enabled():  # a differentiable gravity model: the torch path
+                return None
+            u_pd = u_pd + grav.detach().numpy()
+        white = _trsv(table.dtype)(flat[offs[3]:].reshape(X, X).T, dx, lower=0, trans=1)  # L^-1 dx (L^T is F-ordered: no copy)
+        s = min(max((white @ white - self.c_in) / self._c_span, 0.0), 1.0)
+        w = 1.0 - s * s * (3.0 - 2.0 * s)
+        return torch.from_numpy(w * u + (1.0 - w) * u_pd)
+
+
+# one control step on the CPU runs in NumPy (ModelFreeController._numpy_step); tests switch it off to
+# compare with the torch path
+_NUMPY_STEP = True
+_TRSV = {}  # NumPy dtype -> SciPy's BLAS triangular solve (a module-level cache: a module holding it would not pickle)
+
+
+def _trsv(dtype):
+    if dtype not in _TRSV:
+        from scipy.linalg.blas import get_blas_funcs
+
+        _TRSV[dtype] = get_blas_funcs("trsv", dtype=dtype)
+    return _TRSV[dtype]
+
+
+_GRID_BUFFERS = tuple(f"grid_{name}" for name in _GRID) + ("grid",)  # the order of _table_key
+
+
+def _as_like(x, name: str, like: Tensor) -> Tensor:
+    """:func:`as_real` with ``like``, short-cut for a tensor that already has ``like``'s dtype and
+    device (the per-step case, where ``as_real`` would return it unchanged)."""
+    if isinstance(x, Tensor) and x.dtype == like.dtype and x.device == like.device:
+        return x
+    return as_real(x, name, like=like)

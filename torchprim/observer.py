@@ -18,6 +18,12 @@ discrete observer is exact: ``r_k = r_{k-1} + k_e dt (tau_e,k-1 - r_{k-1})``.  O
 (``implicitfast``, ``implicit``, ``RK4``) are accepted with a warning: the estimate is then only
 first-order accurate (velocity-dependent actuators, e.g. ``position`` with ``kv``, break it most).
 
+With validation off (:func:`torchprim.set_validate_args`) the value checks (NaN / inf, the gain's
+range for a tensor gain) are skipped: :meth:`MomentumObserver.step`, :meth:`ModelMomentumObserver.update`
+(with a torch model) and :func:`contact_force` then trace whole under ``torch.compile(fullgraph=True)``.
+:class:`MujocoMomentumObserver` reads MuJoCo's state on the host (NumPy) each step and is not a
+compile target.
+
 The Kalman filter (eqs. 17-18) treats each force channel as a random walk ``theta_k = theta_{k-1} + w``
 (variance ``q``, ``q = 0`` is the paper's constant-parameter estimator) observed with noise of
 variance ``r``; :func:`kalman_smooth` adds the Rauch-Tung-Striebel backward pass for offline use.
@@ -33,7 +39,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import as_real, check_finite, describe, real_number
+from ._checks import as_real, check_finite, describe, real_number, validating
+from ._checks import broadcast_shapes as _broadcast_shapes  # torch's costs ~8 us a call: a rollout makes up to five
 from .gaussian import NumericalWarning
 
 __all__ = [
@@ -65,8 +72,14 @@ def _observer_gain(gain, dt) -> Tuple[Tensor, float]:
     inside the unit circle iff ``0 < k dt < 2``, and is negative (the estimate oscillates, each step
     overshooting) for ``k dt > 1``."""
     dt = real_number(dt, "dt", positive=True)
+    number = isinstance(gain, numbers.Real) and not isinstance(gain, bool)  # a Python number: checked always
     g = as_real(gain, "gain")
-    if g.dim() > 1 or g.numel() == 0 or not bool(torch.isfinite(g).all()) or not bool((g > 0).all()):
+    if g.dim() > 1 or g.numel() == 0:
+        raise ValueError(f"gain must be a finite positive scalar or (n,); given "
+                         f"{g.tolist() if g.numel() < 10 else describe(g)}")
+    if not (number or validating()):  # the value checks below read the gain on the host
+        return g, dt
+    if not bool(torch.isfinite(g).all()) or not bool((g > 0).all()):
         raise ValueError(f"gain must be a finite positive scalar or (n,); given "
                          f"{g.tolist() if g.numel() < 10 else describe(g)}")
     kdt = float(g.max()) * dt
@@ -96,7 +109,8 @@ class MomentumObserver:
         TypeError: non-numeric ``gain`` / ``dt``.
         ValueError: ``gain`` not finite and > 0, ``dt`` not finite and > 0, or ``gain * dt >= 2``
             (the discrete observer diverges); a :class:`~torchprim.gaussian.NumericalWarning` for
-            ``1 < gain * dt < 2`` (stable, but the estimate oscillates).
+            ``1 < gain * dt < 2`` (stable, but the estimate oscillates).  A tensor gain's values are
+            checked only while validation is on; a Python number always.
     """
 
     def __init__(self, gain, dt: float) -> None:
@@ -119,13 +133,17 @@ class MomentumObserver:
         """One period: ``r = K_e (p - p0 - sum (tau_c - Gamma + r_prev) dt)`` (eq. 14); returns ``r``."""
         if self.r is None:
             raise ValueError("call reset(p0) before step()")
-        vals = []
-        for name, t in (("p", p), ("gamma", gamma), ("tau_c", tau_c)):
-            t = as_real(t, name, like=self.r)
-            if t.shape != self.r.shape:
-                raise ValueError(f"{name} must be {tuple(self.r.shape)}; given {tuple(t.shape)}")
-            vals.append(_finite(t, name))
-        p, gamma, tau_c = vals
+        return self._advance(self._input(p, "p"), self._input(gamma, "gamma"), self._input(tau_c, "tau_c"))
+
+    def _input(self, t, name: str) -> Tensor:
+        """A per-step input as ``r``'s dtype and device, of ``r``'s shape (finite while validating)."""
+        t = as_real(t, name, like=self.r)
+        if t.shape != self.r.shape:
+            raise ValueError(f"{name} must be {tuple(self.r.shape)}; given {tuple(t.shape)}")
+        return _finite(t, name)
+
+    def _advance(self, p: Tensor, gamma: Tensor, tau_c: Tensor) -> Tensor:
+        """Eq. 14 on checked inputs."""
         self.integral = self.integral + (tau_c - gamma + self.r) * self.dt
         self.r = self.gain * (p - self.p0 - self.integral)
         return self.r
@@ -195,6 +213,8 @@ class ModelMomentumObserver:
         return M, None, vec(self.model.bias(q, qd), "model.bias(q, qd)")
 
     def _momentum(self, M: Tensor, qd: Tensor) -> Tensor:
+        if M.dim() == 2 and qd.dim() == 1 and qd.dtype == M.dtype and qd.device == M.device:
+            return torch.mv(M, qd)  # one state (the per-step call): one kernel; the shapes match (_gamma_parts)
         try:
             return (M @ qd.to(M).unsqueeze(-1)).squeeze(-1)
         except RuntimeError:
@@ -267,7 +287,7 @@ def contact_force(r: Tensor, jacobian: Tensor, damping: float = 1e-12) -> Tensor
     _finite(r, "r")
     _finite(J, "jacobian")
     try:
-        torch.broadcast_shapes(J.shape[:-2], r.shape[:-1])
+        _broadcast_shapes(J.shape[:-2], r.shape[:-1])
     except RuntimeError:
         raise ValueError(f"batch dims of r {tuple(r.shape[:-1])} and jacobian {tuple(J.shape[:-2])} do not broadcast") from None
     m = J.shape[-2]
@@ -283,11 +303,11 @@ def contact_force(r: Tensor, jacobian: Tensor, damping: float = 1e-12) -> Tensor
     lam = rel * torch.where(tr > 0, tr, torch.ones_like(tr)) / m
     A = JJt + lam[..., None, None] * torch.eye(m, dtype=r.dtype, device=r.device)
     L, info = torch.linalg.cholesky_ex(A)
-    if bool((info > 0).any()):  # not expected: A is J J^T plus a relative ridge
+    if validating() and bool((info > 0).any()):  # not expected: A is J J^T plus a relative ridge
         raise ValueError("contact_force: the damped normal equations are not positive definite; increase damping")
     rhs = Js @ rs.unsqueeze(-1)  # (..., m, 1)
     F = torch.cholesky_solve(rhs, L).squeeze(-1) * (sr / sj.squeeze(-1))  # undo the scaling
-    if not bool(torch.isfinite(F).all()):
+    if validating() and not bool(torch.isfinite(F).all()):
         raise ValueError(f"the contact wrench overflows {r.dtype}: |r| / |J| is beyond its range "
                          f"(max |r| = {float(r.abs().max()):.3g}, max |J| = {float(J.abs().max()):.3g})")
     return F
@@ -432,7 +452,7 @@ def _kalman_check(z: Tensor, q, r, x0, p0) -> Tuple[Tensor, Tensor, Tensor, Tens
     p0 = real_number(p0, "p0", positive=True)
     shape = z[..., 0, :].shape
     x0 = as_real(x0, "x0", like=z)
-    if not bool(torch.isfinite(x0).all()):
+    if validating() and not bool(torch.isfinite(x0).all()):
         raise ValueError("x0 contains NaN or inf")
     try:
         x0 = x0.expand(shape)
@@ -449,9 +469,9 @@ def _kalman_check(z: Tensor, q, r, x0, p0) -> Tuple[Tensor, Tensor, Tensor, Tens
         if not ok:
             raise ValueError(f"{name} must be a scalar or (C,) = ({shape[-1]},) (broadcasting to {tuple(shape)}); "
                              f"given {tuple(v.shape)}")
-    if not bool(torch.isfinite(q).all()) or bool((q < 0).any()):
+    if validating() and (not bool(torch.isfinite(q).all()) or bool((q < 0).any())):
         raise ValueError(f"process variance q must be finite and >= 0; given {q.tolist() if q.numel() < 10 else describe(q)}")
-    if not bool(torch.isfinite(r).all()) or not bool((r > 0).all()):
+    if validating() and (not bool(torch.isfinite(r).all()) or not bool((r > 0).all())):
         raise ValueError(f"measurement variance r must be finite and > 0; given {r.tolist() if r.numel() < 10 else describe(r)}")
     return z, q, r, x0, p0
 

@@ -7,17 +7,22 @@
   closed form is ``s(t) = exp(-alpha_s t / tau)``.
 
 All functions are differentiable in their continuous arguments and broadcast over leading dims.
+The value checks of tensor arguments (finite, ``> 0``) run only while validation is on
+(:func:`torchprim.set_validate_args`); Python numbers and shapes are checked always, so with
+validation off :func:`canonical_phase` and :func:`linear_phase` work under ``torch.func`` and
+``torch.compile`` without a host sync.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Optional, Union
 
 import torch
 from torch import Tensor
 
-from ._checks import FLOAT_DTYPES, as_real, check_finite, check_flag, describe, positive_int, real_number
+from ._checks import FLOAT_DTYPES, as_real, check_finite, check_flag, describe, positive_int, real_number, validating
 
 __all__ = [
     "phase_grid",
@@ -87,18 +92,25 @@ def phase_speed(duration: Scalar, total_phase: float = 1.0) -> Tensor:
         TypeError: non-numeric, complex or half-precision input.
         ValueError: a duration or ``total_phase`` not finite and > 0.
     """
+    number = _is_number(duration)
     duration = as_real(duration, "duration")
     total_phase = real_number(total_phase, "total_phase", positive=True)
-    if not bool((duration > 0).all()) or not bool(torch.isfinite(duration).all()):
+    if (number or validating()) and (not bool((duration > 0).all()) or not bool(torch.isfinite(duration).all())):
         raise ValueError(f"duration must be finite and > 0; given {duration.tolist() if duration.numel() < 10 else describe(duration)}")
     return total_phase / duration
 
 
+def _is_number(x) -> bool:
+    """A Python (or NumPy scalar) real number: its value is known on the host, so it is checked always."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
 def _rate(x, name: str, t: Tensor) -> Tensor:
-    """A phase-speed-like argument as ``t``'s float dtype: finite and > 0, batch dims broadcasting
-    against ``t[..., 0]``."""
+    """A phase-speed-like argument as ``t``'s float dtype: finite and > 0 (checked while validating, or
+    always for a Python number), batch dims broadcasting against ``t[..., 0]`` (always)."""
+    number = _is_number(x)
     x = as_real(x, name, like=t)
-    if not bool((x > 0).all()) or not bool(torch.isfinite(x).all()):
+    if (number or validating()) and (not bool((x > 0).all()) or not bool(torch.isfinite(x).all())):
         raise ValueError(f"{name} must be finite and > 0; given {x.tolist() if x.numel() < 10 else describe(x)}")
     if x.dim() > 0:
         try:
@@ -157,7 +169,7 @@ def canonical_phase(t: Tensor, tau: Scalar = 1.0, alpha_s: Scalar = 1.0) -> Tens
     tau = _rate(tau, "tau", t)
     alpha_s = _rate(alpha_s, "alpha_s", t)
     rate = alpha_s / tau
-    if not bool(torch.isfinite(rate).all()):  # tau = 1e-320: inf * (t = 0) would be NaN
+    if validating() and not bool(torch.isfinite(rate).all()):  # tau = 1e-320: inf * (t = 0) would be NaN
         raise ValueError(f"alpha_s / tau overflows {t.dtype}; given tau = {tau.tolist() if tau.numel() < 10 else describe(tau)}")
     if rate.dim() > 0:
         try:

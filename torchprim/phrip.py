@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
 from . import gaussian as G
-from ._checks import as_real, check_finite, check_generator, positive_int, real_number
+from ._checks import as_real, check_finite, check_generator, positive_int, real_number, validating
 from ._state import GaussianState
 from .dmp import DMP
 from .data.demonstrations import Demonstrations, check_times, check_timing, unpack, unpack_groups
@@ -115,7 +115,7 @@ def _forcing_observation(dmp: DMP, y: Tensor, dt: float, tau: Tensor, s: Tensor,
 def _check_dt_tau(dt, tau) -> None:
     real_number(dt, "dt", positive=True, allow_none=True)
     t = as_real(tau, "tau")
-    if not bool(torch.isfinite(t).all()) or not bool((t > 0).all()):
+    if validating() and (not bool(torch.isfinite(t).all()) or not bool((t > 0).all())):
         raise ValueError(f"tau must be finite and > 0; given {t.tolist() if t.numel() < 10 else tuple(t.shape)}")
 
 
@@ -129,7 +129,7 @@ def _rho_from(rho, reference, observed, name: str) -> Tensor:
     rho = as_real(rho, "rho", like=observed)
     if rho.dim() < 1:
         raise ValueError(f"rho must be (..., {observed.shape[-2]}); given a scalar")
-    if not bool(torch.isfinite(rho).all()) or bool((rho < 0).any()) or bool((rho > 1).any()):
+    if validating() and (not bool(torch.isfinite(rho).all()) or bool((rho < 0).any()) or bool((rho > 1).any())):
         raise ValueError("phase rho must lie in [0, 1]")
     if rho.shape[-1] != observed.shape[-2]:
         raise ValueError(f"rho must be (..., {observed.shape[-2]}) to match the {name} observed (..., "
@@ -197,7 +197,7 @@ class _DMPGaussian(GaussianState):
         t0 = 0.0
         if rho_last is not None:
             rl = as_real(rho_last, "rho_last", like=self.mean)
-            if not bool(torch.isfinite(rl).all()) or bool((rl < 0).any()) or bool((rl > 1).any()):
+            if validating() and (not bool(torch.isfinite(rl).all()) or bool((rl < 0).any()) or bool((rl > 1).any())):
                 raise ValueError(f"rho_last (a time fraction) must lie in [0, 1]; given {rl.tolist() if rl.numel() < 10 else tuple(rl.shape)}")
             t0 = rl * tau
         return self.dmp.rollout(x0, self._goal_of(theta, goal), tau, steps, dt, weights=self._weights_of(theta),
@@ -428,7 +428,7 @@ class PHRIP(_DMPGaussian):
             fts = check_times(force_times, [f.shape[0] for f in frcs], name="force_times")
             rows = []
             for i, (f, tf, t) in enumerate(zip(frcs, fts, ts)):
-                if float(tf[0]) > float(t[0]) or float(tf[-1]) < float(t[-1]):
+                if validating() and (float(tf[0]) > float(t[0]) or float(tf[-1]) < float(t[-1])):
                     raise ValueError(f"force_times of demo {i} span [{float(tf[0])!r}, {float(tf[-1])!r}] s, which does "
                                      f"not cover its trajectory's [{float(t[0])!r}, {float(t[-1])!r}] s")
                 # eq. 5's z force samples at equal phase steps of the movement, by time
@@ -491,7 +491,8 @@ class PHRIP(_DMPGaussian):
         # eq. 12: the force sample at the observation's phase; rho is a time fraction and sample k
         # of the z resampled forces sits at k / (z - 1)
         idx = (rho * (self.force_samples - 1)).round().long().clamp(0, self.force_samples - 1)
-        lam = nn.functional.one_hot(idx, self.force_samples).to(rho.dtype)  # (..., v, z)
+        # one-hot by comparison: one_hot reads the indices' range on the host (CPU), this is branch-free
+        lam = (idx.unsqueeze(-1) == torch.arange(self.force_samples, device=idx.device)).to(rho.dtype)  # (..., v, z)
         eye_d = torch.eye(self.n_force, dtype=rho.dtype, device=rho.device)
         Lf = torch.einsum("...vz,ke->...kvez", lam, eye_d)  # (..., d, v, d, z) block-diagonal lambda_k
         Lf = Lf.reshape(Lf.shape[:-4] + (self.n_force * rho.shape[-1], self.n_force * self.force_samples))
@@ -518,6 +519,9 @@ class PHRIP(_DMPGaussian):
         Returns:
             the posterior :class:`PHRIP`; its ``phase`` attribute holds ``rho (..., v)`` (continue the
             movement from ``posterior.phase[..., -1]``).
+
+        With validation off and a given ``rho`` the conditioning reads no tensor on the host (it
+        works under ``torch.func.vmap``); the DTW phase estimate (``reference=``) is host code by design.
         """
         F = as_real(forces, "forces", like=self.mean)
         if F.dim() < 2 or F.shape[-1] != self.n_force:
@@ -536,7 +540,7 @@ class PHRIP(_DMPGaussian):
             if y.shape[-1] != self.n_dof or y.shape[-2] != F.shape[-2] or y.shape[-2] < 3:
                 raise ValueError(f"trajectory must be (..., {F.shape[-2]} >= 3, {self.n_dof}) like forces; given {tuple(y.shape)}")
             g = as_real(goal, "goal", like=F)
-            if g.dim() < 1 or g.shape[-1] != self.n_dof or not bool(torch.isfinite(g).all()):
+            if g.dim() < 1 or g.shape[-1] != self.n_dof or (validating() and not bool(torch.isfinite(g).all())):
                 raise ValueError(f"goal must be finite (..., {self.n_dof}); given {tuple(g.shape)}")
             tau_ = self.tau if tau is None else as_real(tau, "tau", like=F)
             _check_dt_tau(dt, tau_)
@@ -586,6 +590,6 @@ class TauModel(nn.Module):
     def forward(self, gamma: Tensor) -> Tensor:
         """``tau (...)`` for lengths ``gamma (...)``."""
         g = as_real(gamma, "gamma", like=self.a)
-        if not bool(torch.isfinite(g).all()) or bool((g < 0).any()):
+        if validating() and (not bool(torch.isfinite(g).all()) or bool((g < 0).any())):
             raise ValueError("trajectory lengths gamma must be finite and >= 0")
         return self.a * torch.exp(self.b * g) + self.c * torch.exp(self.d * g)

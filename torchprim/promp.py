@@ -17,6 +17,7 @@ derivative of the basis times the phase speed ``dz/dt`` (time scaling).
 from __future__ import annotations
 
 import math
+import numbers
 from typing import List, Optional, Sequence, Tuple, Union
 
 import torch
@@ -24,7 +25,7 @@ from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
 from . import gaussian as G
-from ._checks import as_real, check_finite, check_generator, positive_int, real_number
+from ._checks import as_real, check_finite, check_flag, check_generator, positive_int, real_number, validating
 from ._state import GaussianState
 from .basis import GaussianBasis
 from .data.demonstrations import padded_phases, unpack
@@ -33,6 +34,37 @@ from .phase import phase_grid
 __all__ = ["ProMP", "ViaPointConditioner", "blend"]
 
 DemoInput = Union[Tensor, Sequence[Tensor]]
+#: a weight distribution given to a read-out: point weights ``(..., n)``, ``(mean (..., n), scale_tril
+#: (..., n, n))`` or a ``MultivariateNormal`` with event ``(n,)``
+WeightsLike = Union[Tensor, Tuple[Tensor, Tensor], MultivariateNormal]
+
+
+def weight_gaussian(weights: WeightsLike, n: int, like: Tensor, name: str = "weights") -> Tuple[Tensor, Optional[Tensor]]:
+    """``(mean (..., n), scale_tril (..., n, n) or None)`` of a ``weights=`` argument (``None``: point weights).
+
+    Structural checks only (type, shape); the values are converted to ``like``'s dtype and device
+    (differentiably, so a network's output keeps its graph).
+    """
+    if isinstance(weights, MultivariateNormal):
+        if weights.event_shape != (n,):
+            raise ValueError(f"{name}: a MultivariateNormal over the {n} weights is expected (event ({n},)); "
+                             f"given event {tuple(weights.event_shape)}")
+        mean, L = as_real(weights.loc, f"{name}.loc", like=like), as_real(weights.scale_tril, f"{name}.scale_tril", like=like)
+    elif isinstance(weights, tuple):
+        if len(weights) != 2:
+            raise ValueError(f"{name} as a tuple must be (mean (..., {n}), scale_tril (..., {n}, {n})); given {len(weights)} items")
+        mean = as_real(weights[0], f"{name} mean", like=like)
+        L = as_real(weights[1], f"{name} scale_tril", like=like)
+        if L.dim() < 2 or L.shape[-2:] != (n, n):
+            raise ValueError(f"{name} scale_tril must be (..., {n}, {n}); given {tuple(L.shape)}")
+    elif torch.is_tensor(weights) or hasattr(weights, "__array__"):
+        mean, L = as_real(weights, name, like=like), None
+    else:
+        raise TypeError(f"{name} must be a tensor (..., {n}), a tuple (mean, scale_tril) or a MultivariateNormal; "
+                        f"given a {type(weights).__name__}")
+    if mean.dim() < 1 or mean.shape[-1] != n:
+        raise ValueError(f"{name} mean must be (..., {n}); given {tuple(mean.shape)}")
+    return mean, L
 
 
 def _as_float(x, like: Optional[Tensor] = None, name: str = "input") -> Tensor:
@@ -74,7 +106,7 @@ def _pad_demos(demos: DemoInput, n_dof: int, name: str) -> Tuple[Tensor, Tensor,
         dtype = torch.promote_types(dtype, d.dtype)
     device = items[0].device
     lengths = torch.tensor([d.shape[0] for d in items], dtype=torch.long, device=device)
-    t_max = int(lengths.max())
+    t_max = max(d.shape[0] for d in items)  # from the shapes: no read of the lengths tensor
     y = torch.zeros(len(items), t_max, n_dof, dtype=dtype, device=device)
     mask = torch.zeros(len(items), t_max, dtype=dtype, device=device)
     for i, d in enumerate(items):  # padding only: a copy per demo, no per-demo maths
@@ -90,9 +122,24 @@ def _check_dt(dt, b: int, like: Tensor) -> Tensor:
     dt = as_real(dt, "dt", like=like)
     if dt.dim() > 1 or (dt.dim() == 1 and dt.shape[0] != b):
         raise ValueError(f"dt must be a positive number or ({b},) values; given shape {tuple(dt.shape)}")
-    if not bool(torch.isfinite(dt).all()) or not bool((dt > 0).all()):
+    if validating() and (not bool(torch.isfinite(dt).all()) or not bool((dt > 0).all())):
         raise ValueError(f"dt must be finite and > 0; given {dt.tolist()}")
     return dt
+
+
+def noise_tensor(noise, like: Tensor) -> Tensor:
+    """An observation-noise argument as a tensor of ``like``'s dtype and device.
+
+    A Python number is checked here (structural: no tensor is read) and converted directly, not
+    through NumPy (which ``torch.compile`` cannot trace); a tensor's values are checked later, while
+    validating (:func:`torchprim.gaussian.condition`).
+    """
+    if isinstance(noise, numbers.Real) and not isinstance(noise, bool):
+        v = float(noise)
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError("noise variances must be finite and > 0; given non-positive or non-finite values")
+        return torch.full((), v, dtype=like.dtype, device=like.device)
+    return as_real(noise, "noise", like=like)
 
 
 def _check_broadcast(a: torch.Size, b: torch.Size, what: str) -> torch.Size:
@@ -128,6 +175,11 @@ class ProMP(GaussianState):
             definite when there are fewer demos than weights; with ``cov_reg = 0`` at least
             ``D*N + 1`` demos are required.
         dtype: dtype of the initial buffers (a fit converts the model to the demos' dtype).
+        learnable: hold ``mean`` and ``scale_tril`` as parameters (``scale_tril`` constrained to a
+            Cholesky factor), see :meth:`learnable_`.
+
+    As a layer, ``forward`` is :meth:`mean_trajectory` (weights -> trajectory); every read-out takes
+    ``weights=`` to replace the model's weight distribution by one a network outputs.
     """
 
     _batched_buffers = ("mean", "scale_tril", "noise_var")
@@ -143,8 +195,10 @@ class ProMP(GaussianState):
         ridge: float = 1e-6,
         cov_reg: float = 1e-6,
         dtype: Optional[torch.dtype] = None,
+        learnable: bool = False,
     ) -> None:
         super().__init__()
+        check_flag(learnable, "learnable")
         n_dof, n_basis = positive_int(n_dof, "n_dof"), positive_int(n_basis, "n_basis")
         ridge = real_number(ridge, "ridge", nonnegative=True)
         cov_reg = real_number(cov_reg, "cov_reg", nonnegative=True)
@@ -159,6 +213,8 @@ class ProMP(GaussianState):
         self.basis = basis
         self._init_gaussian(n_dof * n_basis, dtype)
         self.register_buffer("noise_var", torch.full((n_dof,), 1e-6, dtype=self.mean.dtype))
+        if learnable:
+            self.learnable_()
 
     # ------------------------------------------------------------------ construction / state
 
@@ -176,7 +232,8 @@ class ProMP(GaussianState):
         """ProMP with a given weight distribution ``N(mean (..., D*N), cov (..., D*N, D*N))``.
 
         Differentiable: the stored factor is ``psd_safe_cholesky(cov)``, so gradients flow from
-        any read-out back to ``mean`` and ``cov``.
+        any read-out back to ``mean`` and ``cov`` (unless ``learnable=True``: parameters are leaves,
+        initialised from the values).
         """
         mean = _as_float(mean, name="mean")
         cov = _as_float(cov, mean, name="cov")
@@ -219,18 +276,26 @@ class ProMP(GaussianState):
             return torch.arange(self.n_dof, device=self.mean.device)
         return G._as_index(dofs, self.n_dof, "dofs", self.mean.device)
 
-    def _channel_features(self, z: Tensor, with_velocity: bool, phase_speed) -> Tensor:
-        """``psi (..., T, A, N)``: ``A = 1`` (positions) or 2 (positions, velocities)."""
+    def _channel_features(self, z: Tensor, with_velocity: bool, phase_speed, batch_shape=None) -> Tensor:
+        """``psi (..., T, A, N)``: ``A = 1`` (positions) or 2 (positions, velocities).  ``batch_shape``:
+        the batch of the weight distribution read out (default the model's)."""
         z = as_real(z, "z", like=self.mean)
         if z.dim() < 1:
             raise ValueError("phase z must be (T,) or (..., T); given a scalar")
-        batch = _check_broadcast(self.batch_shape, z.shape[:-1], "phase z (..., T) against the ProMP's batch_shape")
+        batch_shape = self.batch_shape if batch_shape is None else batch_shape
+        batch = _check_broadcast(batch_shape, z.shape[:-1], "phase z (..., T) against the ProMP's batch_shape")
         phi = self.basis(z)  # (..., T, N)
         if not with_velocity:
             return phi.unsqueeze(-2)  # (..., T, 1, N)
-        speed = as_real(phase_speed, "phase_speed", like=phi)
-        if not bool((speed > 0).all()) or not bool(torch.isfinite(speed).all()):
-            raise ValueError("phase_speed (dz/dt) must be finite and > 0")
+        if isinstance(phase_speed, numbers.Real) and not isinstance(phase_speed, bool):
+            # a Python number: checked always (no tensor is read) and converted without NumPy (compile-friendly)
+            if not (phase_speed > 0 and math.isfinite(phase_speed)):
+                raise ValueError("phase_speed (dz/dt) must be finite and > 0")
+            speed = torch.full((), float(phase_speed), dtype=phi.dtype, device=phi.device)
+        else:
+            speed = as_real(phase_speed, "phase_speed", like=phi)
+            if validating() and (not bool((speed > 0).all()) or not bool(torch.isfinite(speed).all())):
+                raise ValueError("phase_speed (dz/dt) must be finite and > 0")
         _check_broadcast(batch, speed.shape, "phase_speed (...)")
         speed = speed[..., None, None] if speed.dim() > 0 else speed  # (..., 1, 1)
         dphi = self.basis.derivative(z, 1) * speed  # (..., T, N)  d phi / dt
@@ -264,24 +329,43 @@ class ProMP(GaussianState):
 
     # ------------------------------------------------------------------ read-outs
 
-    def _moments(self, z, dofs, with_velocity, phase_speed, include_noise) -> Tuple[Tensor, Tensor]:
+    def _state(self, weights: Optional[WeightsLike], need_tril: bool = True):
+        """``(mean (..., n), scale_tril (..., n, n) or None, batch_shape)`` of the weight distribution a
+        read-out uses: the model's own, or the one given as ``weights=`` (``scale_tril`` ``None`` for point
+        weights).  The batch includes ``noise_var``'s (the model's observation noise is used either way)."""
+        if weights is None:
+            return self.mean, (self.scale_tril if need_tril else None), self.batch_shape
+        mean, L = weight_gaussian(weights, self.n_weights, self.mean)
+        shapes = [mean.shape[:-1], self.noise_var.shape[:-1]] + ([L.shape[:-2]] if L is not None else [])
+        try:
+            batch = torch.broadcast_shapes(*shapes)
+        except RuntimeError:
+            raise ValueError(f"weights: batch dims {[tuple(x) for x in shapes]} (mean, noise_var, scale_tril) "
+                             f"do not broadcast") from None
+        return mean, L, batch
+
+    def _moments(self, z, dofs, with_velocity, phase_speed, include_noise, weights=None) -> Tuple[Tensor, Tensor]:
         """Per-time-step mean ``(..., T, C)`` and covariance ``(..., T, C, C)``."""
         d = self._check_dofs(dofs)
-        psi = self._channel_features(z, with_velocity, phase_speed)  # (..., T, A, N)
-        W = self.unflatten_weights(self.mean)  # (..., D, N)
+        mu, L, batch = self._state(weights)
+        psi = self._channel_features(z, with_velocity, phase_speed, batch)  # (..., T, A, N)
+        W = self.unflatten_weights(mu)  # (..., D, N)
         mean = torch.einsum("...tan,...dn->...tad", psi, W)[..., d]  # (..., T, A, K)
-        cov_w = self.covariance
-        S4 = cov_w.reshape(cov_w.shape[:-2] + (self.n_dof, self.n_basis, self.n_dof, self.n_basis))  # (..., D, N, D, N)
-        psiS = torch.einsum("...tan,...dnem->...tadem", psi, S4)  # (..., T, A, D, D, N)
-        cov = torch.einsum("...tadem,...tbm->...tadbe", psiS, psi)  # (..., T, A, D, A, D)
-        cov = cov[..., d, :, :][..., d]  # (..., T, A, K, A, K)
+        a, k = psi.shape[-2], d.shape[0]
+        if L is not None:
+            cov_w = L @ L.transpose(-1, -2)  # (..., D*N, D*N)
+            S4 = cov_w.reshape(cov_w.shape[:-2] + (self.n_dof, self.n_basis, self.n_dof, self.n_basis))  # (..., D, N, D, N)
+            psiS = torch.einsum("...tan,...dnem->...tadem", psi, S4)  # (..., T, A, D, D, N)
+            cov = torch.einsum("...tadem,...tbm->...tadbe", psiS, psi)  # (..., T, A, D, A, D)
+            cov = cov[..., d, :, :][..., d]  # (..., T, A, K, A, K)
+        else:  # point weights: no weight uncertainty, only the observation noise below
+            cov = torch.zeros(mean.shape[:-2] + (a, k, a, k), dtype=mean.dtype, device=mean.device)
         if include_noise:
-            a = psi.shape[-2]
             pos = torch.zeros(a, a, dtype=cov.dtype, device=cov.device)
             pos[0, 0] = 1.0  # observation noise acts on the position channel only
             noise = torch.einsum("ab,...kl->...akbl", pos, torch.diag_embed(self.noise_var[..., d]))  # (..., A, K, A, K)
             cov = cov + noise.unsqueeze(-5)  # broadcast over T
-        t, a, k = mean.shape[-3:]
+        t = mean.shape[-3]
         mean = mean.reshape(mean.shape[:-2] + (a * k,))  # (..., T, C)
         cov = cov.reshape(cov.shape[:-4] + (a * k, a * k))  # (..., T, C, C)
         return mean, G.symmetrize(cov)
@@ -291,6 +375,7 @@ class ProMP(GaussianState):
         z: Tensor,
         dofs=None,
         *,
+        weights: Optional[WeightsLike] = None,
         with_velocity: bool = False,
         phase_speed=1.0,
         include_noise: bool = True,
@@ -300,22 +385,42 @@ class ProMP(GaussianState):
         Args:
             z: phases ``(T,)`` or ``(..., T)``.
             dofs: DoFs to read out (default all).
+            weights: a weight distribution to read out instead of the model's own: point weights
+                ``(..., D*N)`` (then the covariance is ``Sigma_y`` alone, so ``include_noise`` must stay on
+                and ``with_velocity`` off), ``(mean (..., D*N), scale_tril (..., D*N, D*N))`` or a
+                ``MultivariateNormal`` with event ``(D*N,)``.  Batched and differentiable.
             with_velocity: include velocities (channels ``[q..., qd...]``).
             phase_speed: ``dz/dt`` (scalar or ``(...)``) for the velocities; time scaling.
             include_noise: add the observation noise ``Sigma_y`` (positions only).
 
         Returns:
-            ``MultivariateNormal`` with batch ``batch_shape + (T,)`` and event ``(C,)``.
+            ``MultivariateNormal`` with batch ``batch_shape + (T,)`` (the weights' batch with
+            ``weights=``) and event ``(C,)``.
         """
-        mean, cov = self._moments(z, dofs, with_velocity, phase_speed, include_noise)
+        if weights is not None and not isinstance(weights, (tuple, MultivariateNormal)) and (with_velocity or not include_noise):
+            raise ValueError("point weights have no weight covariance: their marginal covariance is the observation "
+                             "noise, which acts on positions only, so with_velocity=True or include_noise=False makes it "
+                             "singular; use mean_trajectory(..., weights=w) for the trajectory itself")
+        mean, cov = self._moments(z, dofs, with_velocity, phase_speed, include_noise, weights)
         return G.to_mvn(mean, cov, name="marginal covariance")
 
-    def mean_trajectory(self, z: Tensor, dofs=None, *, with_velocity: bool = False, phase_speed=1.0) -> Tensor:
-        """Mean trajectory ``Phi_t mu_w``: ``(..., T, C)``."""
+    def mean_trajectory(self, z: Tensor, dofs=None, *, weights: Optional[WeightsLike] = None,
+                        with_velocity: bool = False, phase_speed=1.0) -> Tensor:
+        """Mean trajectory ``Phi_t mu_w``: ``(..., T, C)``.
+
+        ``weights``: point weights ``(..., D*N)`` (a batch from a network), or a distribution
+        ``(mean, scale_tril)`` / ``MultivariateNormal`` whose mean is used, instead of ``mu_w``.
+        """
         d = self._check_dofs(dofs)
-        psi = self._channel_features(z, with_velocity, phase_speed)  # (..., T, A, N)
-        m = torch.einsum("...tan,...dn->...tad", psi, self.unflatten_weights(self.mean))[..., d]  # (..., T, A, K)
+        mu, _, batch = self._state(weights, need_tril=False)
+        psi = self._channel_features(z, with_velocity, phase_speed, batch)  # (..., T, A, N)
+        m = torch.einsum("...tan,...dn->...tad", psi, self.unflatten_weights(mu))[..., d]  # (..., T, A, K)
         return m.reshape(m.shape[:-2] + (-1,))  # (..., T, C)
+
+    def forward(self, z: Tensor, dofs=None, *, weights: Optional[WeightsLike] = None,
+                with_velocity: bool = False, phase_speed=1.0) -> Tensor:
+        """The ProMP as a layer: :meth:`mean_trajectory` (weights ``(..., D*N)`` -> trajectory ``(..., T, C)``)."""
+        return self.mean_trajectory(z, dofs, weights=weights, with_velocity=with_velocity, phase_speed=phase_speed)
 
     def sample(
         self,
@@ -323,6 +428,7 @@ class ProMP(GaussianState):
         z: Tensor,
         dofs=None,
         *,
+        weights: Optional[WeightsLike] = None,
         with_velocity: bool = False,
         phase_speed=1.0,
         include_noise: bool = False,
@@ -331,18 +437,24 @@ class ProMP(GaussianState):
         """Sample trajectories by sampling weights: ``(n, ...batch, T, C)``.
 
         Reparameterised (``w = mu + L eps``), so differentiable w.r.t. the weight distribution.
-        ``include_noise`` adds ``N(0, sigma_y^2)`` to the position channels.
+        ``include_noise`` adds ``N(0, sigma_y^2)`` to the position channels.  ``weights`` replaces the
+        model's distribution (point weights ``(..., D*N)`` are the same in every sample; a tuple
+        ``(mean, scale_tril)`` or a ``MultivariateNormal`` is sampled, reparameterised).
         """
         n = positive_int(n, "n")
         check_generator(generator)
         d = self._check_dofs(dofs)
+        mu, L, own = self._state(weights)
         z = as_real(z, "z", like=self.mean)
         if z.dim() < 1:
             raise ValueError("phase z must be (T,) or (..., T); given a scalar")
-        batch = _check_broadcast(self.batch_shape, z.shape[:-1], "phase z (..., T) against the ProMP's batch_shape")
-        eps = torch.randn((n,) + batch + (self.n_weights,), dtype=self.mean.dtype, device=self.mean.device, generator=generator)
-        w = self.mean + (self.scale_tril @ eps.unsqueeze(-1)).squeeze(-1)  # (n, ..., D*N)
-        psi = self._channel_features(z, with_velocity, phase_speed)  # (..., T, A, N)
+        batch = _check_broadcast(own, z.shape[:-1], "phase z (..., T) against the ProMP's batch_shape")
+        if L is not None:
+            eps = torch.randn((n,) + batch + (self.n_weights,), dtype=self.mean.dtype, device=self.mean.device, generator=generator)
+            w = mu + (L @ eps.unsqueeze(-1)).squeeze(-1)  # (n, ..., D*N)
+        else:
+            w = mu.expand((n,) + batch + (self.n_weights,))  # (n, ..., D*N) point weights
+        psi = self._channel_features(z, with_velocity, phase_speed, own)  # (..., T, A, N)
         y = torch.einsum("...tan,...dn->...tad", psi, self.unflatten_weights(w))[..., d]  # (n, ..., T, A, K)
         if include_noise:
             std = self.noise_var[..., d].sqrt()  # (..., K)
@@ -350,7 +462,8 @@ class ProMP(GaussianState):
             y = torch.cat([(y[..., 0, :] + e * std.unsqueeze(-2)).unsqueeze(-2), y[..., 1:, :]], dim=-2)
         return y.reshape(y.shape[:-2] + (-1,))  # (n, ..., T, C)
 
-    def log_prob(self, trajectories: Tensor, z: Optional[Tensor] = None) -> Tensor:
+    def log_prob(self, trajectories: Tensor, z: Optional[Tensor] = None, *,
+                 weights: Optional[WeightsLike] = None) -> Tensor:
         """Joint log-density of whole position trajectories (all time steps together).
 
         ``log N(vec(Y); H mu_w, H Sigma_w H^T + Sigma_y (x) I_T)`` with ``H`` from :meth:`features`.
@@ -358,9 +471,13 @@ class ProMP(GaussianState):
         Args:
             trajectories: ``(..., T, D)`` positions of all DoFs.
             z: phases ``(T,)``; default ``linspace(0, 1, T)``.
+            weights: the weight distribution instead of the model's: point weights ``(..., D*N)``
+                (then ``log N(vec(Y); H w, Sigma_y (x) I_T)``), ``(mean, scale_tril)`` or a
+                ``MultivariateNormal`` (the trajectory likelihood of a network's output, the loss
+                ``-log_prob(Y, z, weights=(mean, L)).mean()``).
 
         Returns:
-            ``(...)`` log-densities (batch broadcast with ``batch_shape``).
+            ``(...)`` log-densities (batch broadcast with ``batch_shape``, or the weights' batch).
         """
         y = as_real(trajectories, "trajectories", like=self.mean)
         if y.dim() < 2 or y.shape[-1] != self.n_dof:
@@ -374,15 +491,21 @@ class ProMP(GaussianState):
         z = as_real(z, "z", like=self.mean)
         if z.dim() < 1 or z.shape[-1] != t:
             raise ValueError(f"z must have T = {t} phases to match trajectories; given {tuple(z.shape)}")
-        _check_broadcast(_check_broadcast(self.batch_shape, z.shape[:-1], "z"), y.shape[:-2], "trajectories (..., T, D)")
+        mu, L, own = self._state(weights)
+        _check_broadcast(_check_broadcast(own, z.shape[:-1], "z"), y.shape[:-2], "trajectories (..., T, D)")
+        if L is None:  # point weights: independent Gaussian noise around Phi w
+            m = self.mean_trajectory(z, weights=mu)  # (..., T, D)
+            nv = self.noise_var.unsqueeze(-2)  # (..., 1, D)
+            return -0.5 * (((y - m) ** 2) / nv + torch.log(2.0 * math.pi * nv)).sum((-2, -1))
         H = self.features(z)  # (..., T*D, D*N)
         noise = self.noise_var.unsqueeze(-2).expand(self.noise_var.shape[:-1] + (t, self.n_dof))  # (..., T, D)
-        if t * self.n_dof > self.n_weights and bool((self.noise_var > 0).all()):
+        # the low-rank form needs noise > 0: a fit floors it there; the value check runs under validation only
+        if t * self.n_dof > self.n_weights and (not validating() or bool((self.noise_var > 0).all())):
             # more samples than weights: Woodbury / determinant lemma in weight space, never the
             # (T*D) x (T*D) covariance of the whole trajectory
-            return G.lowrank_marginal_log_likelihood(self.mean, self.scale_tril, y.flatten(-2), H, noise.flatten(-2))
+            return G.lowrank_marginal_log_likelihood(mu, L, y.flatten(-2), H, noise.flatten(-2))
         return G.marginal_log_likelihood(
-            self.mean, self.covariance, y.flatten(-2), H=H, noise=noise.flatten(-2)
+            mu, L @ L.transpose(-1, -2), y.flatten(-2), H=H, noise=noise.flatten(-2)
         )
 
     # ------------------------------------------------------------------ learning and conditioning
@@ -506,6 +629,10 @@ class ProMP(GaussianState):
         Returns:
             ``ProMP`` with ``batch_shape = broadcast(self.batch_shape, y_obs.shape[:-2], ...)``;
             differentiable w.r.t. ``y_obs``, ``noise`` and the prior.
+
+        The value checks (NaN, positive noise tensors, the jitter retry of the Cholesky factors) are
+        skipped with validation off; then ``condition`` runs under ``torch.func.vmap`` / ``jacrev`` and
+        ``torch.compile(fullgraph=True)``.
         """
         d = self._check_dofs(dofs)
         c = d.numel() * (2 if with_velocity else 1)
@@ -517,7 +644,7 @@ class ProMP(GaussianState):
             raise ValueError(f"z_obs must be (..., {y.shape[-2]}) to match y_obs; given {tuple(z.shape)}")
         batch = _check_broadcast(self.batch_shape, y.shape[:-2], "y_obs (..., T_obs, C)")
         batch = _check_broadcast(batch, z.shape[:-1], "z_obs (..., T_obs)")
-        noise = as_real(noise, "noise", like=self.mean)
+        noise = noise_tensor(noise, self.mean)
         _check_broadcast(batch, noise.shape[:-2], "noise (..., T_obs, C)")
         try:
             noise = noise.expand(noise.shape[:-2] + y.shape[-2:]) if noise.dim() >= 2 else noise.expand(y.shape[-2:])
@@ -572,10 +699,43 @@ class ViaPointConditioner:
         r = as_real(noise, "noise", like=self.mean)
         if r.dim() > 1 or (r.dim() == 1 and r.shape[0] != self.n_channels):
             raise ValueError(f"noise must be a scalar or ({self.n_channels},); given shape {tuple(r.shape)}")
-        if not bool(torch.isfinite(r).all()) or not bool((r > 0).all()):
+        if validating() and (not bool(torch.isfinite(r).all()) or not bool((r > 0).all())):
             raise ValueError(f"noise variances must be finite and > 0; given {r.tolist()}")
         self.noise = r.expand(self.n_channels).clone()  # (C,)
         self.batch_shape = torch.broadcast_shapes(self.mean.shape[:-1], self.cov.shape[:-2])
+        self._dtype, self._device = self.mean.dtype, self.mean.device
+        # The per-step fast path (positions, one prior, a GaussianBasis): everything that does not depend
+        # on (z, y) is laid out once, so a call is a handful of small kernels (two matrix products, one
+        # m x m Cholesky, one triangular solve, two rank-m updates) and no Python-level bookkeeping.
+        self._fast = (not self.with_velocity and not self.batch_shape and isinstance(self.basis, GaussianBasis))
+        if self._fast:
+            n = D * N
+            # R_full (N + K, K*W) with W = (D + 1) N: [phi_t, y_t] @ R_full gives for each observed DoF k the
+            # row [(H mu - y)_(t,k), 0 (N - 1 zeros) | (H Sigma)_(t,k) (n)].  The first N rows hold, per k, the
+            # column W_obs[k] and its N rows of Sigma_w; the last K rows put -y_k into column 0 of block k.
+            # The N - 1 zero columns make every row a whole number of basis-length blocks, so H Sigma H^T is
+            # one matrix-vector product over that row-major layout (no copy of Sigma_w reordered for it).
+            W = (D + 1) * N
+            rows = self.rows.transpose(0, 1)  # (N, K, n)
+            top = torch.zeros(N, K, W, dtype=self._dtype, device=self._device)
+            top[:, :, 0] = self.w_obs.transpose(0, 1)  # H mu
+            top[:, :, N:] = rows  # H Sigma
+            pick = torch.zeros(K, K, W, dtype=self._dtype, device=self._device)
+            pick[torch.arange(K), torch.arange(K), 0] = -1.0  # -y_k -> column 0 of block k
+            self._r_full = torch.cat([top, pick], 0).reshape(N + K, K * W)  # (N + K, K*W)
+            # [mu^T; 0 (N - 1 rows); Sigma] (W, n): one rank-m update gives the posterior mean (row 0) and
+            # covariance (rows N..)
+            self._mu_sigma = torch.cat([self.mean.unsqueeze(0), self.cov.new_zeros(N - 1, n), self.cov], 0)
+            self._all_dofs = K == D and bool(torch.equal(self.d, torch.arange(D, device=self.d.device)))
+            self._obs_cols = self.d + 1  # the observed DoFs' blocks among the D + 1 of a row
+            # R for one via-point laid out as the (m, D + 1) product below (column 0 of a row is discarded)
+            pad = torch.zeros(K, D + 1, dtype=self._dtype, device=self._device)
+            pad[torch.arange(K), self._obs_cols] = self.noise
+            self._noise1 = pad.reshape(K * (D + 1))  # (K*(D+1),)
+            b = self.basis
+            self._centers = b.centers.to(self._dtype)  # (N,)
+            self._neg_half_inv_width = -0.5 / b.width.to(self._dtype)  # () or (N,)
+            self._normalized = b.normalized
 
     def __call__(self, z_obs: Tensor, y_obs: Tensor, *, phase_speed: float = 1.0,
                  covariance: bool = True) -> Tuple[Tensor, Optional[Tensor]]:
@@ -590,18 +750,69 @@ class ViaPointConditioner:
 
         Returns:
             ``(mean (..., D*N), cov (..., D*N, D*N) or None)``, equal to :meth:`ProMP.condition`'s
-            ``mean`` / ``covariance``; differentiable w.r.t. ``y_obs`` and the prior.
+            ``mean`` / ``covariance``; differentiable w.r.t. ``y_obs`` and the prior.  With validation off
+            (``torchprim.set_validate_args(False)``) the NaN checks and the jitter retry are skipped: no
+            host synchronisation, so the call runs under ``torch.compile(fullgraph=True)`` and ``vmap``.
         """
-        dt, dev = self.mean.dtype, self.mean.device
-        z = as_real(z_obs, "z_obs", like=self.mean)
-        y = as_real(y_obs, "y_obs", like=self.mean)
+        z, y = z_obs, y_obs
+        # inputs that already match (the control-loop case) skip the conversion plumbing
+        if not (type(z) is Tensor and z.dtype is self._dtype and z.device == self._device):
+            z = as_real(z_obs, "z_obs", like=self.mean)
+        if not (type(y) is Tensor and y.dtype is self._dtype and y.device == self._device):
+            y = as_real(y_obs, "y_obs", like=self.mean)
         if z.dim() != 1:
             raise ValueError(f"z_obs must be (T_obs,) (use ProMP.condition for batched phases); given {tuple(z.shape)}")
-        T, C, N, K = z.shape[0], self.n_channels, self.n_basis, self.d.numel()
+        T, C = z.shape[0], self.n_channels
         if y.dim() < 2 or y.shape[-2:] != (T, C):
             raise ValueError(f"y_obs must be (..., {T}, {C}); given {tuple(y.shape)}")
+        if self._fast and y.dim() == 2:
+            return self._call_fast(z, y, covariance)
+        return self._call_general(z, y, phase_speed, covariance)
+
+    def _call_fast(self, z: Tensor, y: Tensor, covariance: bool) -> Tuple[Tensor, Optional[Tensor]]:
+        """One prior, one observation set ``y (T, C)``, positions only (see ``__init__``)."""
+        if validating():
+            if not bool(torch.isfinite(z).all()):
+                raise ValueError("phase z contains NaN or inf")
+            if not bool(torch.isfinite(y).all()):
+                raise ValueError("y_obs contains NaN or inf")
+        T, N, K = z.shape[0], self.n_basis, self.d.shape[0]
+        m, n = T * K, self.n_dof * N
+        W = (self.n_dof + 1) * N
+        if T == 1:  # one via-point (the control-loop case): a 1-D basis row
+            phi = torch.square(z - self._centers) * self._neg_half_inv_width  # (N,) the basis' log terms
+            phi = torch.softmax(phi, -1) if self._normalized else phi.exp()  # (N,) torchprim.basis
+            P = torch.cat([phi, y.view(m)])  # (N + K,)
+        else:
+            phi = torch.square(z.unsqueeze(-1) - self._centers) * self._neg_half_inv_width  # (T, N)
+            phi = torch.softmax(phi, -1) if self._normalized else phi.exp()  # (T, N)
+            P = torch.cat([phi, y], -1)  # (T, N + K)
+        HSa = (P @ self._r_full).view(m, W)  # rows (t, k): [H mu - y, 0.. | H Sigma]  (m, W)
+        if T == 1:
+            # (m, D + 1): block j of row k times phi, plus R on the observed blocks
+            S = torch.addmv(self._noise1, HSa.view(m * (self.n_dof + 1), N), phi).view(m, self.n_dof + 1)
+            S = S[:, 1:] if self._all_dofs else S[:, self._obs_cols]  # H Sigma H^T + R  (m, m)
+        else:
+            HS = HSa[:, N:].view(m, self.n_dof, N)  # (m, D, N)
+            if not self._all_dofs:
+                HS = HS[:, self.d, :]  # (m, K, N)
+            S = (HS @ phi.T).transpose(-2, -1).reshape(m, m)  # (m, K, T) -> (m, T, K) -> (m, m): H Sigma H^T
+            S = S + torch.diag_embed(self.noise.repeat(T))  # + R
+        L, info = torch.linalg.cholesky_ex(S)
+        if validating() and bool((info > 0).any()):  # ill-conditioned: the library's one jitter path
+            L = G.psd_safe_cholesky(S, name="innovation covariance")
+        X = torch.linalg.solve_triangular(L, HSa, upper=False)  # [-L^-1 e, 0.. | A = L^-1 H Sigma]  (m, W)
+        A = X[:, N:]
+        if not covariance:
+            return torch.addmv(self.mean, A.T, X[:, 0], alpha=-1.0), None  # mu + A^T L^-1 e  (n,)
+        out = torch.addmm(self._mu_sigma, X.T, A, alpha=-1.0)  # [mu^T; 0; Sigma] - X^T A  (W, n)
+        return out[0], out[N:]  # mean (n,), cov Sigma - A^T A (n, n): both contiguous
+
+    def _call_general(self, z: Tensor, y: Tensor, phase_speed, covariance: bool) -> Tuple[Tensor, Optional[Tensor]]:
+        """Batched priors / observation sets and velocity channels."""
+        T, C, N, K = z.shape[0], self.n_channels, self.n_basis, self.d.numel()
         _check_broadcast(self.batch_shape, y.shape[:-2], "y_obs (..., T_obs, C)")
-        if not bool(torch.isfinite(y).all()):
+        if validating() and not bool(torch.isfinite(y).all()):
             raise ValueError("y_obs contains NaN or inf")
         phi = self.basis(z)  # (T, N)
         if self.with_velocity:
@@ -611,9 +822,9 @@ class ViaPointConditioner:
         HS = (phi @ self.rows).transpose(-3, -2).reshape(batch + (m, n))  # (..., K, TA, n) -> (..., m, n), rows (t, a, k)
         HSo = HS.reshape(batch + (m, self.n_dof, N))[..., self.d, :]  # (..., m, K, N)
         S = (HSo @ phi.T).transpose(-2, -1).reshape(batch + (m, m))  # (..., m, K, TA) -> (..., m, TA, K): H Sigma H^T
-        S.diagonal(dim1=-2, dim2=-1).add_(self.noise if T == 1 else self.noise.repeat(T))  # + R, (..., m, m)
+        S = S + torch.diag_embed(self.noise if T == 1 else self.noise.repeat(T))  # + R, (..., m, m)
         L, info = torch.linalg.cholesky_ex(S)
-        if bool((info > 0).any()):  # ill-conditioned: the library's one jitter path
+        if validating() and bool((info > 0).any()):  # ill-conditioned: the library's one jitter path
             L = G.psd_safe_cholesky(S, name="innovation covariance")
         Hmu = (phi @ self.w_obs.transpose(-1, -2)).reshape(self.w_obs.shape[:-2] + (m,))  # (..., TA, K) -> (..., m)
         e = y.reshape(y.shape[:-2] + (m,)) - Hmu  # (..., m) innovation
@@ -673,7 +884,7 @@ def blend(
         a = a.unsqueeze(-1).expand(a.shape[0], t)
     if a.dim() != 2 or a.shape != (len(promps), t):
         raise ValueError(f"activations must be ({len(promps)},) or ({len(promps)}, {t}); given {tuple(a.shape)}")
-    if bool((a < 0).any()) or bool((a.sum(0) <= 0).any()):
+    if validating() and (bool((a < 0).any()) or bool((a.sum(0) <= 0).any())):
         raise ValueError("activations must be >= 0 with at least one positive activation at every step")
     mean, cov = G.product(means, covs, weights=a.transpose(0, 1))  # weights (T, P)
     return G.to_mvn(mean, cov, name="blended covariance")

@@ -39,7 +39,7 @@ import torch
 from torch import Tensor
 
 from . import gaussian as G
-from ._checks import as_real, check_finite, positive_int, real_number
+from ._checks import as_real, check_finite, positive_int, real_number, validating
 
 __all__ = [
     "attractor",
@@ -51,6 +51,10 @@ __all__ = [
 ]
 
 CVXPY_SOLVERS = ("CLARABEL", "SCS")  # tried in this order
+# Newton steps per barrier round of the torch solver with validation off (no data-dependent exit):
+# a centring from the previous round's centre takes a handful (at most 6 in the tests, which give
+# the validated result to rounding from 6 on), so 20 leaves a wide margin at ~3x the validated cost
+NEWTON_STEPS_UNVALIDATED = 20
 SOLVERS = ("cvxpy", "torch")
 
 
@@ -60,7 +64,7 @@ def _vec(x, name: str, n: Optional[int] = None, d: Optional[int] = None, like: O
         raise ValueError(f"{name} must be ({n if n is not None else 'n'}, {d if d is not None else 'D'}); given {tuple(x.shape)}")
     if n is None and (x.shape[0] < 1 or x.shape[1] < 1):
         raise ValueError(f"{name} must be (n, D) with at least one sample and one dimension; given {tuple(x.shape)}")
-    if not bool(torch.isfinite(x).all()):
+    if validating() and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or inf")
     return x
 
@@ -92,7 +96,8 @@ def attractor(x: Tensor, xd: Tensor, xdd: Tensor, f_ext: Tensor, stiffness: Tens
         ``y (..., D)``.
 
     Raises:
-        ValueError: shape mismatch, NaN/inf, or a ``K^P`` that is not symmetric positive definite.
+        ValueError: shape mismatch, NaN/inf, or a ``K^P`` that is not symmetric positive definite
+            (the value checks are skipped with validation off: ``torchprim.set_validate_args(False)``).
     """
     x = as_real(x, "x")
     if x.dim() < 1 or x.shape[-1] < 1:
@@ -103,14 +108,14 @@ def attractor(x: Tensor, xd: Tensor, xdd: Tensor, f_ext: Tensor, stiffness: Tens
         v = as_real(v, name, like=x)
         if v.shape != x.shape:
             raise ValueError(f"{name} must have the shape of x {tuple(x.shape)}; given {tuple(v.shape)}")
-        if not bool(torch.isfinite(v).all()):
+        if validating() and not bool(torch.isfinite(v).all()):
             raise ValueError(f"{name} contains NaN or inf")
         tensors[name] = v
     K = as_real(stiffness, "stiffness", like=x)
     Kv = as_real(damping, "damping", like=x)
     if K.dim() < 2 or Kv.dim() < 2 or K.shape[-2:] != (d, d) or Kv.shape[-2:] != (d, d):
         raise ValueError(f"stiffness and damping must be (..., {d}, {d}); given {tuple(K.shape)}, {tuple(Kv.shape)}")
-    if not bool(torch.isfinite(K).all()) or not bool(torch.isfinite(Kv).all()):
+    if validating() and (not bool(torch.isfinite(K).all()) or not bool(torch.isfinite(Kv).all())):
         raise ValueError("stiffness / damping contain NaN or inf")
     try:
         torch.broadcast_shapes(x.shape[:-1], K.shape[:-2], Kv.shape[:-2])
@@ -119,14 +124,14 @@ def attractor(x: Tensor, xd: Tensor, xdd: Tensor, f_ext: Tensor, stiffness: Tens
                          f"{tuple(Kv.shape[:-2])} do not broadcast") from None
     if K.numel() == 0:
         raise ValueError(f"stiffness is empty: {tuple(K.shape)}")
-    if float((K - K.transpose(-1, -2)).abs().max()) > 1e-8 * float(K.abs().max()):
+    if validating() and float((K - K.transpose(-1, -2)).abs().max()) > 1e-8 * float(K.abs().max()):
         raise ValueError("stiffness K^P must be symmetric")
     L, info = torch.linalg.cholesky_ex(K)
-    if bool((info > 0).any()):
+    if validating() and bool((info > 0).any()):
         raise ValueError("stiffness K^P must be symmetric positive definite to invert it in eq. 3")
     rhs = (Kv @ tensors["xd"].unsqueeze(-1)).squeeze(-1) + tensors["xdd"] - tensors["f_ext"]  # (..., D)
     y = x + torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-    if not bool(torch.isfinite(y.detach()).all()):  # e.g. a K^P near the smallest normal number
+    if validating() and not bool(torch.isfinite(y.detach()).all()):  # e.g. a K^P near the smallest normal number
         raise ValueError(f"the attractor overflows {x.dtype}: (K^P)^-1 (K^V x' + x'' - f^e) is beyond its range")
     return y
 
@@ -149,7 +154,7 @@ def blend_stiffness(h: Tensor, stiffness: Tensor) -> Tensor:
     if h.dim() < 1 or h.shape[-1] != stiffness.shape[-3]:
         raise ValueError(f"h must be (..., K) with K = {stiffness.shape[-3]}; given {tuple(h.shape)}")
     check_finite(h, "h")
-    if bool((h < 0).any()):
+    if validating() and bool((h < 0).any()):
         raise ValueError("h (activations) must be >= 0: a negative weight can make the blended stiffness indefinite")
     try:
         torch.broadcast_shapes(h.shape[:-1], stiffness.shape[:-3])
@@ -199,17 +204,18 @@ def _statistics(x, xd, xdd, f_ext, attractors, responsibilities, damping, normal
     Kv = as_real(damping, "damping", like=x)
     if Kv.shape != (d, d):
         raise ValueError(f"damping must be ({d}, {d}); given {tuple(Kv.shape)}")
-    for name, t in (("attractors", mu), ("responsibilities", g), ("damping", Kv)):
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} contains NaN or inf")
-    if bool((g < 0).any()):
-        raise ValueError("responsibilities must be >= 0")
-    if bool((g.sum(-1) <= 0).any()):
-        raise ValueError("every component needs some positive responsibility")
+    if validating():
+        for name, t in (("attractors", mu), ("responsibilities", g), ("damping", Kv)):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} contains NaN or inf")
+        if bool((g < 0).any()):
+            raise ValueError("responsibilities must be >= 0")
+        if bool((g.sum(-1) <= 0).any()):
+            raise ValueError("every component needs some positive responsibility")
     e = mu - x  # (K, n, D)
     c = xdd + xd @ Kv.T - f  # (n, D)
     me, mc = e.detach().abs().amax((-2, -1)), c.detach().abs().amax()  # (K,), (): inf where they overflow
-    if not bool(torch.isfinite(torch.cat([me, mc[None]])).all()):
+    if validating() and not bool(torch.isfinite(torch.cat([me, mc[None]])).all()):
         raise ValueError(f"mu - x or x'' + K^V x' - f^e overflows {x.dtype}; rescale the data")
     unscale = None
     if normalise:  # exact power-of-two scales, detached: piecewise constant, so gradients are unchanged
@@ -230,17 +236,26 @@ class _ProjectPSD(torch.autograd.Function):
     The derivative of a spectral function is ``U (Gamma o (U^T G U)) U^T`` with the divided
     differences ``Gamma_ij = (f(l_i) - f(l_j)) / (l_i - l_j)``, which tend to ``f'(l_i)`` (here a
     step) when ``l_i = l_j`` (Daleckii-Krein); autograd through ``eigh`` would divide by zero there.
+    Written in the ``setup_context`` form with a generated vmap rule, so ``torch.func.vmap`` /
+    ``grad`` / ``jacrev`` go through it.
     """
 
-    @staticmethod
-    def forward(ctx, S):
-        lam, U = torch.linalg.eigh(S)
-        f = lam.clamp_min(0.0)
-        ctx.save_for_backward(lam, U)
-        return (U * f.unsqueeze(-2)) @ U.transpose(-1, -2)
+    generate_vmap_rule = True  # forward and backward are plain torch ops: torch.func.vmap batches them
 
     @staticmethod
-    def backward(ctx, grad):
+    def forward(S):
+        lam, U = torch.linalg.eigh(S)
+        f = lam.clamp_min(0.0)
+        return (U * f.unsqueeze(-2)) @ U.transpose(-1, -2), lam, U
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):  # the torch.func form: forward without ctx
+        _, lam, U = output
+        ctx.save_for_backward(lam, U)
+        ctx.mark_non_differentiable(lam, U)
+
+    @staticmethod
+    def backward(ctx, grad, _grad_lam=None, _grad_U=None):
         lam, U = ctx.saved_tensors
         f = lam.clamp_min(0.0)
         dl = lam.unsqueeze(-1) - lam.unsqueeze(-2)  # (..., D, D)
@@ -269,7 +284,7 @@ def project_psd(S: Tensor) -> Tensor:
     if S.dim() < 2 or S.shape[-1] != S.shape[-2] or S.shape[-1] < 1:
         raise ValueError(f"S must be square (..., D, D) with D >= 1; given {tuple(S.shape)}")
     check_finite(S, "S")
-    return _ProjectPSD.apply(G.symmetrize(S))
+    return _ProjectPSD.apply(G.symmetrize(S))[0]
 
 
 def _lyapunov_factor(M: Tensor, c: Tensor) -> Tensor:
@@ -300,7 +315,15 @@ def _solve_torch(M: Tensor, Q: Tensor, ridge: float, tol: float, max_iter: int) 
     ``D / t`` is below ``tol`` times the objective's scale) finds the constrained one.  Newton steps
     solve ``D^2 x D^2`` Cholesky systems, so the cost does not depend on how ill-conditioned ``M``
     is (unlike first-order methods).  Returns ``(K (..., D, D), newton_steps (...), converged (...))``.
+
+    With validation off the loops have no data-dependent exit (no host sync: ``torch.func.vmap``
+    works): the closed form is not returned early, the barrier weight takes the rounds that ``tol``
+    needs (``t`` from ``D / excess`` to ``D / (tol excess)``, a hundredfold each), and each round
+    runs :data:`NEWTON_STEPS_UNVALIDATED` Newton steps, masked once a member's decrement is small
+    (the validated loop stops there too, so the result is the same where that many steps suffice); a
+    singular Newton system keeps the member where it is instead of raising.
     """
+    validate = validating()
     d = M.shape[-1]
     Qs = G.symmetrize(Q)
     Ms = G.symmetrize(M)
@@ -315,7 +338,7 @@ def _solve_torch(M: Tensor, Q: Tensor, ridge: float, tol: float, max_iter: int) 
     K0 = _lyapunov_solve(_lyapunov_factor(Ms, c0), 2.0 * Qs)  # unconstrained symmetric minimiser
     done = torch.linalg.eigvalsh(K0.detach()).min(-1).values >= 0  # already PSD: the constrained minimiser
     steps = torch.zeros(M.shape[:-2], dtype=torch.long, device=M.device)
-    if bool(done.all()):
+    if validate and bool(done.all()):
         return K0, steps, torch.ones_like(done)
 
     # quadratic part as a D^2 x D^2 operator: vec(K M + M K + c0 K)
@@ -345,9 +368,14 @@ def _solve_torch(M: Tensor, Q: Tensor, ridge: float, tol: float, max_iter: int) 
         logdet = 2.0 * Lc.diagonal(dim1=-2, dim2=-1).abs().clamp_min(torch.finfo(M.dtype).tiny).log().sum(-1)
         return tc * excess(Kc, K0_, M_, c_) - logdet, info == 0
 
-    for _ in range(max_iter):
-        for _inner in range(100):  # centring by Newton with a vectorised backtracking line search
-            LK = torch.linalg.cholesky(G.symmetrize(K))
+    # without validation: a fixed number of rounds, t_0 100^r until t_end = t_0 / tol (one spare
+    # for rounding); spare rounds and steps change nothing (inactive members do not move)
+    rounds = max_iter if validate else min(max_iter, 2 + math.ceil(math.log(1.0 / tol) / math.log(100.0)))
+    newton = 100 if validate else NEWTON_STEPS_UNVALIDATED
+    for _ in range(rounds):
+        for _inner in range(newton):  # centring by Newton with a vectorised backtracking line search
+            # K stays inside the cone (the line search checks), so the factorisation succeeds
+            LK = torch.linalg.cholesky(G.symmetrize(K)) if validate else torch.linalg.cholesky_ex(G.symmetrize(K))[0]
             Kinv = torch.cholesky_solve(eye.expand(K.shape), LK)  # K^-1 from the Cholesky factor
             dK = K - K0d  # gradient of f through dK: K0 already satisfies the stationarity equation
             grad = t[..., None, None] * (dK @ Ms + Ms @ dK + c0[..., None, None] * dK) - Kinv
@@ -357,17 +385,19 @@ def _solve_torch(M: Tensor, Q: Tensor, ridge: float, tol: float, max_iter: int) 
             # (rank-deficient M); D^-1/2 H D^-1/2 has a unit diagonal and factorises
             dh = H.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(M.dtype).tiny).rsqrt()  # (K, D^2)
             LH, info = torch.linalg.cholesky_ex(dh.unsqueeze(-1) * H * dh.unsqueeze(-2))
-            if bool((info > 0).any()):
+            if validate and bool((info > 0).any()):
                 raise ValueError(f"estimate_stiffness (torch): the barrier method's Newton system is singular in {M.dtype} "
                                  f"for {int((info > 0).sum())} component(s): the data leave a direction unexcited (M is "
                                  f"rank-deficient) where the PSD constraint binds; use a ridge > 0 (e.g. 1e-6)"
                                  + (" or float64" if M.dtype == torch.float32 else ""))
             step = -dh.unsqueeze(-1) * torch.cholesky_solve((dh * grad.reshape(grad.shape[:-2] + (d * d,))).unsqueeze(-1), LH)
             step = step.reshape(K.shape)  # Newton direction (symmetric: H maps symmetric to symmetric)
+            if not validate:  # a singular Newton system (raised above while validating): no step, no NaN
+                step = torch.where((info == 0)[..., None, None], step, torch.zeros_like(step))
             slope = (grad * step).sum((-1, -2))  # (K,) minus the squared Newton decrement
             # the decrement is scale free; centring need only be loose until the last round
             move = active & (-slope > torch.where(t * 100.0 >= t_end, 1e-9, 1e-4))
-            if not bool(move.any()):
+            if validate and not bool(move.any()):
                 break
             cand = K.unsqueeze(-3) + ladder[:, None, None] * step.unsqueeze(-3)  # (K, S, D, D)
             val, inside = phi(cand, t.unsqueeze(-1), K0d.unsqueeze(-3), Ms.unsqueeze(-3), c0.unsqueeze(-1))  # (K, S)
@@ -381,7 +411,7 @@ def _solve_torch(M: Tensor, Q: Tensor, ridge: float, tol: float, max_iter: int) 
             K = G.symmetrize(torch.where(move[..., None, None], K + size[..., None, None] * step, K))
             steps = steps + move.long()
         active = active & (t < t_end)
-        if not bool(active.any()):
+        if validate and not bool(active.any()):
             break
         t = torch.where(active, torch.minimum(100.0 * t, t_end), t)
     return G.symmetrize(torch.where(done[..., None, None], K0, K)), steps, ~active
@@ -484,8 +514,8 @@ def estimate_stiffness(
         attractors: ``(K, n, D)``, each component's GMR attractor mean ``mu^y_{t,i}`` at each sample.
         responsibilities: ``(K, n)``, ``gamma_{t,i} >= 0``.
         damping: ``K^V`` ``(D, D)``.
-        solver: ``"cvxpy"`` (Clarabel, the reference) or ``"torch"`` (closed form / ADMM, batched,
-            differentiable).
+        solver: ``"cvxpy"`` (Clarabel, the reference) or ``"torch"`` (closed form / barrier method,
+            batched, differentiable).
         ridge: optional ``ridge * mean eig(M) * |K|_F^2`` added to the objective (makes the
             solution unique when the data do not excite every direction).
         tol: solver tolerance (relative: the statistics are normalised first, see below); default
@@ -498,6 +528,11 @@ def estimate_stiffness(
     (by powers of two) so that ``mu - x``, ``c`` and the responsibilities are ``O(1)``, and scale the
     stiffness back: the answer does not depend on the data's units (tested at scales 1e-30 to 1e30),
     and every tolerance and regulariser is relative to the data.
+
+    With validation off (``torchprim.set_validate_args(False)``) the value checks and the
+    not-converged warning are skipped, and the torch solver runs without host syncs (a fixed budget
+    of barrier rounds and Newton steps, see :func:`_solve_torch`), so ``torch.func.vmap`` works over
+    components or datasets; the cvxpy solver is a host computation either way.
 
     Returns:
         ``(K, D, D)`` symmetric PSD stiffness matrices.
@@ -518,12 +553,12 @@ def estimate_stiffness(
         tol = 1e-9 if M.dtype == torch.float64 else 1e-5
     if solver == "torch":
         K, iters, converged = _solve_torch(M, Q, ridge, tol, max_iter)
-        if not bool(converged.all()):
+        if validating() and not bool(converged.all()):
             warnings.warn(f"estimate_stiffness: the barrier method did not reach tol = {tol:g} in {max_iter} rounds for "
                           f"{int((~converged).sum())} component(s)", RuntimeWarning, stacklevel=2)
     else:
         K = _solve_cvxpy(M, Q, ridge, tol)
     K = K * unscale.to(K)[:, None, None]  # back to the data's units
-    if not bool(torch.isfinite(K.detach()).all()):
+    if validating() and not bool(torch.isfinite(K.detach()).all()):
         raise ValueError(f"the stiffness overflows {K.dtype} (|c| / |mu - x| is beyond its range); rescale the data")
     return K

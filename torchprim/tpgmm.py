@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from . import gaussian as G
-from ._checks import as_real, check_finite, check_flag, positive_int
+from ._checks import as_real, check_finite, check_flag, positive_int, validating
 from ._state import BatchedState
 from .data.demonstrations import stack_samples
 from .mixture import (
@@ -59,7 +59,8 @@ def check_frames(A: Tensor, b: Tensor, dim: Optional[int] = None) -> Tuple[Tenso
     Raises:
         TypeError: non-numeric, complex or half-precision input.
         ValueError: shape mismatch (also of the batch dims), NaN/inf, or an ``A`` that is singular
-            (condition number above ``1 / (100 eps)`` of the dtype).
+            (condition number above ``1 / (100 eps)`` of the dtype).  The last two are value checks,
+            skipped with validation off (``torchprim.set_validate_args(False)``).
     """
     A = _as_float(A, "A", None)
     b = as_real(b, "b", like=A)
@@ -70,6 +71,8 @@ def check_frames(A: Tensor, b: Tensor, dim: Optional[int] = None) -> Tuple[Tenso
         torch.broadcast_shapes(A.shape[:-3], b.shape[:-2])
     except RuntimeError:
         raise ValueError(f"frame batch dims of A {tuple(A.shape[:-3])} and b {tuple(b.shape[:-2])} do not broadcast") from None
+    if not validating():  # the value checks below (finite, invertible) read the frames on the host
+        return A, b
     if not bool(torch.isfinite(A).all()) or not bool(torch.isfinite(b).all()):
         raise ValueError("frames contain NaN or inf")
     if A.numel() > 0:

@@ -6,11 +6,12 @@ through the differentiable rollout (:meth:`torchprim.DMP.rollout`) and soft-DTW.
 
 * :class:`DMPTuner` -- a ``LightningModule`` around a :class:`~torchprim.DMP` that learns any of
   ``alpha`` (``K``), ``beta`` (``D``), ``tau``, ``alpha_s`` (canonical decay), the basis ``width`` /
-  ``centers`` and the ``weights``.  Constraints by reparameterisation: positive quantities are
-  ``lower + exp(raw)`` (log-scale steps), centres ``sigmoid(raw)`` (phases in (0, 1)); ``critical_damping``
-  ties ``D = 2 sqrt(K)`` (Pastor form) or ``beta = alpha / 4`` (Ijspeert form).  Losses:
-  trajectory MSE or soft-DTW against demonstrations, each rolled out from its own start to its
-  own goal.
+  ``centers`` and the ``weights``.  Constraints by reparameterisation (``torch.nn.utils.parametrize`` on
+  the tuner's copy of the DMP, so the copy is the tuned model and nothing is copied into its buffers):
+  positive quantities are ``lower + exp(raw)`` (log-scale steps), centres ``sigmoid(raw)`` (phases in
+  (0, 1)); ``critical_damping`` ties ``D = 2 sqrt(K)`` (Pastor form) or ``beta = alpha / 4`` (Ijspeert
+  form).  Losses: trajectory MSE or soft-DTW against demonstrations, each rolled out from its own
+  start to its own goal.
 * :class:`PHRIPTauTuner` -- learns the continuation ``tau`` of a pHRIP (a constant, or a model of
   the estimated trajectory length) from paper 004's task loss: condition on a partial force
   observation, continue the DMP, compare with the demonstration's remainder.
@@ -42,7 +43,10 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
+from torch.nn.utils import parametrize
 
+from ._checks import validating
+from ._validation import validate_args
 from .dmp import DMP
 from .dtw import soft_dtw
 from .phrip import PHRIP, TauModel
@@ -83,7 +87,7 @@ def _positive_raw(value: Tensor, lower: float) -> nn.Parameter:
     """Raw parameter of ``lower + exp(raw)``: log-scale steps suit gains, tau and widths, whose
     magnitudes span decades (an optimiser step is then a relative change)."""
     v = torch.as_tensor(value).detach().clone()
-    if bool((v <= lower).any()):
+    if validating() and bool((v <= lower).any()):  # a value check (host sync)
         raise ValueError(f"initial value must be > {lower}; given {v.tolist() if v.numel() < 10 else tuple(v.shape)}")
     return nn.Parameter(torch.log(v - lower))
 
@@ -114,6 +118,68 @@ def _check_common(lr, optimizer):
 # ---------------------------------------------------------------------------------------------- DMP
 
 
+class _Positive(nn.Module):
+    """Parametrisation ``lower + exp(raw)`` (``torch.nn.utils.parametrize``): log-scale steps suit gains,
+    tau and widths, whose magnitudes span decades (an optimiser step is then a relative change)."""
+
+    def __init__(self, lower: float) -> None:
+        super().__init__()
+        self.lower = float(lower)
+
+    def forward(self, raw: Tensor) -> Tensor:
+        return torch.exp(raw) if self.lower == 0.0 else self.lower + torch.exp(raw)
+
+    def right_inverse(self, value: Tensor) -> Tensor:
+        if validating() and bool((value <= self.lower).any()):  # a value check (host sync)
+            raise ValueError(f"initial value must be > {self.lower}; given "
+                             f"{value.tolist() if value.numel() < 10 else tuple(value.shape)}")
+        return torch.log(value - self.lower)
+
+
+class _UnitInterval(nn.Module):
+    """Parametrisation ``sigmoid(raw)``: basis centres (phases) stay in ``(0, 1)``."""
+
+    def forward(self, raw: Tensor) -> Tensor:
+        return torch.sigmoid(raw)
+
+    def right_inverse(self, value: Tensor) -> Tensor:
+        c = value.clamp(1e-6, 1 - 1e-6)
+        return torch.log(c) - torch.log1p(-c)  # logit
+
+
+def _tie(alpha: Tensor, formulation: str) -> Tensor:
+    """The critically damped ``beta`` of a gain ``alpha``: ``D = 2 sqrt(K)`` (Pastor), ``beta_z = alpha_z / 4`` (Ijspeert)."""
+    return 2.0 * torch.sqrt(alpha) if formulation == "pastor" else alpha / 4.0
+
+
+class _CriticalDamping(nn.Module):
+    """Parametrisation of ``beta`` tied to the tuned ``alpha``: it reads ``alpha``'s raw parameter (the
+    same ``nn.Parameter`` as ``alpha``'s parametrisation holds) and ignores its own stored original."""
+
+    def __init__(self, alpha_raw: nn.Parameter, lower: float, formulation: str) -> None:
+        super().__init__()
+        self.alpha_raw, self.lower, self.formulation = alpha_raw, float(lower), formulation
+
+    def forward(self, _original: Tensor) -> Tensor:
+        return _tie(self.lower + torch.exp(self.alpha_raw), self.formulation)
+
+
+def _owner(dmp: DMP, name: str):
+    """``(module, attribute)`` holding a tunable name: the basis for ``width`` / ``centers``."""
+    return (dmp.basis, name) if name in ("width", "centers") else (dmp, name)
+
+
+def _set_tensor(module: nn.Module, name: str, value: Tensor, parameter: bool, requires_grad: bool = False) -> None:
+    """Register ``value`` under ``name`` as a parameter or a buffer, whatever ``name`` is now (public
+    ``nn.Module`` calls only: ``delattr``, ``register_buffer``, parameter assignment)."""
+    if hasattr(module, name):
+        delattr(module, name)
+    if parameter:
+        setattr(module, name, nn.Parameter(value, requires_grad=requires_grad))
+    else:
+        module.register_buffer(name, value)
+
+
 class DMPTuner(L.LightningModule):
     """Learn chosen parameters of a DMP by gradient descent through its rollout.
 
@@ -132,6 +198,14 @@ class DMPTuner(L.LightningModule):
     A batch is demonstrations ``(B, T, D)`` sampled at ``dt``, optionally with their goals
     ``(B, D)`` (``(demos, goals)``); each demonstration is compared with the rollout from its first
     sample to its goal (default its last sample, the usual DMP convention) over ``T`` samples.
+
+    The tuned DMP is ``self.model``: a copy of ``dmp`` whose tuned tensors are constrained by
+    ``torch.nn.utils.parametrize`` (``model.alpha`` is ``min_value + exp(raw)``, the centres
+    ``sigmoid(raw)``, a tied ``beta`` follows ``alpha``; the weights are a plain ``nn.Parameter``), so
+    every optimiser step is a valid DMP and nothing is copied back.  ``self.raw`` names the same raw
+    parameters by tuned name (what the optimiser steps; ``torch.func.functional_call`` on
+    ``raw.<name>`` substitutes them everywhere they are used).  :attr:`dmp` / :meth:`to_dmp` give the
+    current values as a plain :class:`~torchprim.DMP`.
     """
 
     def __init__(self, dmp: DMP, tune: Sequence[str] = ("alpha", "tau"), *, loss: str = "mse",
@@ -152,74 +226,96 @@ class DMPTuner(L.LightningModule):
         if not (dt > 0 and math.isfinite(dt)) or not (soft_dtw_gamma > 0) or not (min_value > 0):
             raise ValueError(f"need dt > 0, soft_dtw_gamma > 0 and min_value > 0; given {dt}, {soft_dtw_gamma}, {min_value}")
         _check_common(lr, optimizer)
+        if tau is not None and not float(tau) > min_value:  # a Python number: checked always
+            raise ValueError(f"initial value must be > {float(min_value)}; given {float(tau)}")
         self.save_hyperparameters(ignore=["dmp"])
-        self.dmp = copy.deepcopy(dmp)
         self.tune_names, self.loss_name, self.gamma = tune, loss, float(soft_dtw_gamma)
         self.critical, self.dt, self.min_value = bool(critical_damping), float(dt), float(min_value)
         self.lr, self.optimizer_name, self.weight_decay = float(lr), optimizer, float(weight_decay)
-        ref = self.dmp.alpha.detach()
-        tau0 = self.dmp.tau.detach() if tau is None else torch.as_tensor(float(tau), dtype=ref.dtype)
-        self.raw = nn.ParameterDict()
-        for name in tune:
-            if name in ("alpha", "beta", "alpha_s"):
-                self.raw[name] = _positive_raw(getattr(self.dmp, name), self.min_value)
-            elif name == "tau":
-                self.raw[name] = _positive_raw(tau0, self.min_value)
-            elif name == "width":
-                self.raw[name] = _positive_raw(self.dmp.basis.width, 0.0)
-            elif name == "centers":
-                c = self.dmp.basis.centers.detach().clamp(1e-6, 1 - 1e-6)
-                self.raw[name] = nn.Parameter(torch.log(c) - torch.log1p(-c))  # logit
-            else:  # weights
-                self.raw[name] = nn.Parameter(self.dmp.weights.detach().clone())
+        ref = dmp.alpha.detach()
+        tau0 = dmp.tau.detach().clone() if tau is None else torch.tensor(float(tau), dtype=ref.dtype, device=ref.device)
+        # a plain copy of the given DMP, kept out of the module tree (no parameters, no state_dict entries):
+        # the template of to_dmp() and of a rebuilt tuner
+        self._plain = [copy.deepcopy(dmp)]
+        self._build(copy.deepcopy(dmp), tau0)
         self.register_buffer("tau0", tau0.clone())
-        # the DMP's own tensors hold the last settled values; the tuned ones enter each rollout through
-        # torch.func.functional_call (no change to the module), so only self.raw is optimised
-        self._grad_flags = {n: p.requires_grad for n, p in self.dmp.named_parameters()}
-        self.dmp.requires_grad_(False)
+
+    def _build(self, model: DMP, tau0: Tensor) -> None:
+        """Make ``model`` (a copy, changed in place) the tuned DMP: the tuned tensors parametrised, their
+        raw parameters in ``self.raw``."""
+        # how the given DMP holds each tensor (parameter or buffer, and its grad flag), restored by to_dmp()
+        self._grad_flags = {n: p.requires_grad for n, p in model.named_parameters()}
+        self._is_parameter = {n: isinstance(getattr(_owner(model, n)[0], n), nn.Parameter)
+                              for n in ("alpha", "beta", "alpha_s", "width", "centers", "weights", "tau")}
+        model.requires_grad_(False)  # only the raw parameters below are optimised
+        _set_tensor(model, "tau", tau0.clone(), parameter=False)  # the rollouts' default tau (parametrised below when tuned)
+        self.raw = nn.ParameterDict()
+        for name in self.tune_names:
+            owner, attr = _owner(model, name)
+            value = getattr(owner, attr).detach().clone()
+            _set_tensor(owner, attr, value, parameter=True, requires_grad=True)  # trainable (a parametrisation's original)
+            if name == "weights":  # unconstrained: the DMP's own weights are the parameter
+                self.raw[name] = getattr(owner, attr)
+                continue
+            lower = 0.0 if name == "width" else self.min_value
+            parametrize.register_parametrization(owner, attr, _UnitInterval() if name == "centers" else _Positive(lower))
+            self.raw[name] = owner.parametrizations[attr].original  # the raw value right_inverse stored
+        if self.critical:
+            with torch.no_grad():
+                tied = _tie(model.alpha, model.formulation).detach().clone()
+            _set_tensor(model, "beta", tied, parameter=self._is_parameter["beta"])
+            if "alpha" in self.tune_names:
+                parametrize.register_parametrization(model, "beta", _CriticalDamping(self.raw["alpha"], self.min_value,
+                                                                                     model.formulation))
+        self.model = model
+
+    # torch.nn.utils.parametrize refuses to pickle a parametrised module (and a deepcopy of one shares its
+    # generated class): a pickle or deepcopy of the tuner holds the raw values, and the parametrised model
+    # is rebuilt from the plain template
+    def __getstate__(self):
+        state = super().__getstate__()
+        state["_modules"] = {k: v for k, v in state["_modules"].items() if k not in ("model", "raw")}
+        state["_raw_values"] = {n: p.detach().clone() for n, p in self.raw.items()}
+        return state
+
+    def __setstate__(self, state) -> None:
+        raw = state.pop("_raw_values")
+        super().__setstate__(state)
+        with validate_args(False):  # the raw values are set next: right_inverse's range check does not apply
+            self._build(copy.deepcopy(self._plain[0]).to(self.tau0), self.tau0.clone())
+        with torch.no_grad():
+            for name, value in raw.items():
+                self.raw[name].copy_(value)
 
     # ------------------------------------------------------------------ constrained values
 
     def values(self) -> Dict[str, Tensor]:
         """The current constrained values (differentiable): every tuned name, plus ``beta`` when tied."""
         out = {}
-        for name, raw in self.raw.items():
-            if name == "centers":
-                out[name] = torch.sigmoid(raw)
-            elif name == "weights":
-                out[name] = raw
-            elif name == "width":
-                out[name] = torch.exp(raw)
-            else:
-                out[name] = self.min_value + torch.exp(raw)
+        for name in self.raw:
+            owner, attr = _owner(self.model, name)
+            out[name] = getattr(owner, attr)
         if self.critical:
-            a = out.get("alpha", self.dmp.alpha)
-            out["beta"] = 2.0 * torch.sqrt(a) if self.dmp.formulation == "pastor" else a / 4.0
+            out["beta"] = self.model.beta
         return out
-
-    def _substitutes(self):
-        """``({dmp tensor name: constrained value}, tau)``: what a rollout uses in place of the DMP's tensors."""
-        v = self.values()
-        subs = {("basis." + n if n in ("width", "centers") else n): t for n, t in v.items() if n != "tau"}
-        return subs, v.get("tau", self.tau0)
 
     # ------------------------------------------------------------------ model
 
     def forward(self, x0: Tensor, goal: Tensor, steps: int) -> Tensor:
         """Rollout positions ``(B, steps, D)`` from ``x0, goal (B, D)`` with the current values."""
-        subs, tau = self._substitutes()
-        x, _, _ = torch.func.functional_call(self.dmp, subs, (x0, goal), dict(tau=tau, steps=steps, dt=self.dt))
+        with parametrize.cached():  # each constrained value computed once per rollout
+            x, _, _ = self.model(x0, goal, steps=steps, dt=self.dt)  # tau: the model's (tuned or tau0)
         return x
 
     def loss(self, demos: Tensor, goals: Optional[Tensor] = None) -> Tensor:
         """Loss of demonstrations ``(B, T, D)`` against rollouts from their starts to ``goals (B, D)``
         (default their last samples)."""
         demos = torch.as_tensor(demos, dtype=self.tau0.dtype, device=self.tau0.device)
-        if demos.dim() != 3 or demos.shape[-1] != self.dmp.n_dof or demos.shape[1] < 2:
-            raise ValueError(f"demos must be (B, T, {self.dmp.n_dof}) with T >= 2; given {tuple(demos.shape)}")
+        if demos.dim() != 3 or demos.shape[-1] != self.model.n_dof or demos.shape[1] < 2:
+            raise ValueError(f"demos must be (B, T, {self.model.n_dof}) with T >= 2; given {tuple(demos.shape)}")
         goals = demos[:, -1] if goals is None else torch.as_tensor(goals, dtype=demos.dtype, device=demos.device)
         if goals.shape != demos[:, -1].shape:
-            raise ValueError(f"goals must be ({demos.shape[0]}, {self.dmp.n_dof}); given {tuple(goals.shape)}")
+            raise ValueError(f"goals must be ({demos.shape[0]}, {self.model.n_dof}); given {tuple(goals.shape)}")
         x = self(demos[:, 0], goals, demos.shape[1])
         if self.loss_name == "mse":
             return ((x - demos) ** 2).sum(-1).mean()
@@ -248,19 +344,6 @@ class DMPTuner(L.LightningModule):
         _check_world(self)
         return _make_optimizer(self.raw.parameters(), self.optimizer_name, self.lr, self.weight_decay)
 
-    def _settle(self) -> Tensor:
-        """Copy the current values into the DMP's own tensors (in place, no grad), so ``tuner.dmp`` is
-        the tuned DMP after each step; returns ``tau``."""
-        with torch.inference_mode(False), torch.no_grad():
-            subs, tau = self._substitutes()
-            named = dict(self.dmp.named_parameters()) | dict(self.dmp.named_buffers())
-            for name, value in subs.items():
-                named[name].copy_(value)
-            return tau
-
-    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
-        self._settle()
-
     def on_train_epoch_end(self) -> None:
         with torch.no_grad():  # once per epoch, after the optimiser steps (L-BFGS evaluates many points)
             for name, v in self.values().items():
@@ -275,13 +358,27 @@ class DMPTuner(L.LightningModule):
             return {k: (float(v) if v.numel() == 1 else v.tolist()) for k, v in self.values().items()}
 
     def to_dmp(self) -> DMP:
-        """A fresh :class:`~torchprim.DMP` with the tuned values (``tau`` as its default)."""
-        tau = self._settle()
-        out = copy.deepcopy(self.dmp)
-        for name, p in out.named_parameters():  # learnable as the DMP the tuner was given
-            p.requires_grad_(self._grad_flags.get(name, False))
-        out.tau = tau.detach().clone()
+        """A fresh, plain :class:`~torchprim.DMP` with the current values (``tau`` as its default):
+        no parametrisations, nothing on the autograd tape, each tensor a parameter or a buffer (with
+        its grad flag) as in the DMP the tuner was given."""
+        with torch.inference_mode(False), torch.no_grad():  # Lightning validates under inference mode
+            current = {name: t.detach().clone() for name, t in self.values().items()}
+            current["tau"] = self.model.tau.detach().clone()
+            # the given DMP's plain copy (never the parametrised model: parametrize would have to be undone on
+            # a deepcopy that shares its generated class), on the tuner's dtype / device, with the current values
+            out = copy.deepcopy(self._plain[0]).to(self.tau0)
+            for name, value in current.items():
+                owner, attr = _owner(out, name)
+                full = "basis." + name if owner is out.basis else name
+                _set_tensor(owner, attr, value, parameter=self._is_parameter[name], requires_grad=self._grad_flags.get(full, False))
+            for name, p in out.named_parameters():  # learnable as the DMP the tuner was given
+                p.requires_grad_(self._grad_flags.get(name, False))
         return out
+
+    @property
+    def dmp(self) -> DMP:
+        """The tuned DMP now, as a plain :class:`~torchprim.DMP` (a snapshot: :meth:`to_dmp`)."""
+        return self.to_dmp()
 
 
 # ---------------------------------------------------------------------------------------------- pHRIP task loss
@@ -471,7 +568,7 @@ class TauLengthTuner(_TupleLossSteps):
 
     def loss(self, gamma: Tensor, tau: Tensor) -> Tensor:
         tau = torch.as_tensor(tau, dtype=torch.float64)
-        if bool((tau <= 0).any()) or not bool(torch.isfinite(tau).all()):
+        if validating() and (bool((tau <= 0).any()) or not bool(torch.isfinite(tau).all())):
             raise ValueError("tau targets must be finite and > 0")
         return ((torch.log(self(gamma)) - torch.log(tau)) ** 2).mean()
 
@@ -501,7 +598,7 @@ class DemoDataModule(L.LightningDataModule):
                  batch_size: int = 8, seed: int = 0) -> None:
         super().__init__()
         demos = torch.as_tensor(demos)
-        if demos.dim() != 3 or not bool(torch.isfinite(demos).all()):
+        if demos.dim() != 3 or (validating() and not bool(torch.isfinite(demos).all())):
             raise ValueError(f"demos must be finite (B, T, D); given {tuple(demos.shape)}")
         if goals is not None:
             goals = torch.as_tensor(goals, dtype=demos.dtype)
@@ -578,7 +675,7 @@ class PairsDataModule(L.LightningDataModule):
             if x.dim() != 2 or f.dim() != 2 or x.shape[0] != f.shape[0] or x.shape[0] < 3:
                 raise ValueError(f"pair {i}: need trajectory (T, n) and forces (T, d) with the same T >= 3; given "
                                  f"{tuple(x.shape)}, {tuple(f.shape)}")
-            if not (bool(torch.isfinite(x).all()) and bool(torch.isfinite(f).all())):
+            if validating() and not (bool(torch.isfinite(x).all()) and bool(torch.isfinite(f).all())):
                 raise ValueError(f"pair {i} contains NaN or inf")
         self.train_idx, self.val_idx = _split(len(a), val_fraction, seed)
         self.a, self.b, self.seed = a, b, int(seed)
@@ -639,8 +736,6 @@ def fit(trainer: L.Trainer, module: L.LightningModule, datamodule: L.LightningDa
     if ckpt:  # early stopping ends after the best epoch: hand back the best parameters, not the last
         state = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
         module.load_state_dict(state)
-    if hasattr(module, "_settle"):
-        module._settle()
     return trainer
 
 
@@ -652,19 +747,23 @@ def save_tuned(path, values: Dict[str, object], **meta) -> Path:
 
 
 def apply_tuned(dmp: DMP, values: Dict[str, object]) -> DMP:
-    """Set tuned values (from :meth:`DMPTuner.tuned` / :func:`load_tuned`) on a DMP, in place;
-    unknown names raise ``ValueError``; returns the DMP."""
+    """Set tuned values (from :meth:`DMPTuner.tuned` / :func:`load_tuned`) on a DMP, in place, through
+    ``load_state_dict`` (a parameter stays the same parameter, a buffer the same buffer); unknown names
+    raise ``ValueError``; returns the DMP."""
     bad = sorted(set(values) - set(TUNABLE))
     if bad:
         raise ValueError(f"unknown tuned names {bad}; valid: {list(TUNABLE)}")
-    with torch.no_grad():
-        for name, v in values.items():
-            t = torch.as_tensor(v, dtype=dmp.alpha.dtype, device=dmp.alpha.device)
-            target = dmp.basis if name in ("width", "centers") else dmp
-            old = getattr(target, name)
-            if t.shape != old.shape:
-                raise ValueError(f"tuned {name} has shape {tuple(t.shape)}; the DMP's is {tuple(old.shape)}")
-            old.copy_(t)  # in place: a parameter stays the same parameter, a buffer the same buffer
+    state = {}
+    for name, v in values.items():
+        owner, attr = _owner(dmp, name)
+        old = getattr(owner, attr)
+        t = torch.as_tensor(v, dtype=old.dtype, device=old.device)
+        if t.shape != old.shape:
+            raise ValueError(f"tuned {name} has shape {tuple(t.shape)}; the DMP's is {tuple(old.shape)}")
+        state["basis." + name if owner is not dmp else name] = t
+    result = dmp.load_state_dict(state, strict=False)
+    if result.unexpected_keys:  # e.g. a parametrised DMP, whose state holds the raw originals instead
+        raise ValueError(f"the DMP holds no plain tensor named {sorted(result.unexpected_keys)}; apply the values to a plain DMP")
     return dmp
 
 

@@ -149,3 +149,21 @@ def test_time_helpers():
     torch.testing.assert_close(x[:, 0], torch.tensor([0.0, 1.0, 4.0, 0.0, 1.0]))
     with pytest.raises(ValueError, match="needs timestamps"):
         stack_samples([torch.ones(3, 2)], None, "time")
+
+
+def test_value_checks_run_only_with_validation_on():
+    """NaN values and unordered stamps are refused with validation on and kept with it off; the
+    structural checks (lengths, channel counts) run either way."""
+    import torchprim as tp
+
+    v = torch.tensor([[0.0], [float("nan")], [2.0]], dtype=D64)
+    t = torch.tensor([0.0, 2.0, 1.0], dtype=D64)
+    with pytest.raises(ValueError, match="NaN/inf values"):
+        Demonstrations(v, [t.sort().values])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        check_times([t], [3])
+    with tp.validate_args(False):
+        d = Demonstrations(v, [t])
+        assert d.times[0].tolist() == [0.0, 2.0, 1.0] and bool(torch.isnan(d.values[0][1, 0]))
+        with pytest.raises(ValueError, match=r"expected \(3,\)"):
+            check_times([t[:2]], [3])

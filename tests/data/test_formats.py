@@ -455,3 +455,22 @@ def test_csv_writer_refuses_names_it_cannot_read_back(tmp_path):
     with pytest.raises(ValueError, match=r"\['Time'\] would be read back as time columns"):
         save(d, tmp_path / "x.csv")
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_value_checks_of_a_file_are_skipped_with_validation_off(tmp_path):
+    """Refusing NaN rows and unordered stamps are value checks: with validation off a file loads as
+    it is (drop_nan still drops, it is asked for); structural errors (ragged rows) still raise."""
+    import torchprim as tp
+
+    unordered = write(tmp_path / "unordered.csv", "t,a\n0,1\n2,2\n1,3\n")
+    gaps = write(tmp_path / "gaps_off.csv", "t,a,b\n0,1,2\n1,nan,3\n2,4,5\n")
+    ragged = write(tmp_path / "ragged_off.csv", "t,a,b\n0,1,2\n1,2\n2,3,4\n")
+    with tp.validate_args(False):
+        assert load(unordered).times[0].tolist() == [0.0, 2.0, 1.0]
+        assert bool(torch.isnan(load(gaps).values[0][1, 0]))
+        with pytest.warns(DroppedRowsWarning, match="dropped 1 rows"):
+            assert load(gaps, drop_nan=True).lengths == [2]
+        with pytest.raises(ValueError, match="cells where the header"):
+            load(ragged)
+    with pytest.raises(ValueError, match="non-monotonic"):
+        load(unordered)

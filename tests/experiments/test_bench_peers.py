@@ -11,6 +11,23 @@ import bench_peers as bp  # imports the peers only inside the benchmarks
 
 pytestmark = pytest.mark.skipif(bool(bp.missing_peers()), reason=f"peer libraries (bench extra) missing: {bp.missing_peers()}")
 
+
+@pytest.fixture
+def one_thread_per_library():
+    """What the benchmark's ``threads: 1`` does inside ``run``, for the bench_* calls made directly
+    here: on a loaded 2-core machine the peers' default OpenBLAS pool contended so badly that
+    movement_primitives' EM took 2 minutes instead of 5 s."""
+    from threadpoolctl import threadpool_limits
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        torch.set_num_threads(before)
+
+
 TINY = bp.Config(repeats=1, dtw_len=40, dtw_pairs=3, gmm_n=60, gmm_scale=2, gmr_queries=50, latency_calls=5,
                  promp_demos=10, promp_scale=2, peer_promp_max_demos=10, n_steps=40, dmp_rollouts=3)
 
@@ -27,7 +44,7 @@ def _valid(rows):
             assert r["peer_ms"] is None or "not the same work" in r["check"]
 
 
-def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn(monkeypatch):
+def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn(monkeypatch, one_thread_per_library):
     rng = np.random.default_rng(0)
     rows = bp.bench_dtw(TINY, rng)
     _valid(rows)
@@ -43,7 +60,7 @@ def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn(monkeypatch):
         bp.bench_dtw(TINY, np.random.default_rng(0))
 
 
-def test_gmr_promp_and_dmp_agree_with_gmr_and_movement_primitives():
+def test_gmr_promp_and_dmp_agree_with_gmr_and_movement_primitives(one_thread_per_library):
     rng = np.random.default_rng(1)
     rows, lat = bp.bench_gmr(TINY, rng)
     _valid(rows)

@@ -26,6 +26,18 @@ from torchprim.sim import (
 Q0 = np.array([0.0, 0.6, 0.0, -1.3, 0.0, 0.9, 0.0])
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """The simulation loops here make thousands of tiny torch calls (IK steps, the observer's
+    contact-force solve).  With torch's two OpenMP / MKL threads on a loaded 2-core machine, a 6 x 6
+    ``cholesky_ex`` took ~20 ms instead of 3 us, which made these tests take minutes; one thread
+    is also what a control loop uses."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("xml,site,n", [(arm7_xml("handle"), "ee", 7), (arm7_xml(None), "flange", 7),
                                         (planar_arm_xml(2), "ee", 2), (planar_arm_xml(3), "ee", 3),
                                         (point_mass_xml(), "ee", 3)])
@@ -354,3 +366,83 @@ def test_scene_parts_options_and_their_errors():
         scene_xml("arm7", n_parts=5, parts_spread=0.0)
     with pytest.raises(ValueError, match="parts_spread >= 0"):
         scene_xml("arm7", n_parts=1, parts_spread=-0.1)
+
+
+@pytest.mark.parametrize("xml", [scene_xml("arm7", end_effector="board", n_parts=3, rng=np.random.default_rng(0)),
+                                 planar_arm_xml(3), point_mass_xml()], ids=["scene", "planar3", "point_mass"])
+def test_gravity_from_the_steps_kinematics_equals_rne(xml):
+    """ControlLoop's g(q) (subtree centre-of-mass Jacobians after mj_step1) is the scratch RNE's."""
+    env = ArmEnv(xml, hand_body=None)
+    rng = np.random.default_rng(2)
+    out = np.zeros(env.nu)
+    gravity = env._gravity_plan(0, out)
+    d = env.data[0]
+    for _ in range(5):
+        d.qpos[: env.nu] = rng.uniform(-1, 1, env.nu)
+        d.qvel[: env.nu] = rng.uniform(-1, 1, env.nu)  # velocities must not leak into g(q)
+        mujoco.mj_step1(env.model, d)
+        gravity()
+        ref = env.gravity()[0]
+        assert np.abs(ref).max() > 0.1
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_control_loop_reproduces_the_step_by_step_loop_and_its_checks():
+    """Same physics as reading the state, computing g(q) by RNE, calling the controller and
+    mj_step: the whole state (arm and parts) agrees to rounding, and several environments evolve
+    like one each."""
+    import torchprim as tp
+    from torchprim.sim import ControlLoop
+
+    xml = scene_xml("arm7", end_effector="board", n_parts=3, rng=np.random.default_rng(0))
+    pd = tp.PD(200.0, 20.0)
+    starts = np.stack([Q0 + 0.05, Q0 - 0.04])
+    seen = []
+
+    def controller(q, qd, g):
+        seen.append(g.clone())
+        return pd(q, qd, torch.as_tensor(Q0), gravity=g)
+
+    ref, new, pair = ArmEnv(xml), ArmEnv(xml), ArmEnv(xml, n_envs=2)
+    ref.reset(starts[0])
+    new.reset(starts[0])
+    pair.reset(starts)
+    loop = ControlLoop(new, controller)
+    moved = 0.0
+    for _ in range(400):
+        g = ref.gravity()
+        tau = pd(torch.as_tensor(ref.q), torch.as_tensor(ref.qd), torch.as_tensor(Q0), gravity=torch.as_tensor(g))
+        ref.data[0].ctrl[:] = tau.numpy()[0]
+        mujoco.mj_step(ref.model, ref.data[0])
+        loop.step()
+        torch.testing.assert_close(seen[-1], torch.as_tensor(g), rtol=0, atol=1e-11)
+        moved = max(moved, float(np.abs(ref.q[0] - starts[0]).max()))
+    assert moved > 0.01 and loop.steps == 400  # the arm moved (towards Q0), not only held
+    np.testing.assert_allclose(new.data[0].qpos, ref.data[0].qpos, rtol=0, atol=1e-10)  # arm and parts
+    np.testing.assert_allclose(new.data[0].qvel, ref.data[0].qvel, rtol=0, atol=1e-8)
+    assert isinstance(loop.q, torch.Tensor) and np.shares_memory(loop.q.numpy(), new.data[0].qpos)  # zero-copy
+    ControlLoop(pair, controller).run(400)
+    np.testing.assert_allclose(pair.data[0].qpos, ref.data[0].qpos, rtol=0, atol=1e-10)
+    solo = ArmEnv(xml)
+    solo.reset(starts[1])
+    ControlLoop(solo, controller).run(400)
+    np.testing.assert_allclose(pair.data[1].qpos, solo.data[0].qpos, rtol=0, atol=1e-10)
+    # bad controllers and arguments
+    with pytest.raises(ValueError, match=r"\(1, 7\) or \(7,\)"):
+        ControlLoop(new, lambda q, qd, g: g[..., :3]).step()
+    with pytest.raises(TypeError, match="must return a tensor"):
+        ControlLoop(new, lambda q, qd, g: g.numpy()).step()
+    nan = ControlLoop(new, lambda q, qd, g: torch.full_like(g, float("nan")))
+    with pytest.raises(ValueError, match="NaN"):
+        nan.step()
+    with tp.validate_args(False):  # the value check (a host read) is skipped: MuJoCo gets the NaN
+        nan.step()
+    assert np.isnan(new.data[0].ctrl).all() and new.data[0].warning[mujoco.mjtWarning.mjWARN_BADCTRL].number == 1
+    with pytest.raises(ValueError, match="steps"):
+        loop.run(-1)
+    with pytest.raises(TypeError, match="ArmEnv"):
+        ControlLoop(new.model, controller)
+    with pytest.raises(TypeError, match="callable"):
+        ControlLoop(new, None)
+    with pytest.raises(ValueError, match="RK4"):
+        ControlLoop(ArmEnv(arm7_xml("handle").replace('integrator="Euler"', 'integrator="RK4"')), controller)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import as_real, check_generator, describe, real_number
+from .._checks import as_real, check_generator, describe, real_number, validating
 
 __all__ = [
     # containers
@@ -79,7 +79,7 @@ def check_times(times, lengths: Sequence[int], *, name: str = "times",
 
     Raises:
         ValueError: wrong count or length, NaN/inf, non-increasing (decreasing or duplicate) stamps,
-            a zero span.  TypeError: non-numeric input.
+            a zero span (the last three only with validation on).  TypeError: non-numeric input.
     """
     b = len(lengths)
     if torch.is_tensor(times) or isinstance(times, np.ndarray):
@@ -99,6 +99,9 @@ def check_times(times, lengths: Sequence[int], *, name: str = "times",
         t = t.to(TIME_DTYPE)
         if t.dim() != 1 or t.shape[0] != n:
             raise ValueError(f"{name} of {where}: expected ({n},) to match its {n} samples; given {tuple(t.shape)}")
+        if not validating():  # the stamps' values (finite, increasing) are value checks
+            out.append(t)
+            continue
         bad = ~torch.isfinite(t)
         if bool(bad.any()):
             raise ValueError(f"{name} of {where}: NaN/inf timestamps at samples {_rows(bad)}")
@@ -189,7 +192,8 @@ class Demonstrations:
     Raises:
         ValueError: an empty demo or one of < 2 samples, a changing channel count, NaN/inf values
             (the rows are named), bad timestamps (see :func:`check_times`), both or neither of
-            ``times`` / ``dt``, duplicate channel names.
+            ``times`` / ``dt``, duplicate channel names.  The NaN/inf and timestamp checks are value
+            checks: they run only with validation on (``torchprim.validate_args``).
     """
 
     def __init__(self, values, times=None, *, dt=None, t0=0.0, channels: Optional[Sequence[str]] = None,
@@ -216,8 +220,8 @@ class Demonstrations:
                 raise ValueError(f"{where} has {v.shape[0]} sample; a demonstration needs >= 2")
             if v.shape[1] != c:
                 raise ValueError(f"{where} has {v.shape[1]} channels where demo 0 has {c}; every demo needs the same channels")
-            bad = ~torch.isfinite(v)
-            if bool(bad.any()):
+            bad = ~torch.isfinite(v) if validating() else None
+            if bad is not None and bool(bad.any()):
                 rows = bad.any(-1)
                 cols = bad.any(0).nonzero().flatten().tolist()
                 names = [channels[k] for k in cols] if channels is not None and len(channels) == c else cols

@@ -55,6 +55,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._checks import validating
 from ..outputs import atomic_write_bytes, atomic_write_text
 from .demonstrations import Demonstrations
 
@@ -154,7 +155,8 @@ def _match_channels(names: Sequence[str], wanted, where: str) -> List[int]:
 
 def _clean(t: np.ndarray, v: np.ndarray, rows: np.ndarray, names: Sequence[str], *, where: str, label: str,
            drop_nan: bool, time_name: Optional[str] = None) -> Tuple[np.ndarray, np.ndarray, List[int]]:
-    """Refuse (or, with ``drop_nan``, drop) non-finite rows, then refuse unordered stamps.
+    """Refuse (or, with ``drop_nan``, drop) non-finite rows, then refuse unordered stamps (refusing
+    either is a value check: with validation off the rows and stamps are kept as they are).
 
     ``t (N,)``, ``v (N, C)``, ``rows (N,)`` the file's line numbers (``label="line"``) or sample
     indices (``label="sample"``) that the messages name.  Returns ``(t, v, dropped)``.
@@ -162,7 +164,7 @@ def _clean(t: np.ndarray, v: np.ndarray, rows: np.ndarray, names: Sequence[str],
     bad_v = ~np.isfinite(v)
     bad = bad_v.any(1) | ~np.isfinite(t)
     dropped: List[int] = []
-    if bad.any():
+    if bad.any() and (drop_nan or validating()):  # dropping is asked for; refusing is a value check
         cols = [names[k] for k in np.flatnonzero(bad_v.any(0))]
         if time_name is not None and not np.isfinite(t).all():
             cols = [time_name] + cols
@@ -180,7 +182,7 @@ def _clean(t: np.ndarray, v: np.ndarray, rows: np.ndarray, names: Sequence[str],
     if t.shape[0] == 1:  # named here by its line / demo id (the container would name only its index)
         raise ValueError(f"{where} has 1 sample ({label} {int(rows[0])}); a demonstration needs >= 2")
     step = np.diff(t)
-    if (step <= 0).any():
+    if validating() and (step <= 0).any():
         k = int(np.flatnonzero(step <= 0)[0])
         kind = "duplicate" if step[k] == 0 else "non-monotonic (decreasing)"
         raise ValueError(

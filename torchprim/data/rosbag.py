@@ -64,6 +64,7 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from .._checks import validating
 from . import signals
 from .demonstrations import Demonstrations
 
@@ -354,18 +355,18 @@ def _finish(s: _Stream, src: str, stamp: str, notes: List[str]) -> None:
         if zero.all():
             s.stamp = "receive"
             notes.append(f"{where}: every header stamp is zero; using the bag's receive times instead")
-        elif zero.any():
+        elif zero.any() and validating():
             raise ValueError(
                 f"{where}: messages {_indices(zero)} have a zero header stamp and the others do not; "
                 "pass stamp='receive' to use the bag's receive times"
             )
     s.ns = header if s.stamp == "header" else receive
-    bad = ~np.isfinite(s.values)
-    if bad.any():
+    bad = ~np.isfinite(s.values) if validating() else None  # value checks: NaN values, unordered stamps
+    if bad is not None and bad.any():
         cols = [s.names[c] for c in np.flatnonzero(bad.any(0))]
         raise ValueError(f"{where}: NaN/inf values in messages {_indices(bad.any(1))}, channels {cols}")
     step = np.diff(s.ns)
-    if (step <= 0).any():
+    if validating() and (step <= 0).any():
         k = int(np.flatnonzero(step <= 0)[0])
         kind = "duplicate" if step[k] == 0 else "decreasing (non-monotonic)"
         t0, t1 = _seconds(s.ns[k:k + 2])

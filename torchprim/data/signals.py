@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import as_real, check_finite, check_flag, describe, positive_int, real_number
+from .._checks import as_real, check_finite, check_flag, describe, positive_int, real_number, validating
 
 __all__ = [
     "derivatives",
@@ -76,7 +76,7 @@ def _times(times, name: str = "times", *, length: Optional[int] = None, of: str 
                          f"given {describe(t)}")
     check_finite(t, name)
     tn = t.detach().cpu().numpy()
-    bad = np.flatnonzero(~(np.diff(tn) > 0))
+    bad = np.flatnonzero(~(np.diff(tn) > 0)) if validating() else np.zeros(0, dtype=np.int64)
     if bad.size:
         i = int(bad[0])
         hint = (" (the times were float32, which resolves a ROS stamp of ~1.7e9 s only to 128 s: "
@@ -332,7 +332,7 @@ def resample(x, times, new_times, *, method: str = "linear", extrapolate: bool =
     tn = tn.detach().cpu().numpy()
     t0 = t[0]
     tr, q = t - t0, tn - t0  # offsets from t[0], in float64
-    if not extrapolate and tn.size:
+    if not extrapolate and tn.size and validating():
         outside = (q < 0) | (q > tr[-1])
         if outside.any():
             raise ValueError(f"new_times must lie in [times[0], times[-1]] = [{float(t[0])!r}, {float(t[-1])!r}] "
@@ -459,7 +459,7 @@ def segment(x, times, *, threshold, low=None, min_duration=0.0, min_gap=0.0, spe
         if st.dim() != 1:
             raise ValueError(f"speed must be (T,); given {describe(st)}")
         check_finite(st, "speed")
-        if bool((st < 0).any()):
+        if validating() and bool((st < 0).any()):
             raise ValueError(f"speed must be >= 0 (a norm); given a minimum of {float(st.min()):g}")
         like, s = st, st.detach().cpu().numpy().astype(np.float64)
         of = "speed"

@@ -1,7 +1,7 @@
 """MuJoCo simulation layer: robot and scene models, a simulated human partner, environments and
 recording (see the submodules; MuJoCo is imported only when a model is built)."""
 
-from .env import ArmEnv, Lock, kinesthetic_teaching, master_slave, scripted_teacher
+from .env import ArmEnv, ControlLoop, Lock, kinesthetic_teaching, master_slave, scripted_teacher
 from .human import HumanPartner, Reach, minimum_jerk
 from .models import (ARM7_JOINTS, ARM7_LIMITS, arm7_xml, ft_wrench, planar_arm_xml, plate_end_effector, point_mass_xml,
                      scene_xml, write_model)
@@ -24,6 +24,7 @@ __all__ = [
     "minimum_jerk",
     # environments and recording
     "ArmEnv",
+    "ControlLoop",
     "Lock",
     "kinesthetic_teaching",
     "master_slave",

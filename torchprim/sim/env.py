@@ -3,21 +3,25 @@
 :class:`ArmEnv` batches ``n_envs`` copies of a model (MuJoCo has no batched step in the wheel; the
 copies share the compiled model), exposes joint state, end-effector pose, Jacobians, gravity and
 the F/T wrench as NumPy arrays ``(n_envs, ...)``, and applies torques (and external forces on a
-body, e.g. the simulated human's hand).  :func:`kinesthetic_teaching` records a demonstration with
-the robot in gravity compensation moved by a :class:`~torchprim.sim.human.HumanPartner`.
+body, e.g. the simulated human's hand).  :class:`ControlLoop` runs a torch controller in the loop
+at the simulation rate with zero-copy state tensors and the gravity term taken from the step's own
+kinematics.  :func:`kinesthetic_teaching` records a demonstration with the robot in gravity
+compensation moved by a :class:`~torchprim.sim.human.HumanPartner`.
 """
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
+import torch
 
+from .._validation import validating
 from .human import HumanPartner, Reach
 from .models import ft_wrench
 from .recording import Recorder
 
-__all__ = ["ArmEnv", "Lock", "kinesthetic_teaching", "master_slave", "scripted_teacher"]
+__all__ = ["ArmEnv", "ControlLoop", "Lock", "kinesthetic_teaching", "master_slave", "scripted_teacher"]
 
 
 class ArmEnv:
@@ -63,10 +67,16 @@ class ArmEnv:
 
     @property
     def q(self) -> np.ndarray:
+        """Joint positions of the actuated joints ``(n_envs, nu)`` (a copy)."""
+        if self.n_envs == 1:  # a copy of the one row: a third of np.stack's cost, the same result
+            return self.data[0].qpos[None, : self.nu].copy()
         return np.stack([d.qpos[: self.nu] for d in self.data])
 
     @property
     def qd(self) -> np.ndarray:
+        """Joint velocities of the actuated joints ``(n_envs, nu)`` (a copy)."""
+        if self.n_envs == 1:
+            return self.data[0].qvel[None, : self.nu].copy()
         return np.stack([d.qvel[: self.nu] for d in self.data])
 
     @property
@@ -98,6 +108,44 @@ class ArmEnv:
             self.mj.mj_rne(self.model, self.scratch, 0, full)
             out[i] = full[: self.nu]
         return out
+
+    def _gravity_plan(self, i: int, out: np.ndarray) -> Callable[[], None]:
+        """A function that writes ``g(q)`` of environment ``i`` into ``out (nu,)`` from the
+        kinematics already in its ``MjData`` (valid right after ``mj_step1`` / ``mj_forward``,
+        stale after ``mj_step``).
+
+        The generalised gravity force is ``g = -sum_b m_b J_b^T a_g`` over the bodies ``b`` (``J_b``:
+        their centre-of-mass Jacobians, ``a_g`` the gravity vector).  Over the kinematic tree under
+        a root body ``r`` that sum is ``m_r J_r^T a_g`` with ``J_r`` the Jacobian of the subtree's
+        centre of mass, which MuJoCo gives in one call.  The same quantity as :meth:`gravity`'s
+        recursive Newton-Euler pass at zero velocity (tested to rounding), without a second
+        kinematics pass on a scratch copy.  Bodies outside the actuated DoFs' trees (free parts on
+        a table) do not depend on those DoFs.
+        """
+        m, mj, d, nu = self.model, self.mj, self.data[i], self.nu
+        roots = sorted({int(m.body_rootid[m.dof_bodyid[j]]) for j in range(nu)})
+        off = bool(int(m.opt.disableflags) & int(mj.mjtDisableBit.mjDSBL_GRAVITY))
+        a_g = np.zeros(3) if off else np.array(m.opt.gravity, dtype=float)
+        jac = np.zeros((3, self.nv))
+        axes = np.flatnonzero(a_g)
+        if len(roots) == 1 and len(axes) <= 1:  # the usual case: one arm, gravity along one axis
+            root, axis = roots[0], int(axes[0]) if len(axes) else 2
+            row, scale = jac[axis, :nu], -float(m.body_subtreemass[root]) * float(a_g[axis])  # (nu,) view
+
+            def gravity() -> None:
+                mj.mj_jacSubtreeCom(m, d, jac, root)  # (3, nv)
+                mj.mju_scl(out, row, scale)
+
+            return gravity
+        weights = [(r, -float(m.body_subtreemass[r]) * a_g) for r in roots]
+
+        def gravity() -> None:
+            out[:] = 0.0
+            for r, w in weights:
+                mj.mj_jacSubtreeCom(m, d, jac, r)
+                out += w @ jac[:, :nu]
+
+        return gravity
 
     def ee_quaternion(self) -> np.ndarray:
         """End-effector orientation as unit quaternions ``(n_envs, 4)`` (w, x, y, z)."""
@@ -158,6 +206,107 @@ class ArmEnv:
             if self.hand >= 0:
                 d.xfrc_applied[self.hand, :3] = hf[i] if hand_force is not None else 0.0
             self.mj.mj_step(self.model, d)
+
+
+class ControlLoop:
+    """A torch controller in the loop at the simulation rate, with as little glue as MuJoCo allows.
+
+    ``controller(q, qd, gravity) -> tau`` gets float64 tensors ``(n_envs, nu)``: the actuated
+    joints' positions and velocities and the gravity torque ``g(q)``, all at the start of the
+    step; ``tau`` (``(n_envs, nu)`` or ``(nu,)``, any float dtype) is applied for the step.
+    Equivalent to ``env.step(controller(q, qd, env.gravity()))`` per step (same model, same
+    integrator; tested to rounding; external forces ``xfrc_applied`` are left as they are), but a
+    step costs one pass of MuJoCo's pipeline and no copies:
+
+    * the step is split at the control: ``mj_step1`` (position- and velocity-dependent stages) and
+      ``mj_step2`` (actuation, acceleration, integration) with ``ctrl`` written in between -- the
+      same computation as ``mj_step`` for the models here (Euler integrator);
+    * ``g(q)`` comes from ``mj_step1``'s own kinematics (subtree centre-of-mass Jacobians, see
+      :meth:`ArmEnv._gravity_plan`) instead of a second kinematics + RNE pass;
+    * with one environment, ``q``, ``qd`` and ``ctrl`` are zero-copy ``torch.from_numpy`` views of
+      the ``MjData`` arrays (with several, they are gathered into preallocated tensors).
+
+    ``q``, ``qd`` and ``gravity`` are overwritten by the next step: a controller that keeps them
+    (a filter's previous sample) must ``clone()`` them, and must not write into them.  With
+    validation on (:func:`torchprim.validate_args`), a non-finite ``tau`` raises a ``ValueError``
+    before it reaches the simulation; with it off that check (a host read) is skipped.  Put the
+    loop in ``torchprim.validate_args(False)`` and ``torch.set_num_threads(1)`` for speed: small
+    tensor operations pay for the intra-op thread pool.
+
+    Args:
+        env: the :class:`ArmEnv` to drive (its actuated joints come first, as in the models here).
+        controller: ``(q, qd, gravity) -> tau``, see above.
+    """
+
+    def __init__(self, env: ArmEnv, controller: Callable) -> None:
+        if not isinstance(env, ArmEnv):
+            raise TypeError(f"env must be an ArmEnv; given a {type(env).__name__}")
+        if not callable(controller):
+            raise TypeError(f"controller must be callable as controller(q, qd, gravity); given a {type(controller).__name__}")
+        integrator = int(env.model.opt.integrator)
+        if integrator == int(env.mj.mjtIntegrator.mjINT_RK4):
+            # MuJoCo's split step integrates RK4 models with Euler (its documented limitation of
+            # mj_step1 / mj_step2): the physics would change, so the split is refused
+            raise ValueError("ControlLoop splits the step at the control (mj_step1 / mj_step2), which MuJoCo "
+                             "supports for the Euler and implicit integrators; this model uses RK4")
+        self.env, self.controller = env, controller
+        n, nu = env.n_envs, env.nu
+        if n == 1:  # views: MjData's arrays stay at one address for the data's lifetime
+            d = env.data[0]
+            self._q_np, self._qd_np, self._ctrl_np = d.qpos[None, :nu], d.qvel[None, :nu], d.ctrl[None, :]
+        else:
+            self._q_np, self._qd_np, self._ctrl_np = np.zeros((n, nu)), np.zeros((n, nu)), np.zeros((n, nu))
+        self._g_np = np.zeros((n, nu))
+        self.q, self.qd = torch.from_numpy(self._q_np), torch.from_numpy(self._qd_np)  # (n_envs, nu)
+        self.gravity, self._ctrl = torch.from_numpy(self._g_np), torch.from_numpy(self._ctrl_np)
+        self._gravity = [env._gravity_plan(i, self._g_np[i]) for i in range(n)]
+        self.steps = 0
+
+    def _apply(self, tau) -> None:
+        """Check the controller's output (structure always, values while validating) into ``ctrl``."""
+        if not torch.is_tensor(tau):
+            raise TypeError(f"the controller must return a tensor (n_envs, nu); it returned a {type(tau).__name__}")
+        if tau.shape != self._ctrl.shape and tau.shape != self._ctrl.shape[1:]:
+            raise ValueError(f"the controller must return {tuple(self._ctrl.shape)} or {tuple(self._ctrl.shape[1:])} "
+                             f"torques; given {tuple(tau.shape)}")
+        if tau.requires_grad:
+            tau = tau.detach()
+        if validating() and not bool(torch.isfinite(tau).all()):
+            raise ValueError("the controller returned NaN or inf torques")
+        self._ctrl.copy_(tau)  # broadcasts (nu,), converts the dtype
+
+    def step(self) -> None:
+        """One control period: state and ``g(q)`` -> controller -> ``ctrl`` -> integrate."""
+        self.run(1)
+
+    def run(self, steps: int) -> None:
+        """``steps`` control periods."""
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+            raise ValueError(f"steps must be an int >= 0; given {steps!r}")
+        env, mj, model = self.env, self.env.mj, self.env.model
+        step1, step2, controller, apply = mj.mj_step1, mj.mj_step2, self.controller, self._apply
+        q, qd, g = self.q, self.qd, self.gravity
+        if env.n_envs == 1:  # the hot loop, nothing to gather
+            d, gravity = env.data[0], self._gravity[0]
+            for _ in range(int(steps)):
+                step1(model, d)
+                gravity()
+                apply(controller(q, qd, g))
+                step2(model, d)
+                self.steps += 1
+            return
+        nu, envs = env.nu, list(zip(env.data, self._gravity, self._q_np, self._qd_np, self._ctrl_np))
+        for _ in range(int(steps)):
+            for d, gravity, q_row, qd_row, _ in envs:
+                step1(model, d)
+                gravity()
+                q_row[:] = d.qpos[:nu]
+                qd_row[:] = d.qvel[:nu]
+            apply(controller(q, qd, g))
+            for d, _, _, _, u_row in envs:
+                d.ctrl[:] = u_row
+                step2(model, d)
+            self.steps += 1
 
 
 class Lock:

@@ -911,3 +911,170 @@ def test_learnable_mixture_fit_state_dict_functional_call_and_override(gen, one_
         g.log_prob(x, mixture=other[:2])
     g.learnable_(False)
     assert not g.learnable and sorted(g.state_dict()) == ["loc", "mixing", "scale_tril"]
+
+
+# ----------------------------------------------------------------------------------------------
+# The NumPy per-step GMR (GMR._numpy_step): the same result as the torch path, which still runs
+# wherever something is differentiated, traced or transformed
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def numpy_spy(monkeypatch):
+    """Records, per GMR call, whether the NumPy step answered (True) or handed over to torch (False)."""
+    import torchprim.mixture as M
+
+    taken, orig = [], M.GMR._numpy_step
+
+    def spy(self, x, s):
+        out = orig(self, x, s)
+        taken.append(out is not None)
+        return out
+
+    monkeypatch.setattr(M.GMR, "_numpy_step", spy)
+    return taken
+
+
+def _torch_path(fn, *args):
+    import torchprim.mixture as M
+
+    M._NUMPY_STEP = False
+    try:
+        return fn(*args)
+    finally:
+        M._NUMPY_STEP = True
+
+
+@pytest.mark.parametrize("dtype, rtol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("in_dims, out_dims", [([0], [1, 2, 3]), ([0, 2], [1, 3])])
+def test_numpy_gmr_step_equals_torch_path(gen, one_thread, numpy_spy, dtype, rtol, in_dims, out_dims):
+    g, stiff = gmr_model(gen)
+    g, stiff = g.to(dtype), stiff.to(dtype)
+    reg = g.regressor(in_dims, out_dims, stiffness=stiff)
+    i = len(in_dims)
+    queries = [torch.randn(1, i, generator=gen, dtype=D64).mul(3).to(dtype) for _ in range(3)]  # one query, no batch dims
+    queries.append(torch.randn(4, i, generator=gen, dtype=D64).mul(3).to(dtype))  # Q = 4
+    queries.append(g.means[:1, in_dims].clone())  # at a component's centre
+    for validate in (True, False):
+        with tp.validate_args(validate):
+            for q in queries:
+                calls = [(reg.regress_with_stiffness, (q,)), (reg.regress_with_stiffness, (q, 0.5 * stiff)), (reg, (q,))]
+                for fn, args in calls:
+                    numpy_spy.clear()
+                    fast = fn(*args)
+                    assert numpy_spy == [True]
+                    ref = _torch_path(fn, *args)
+                    assert numpy_spy == [True, False]
+                    assert len(fast) == len(ref)
+                    for a, b in zip(fast, ref):
+                        assert isinstance(a, torch.Tensor) and a.dtype == dtype and a.shape == b.shape
+                        torch.testing.assert_close(a, b, rtol=rtol, atol=rtol * float(b.abs().max()))
+                    assert bool((fast[1] == fast[1].mT).all())  # symmetric, as the torch path
+            with torch.inference_mode():  # the control-loop setting
+                numpy_spy.clear()
+                out = reg.regress_with_stiffness(queries[0])
+                assert numpy_spy == [True]
+                torch.testing.assert_close(out[2], _torch_path(reg.regress_with_stiffness, queries[0])[2], rtol=rtol, atol=0.0)
+    # batched queries (..., Q, I) and a mixture batch take the torch path
+    numpy_spy.clear()
+    reg.regress_with_stiffness(queries[3].reshape(2, 2, i))
+    assert numpy_spy == [False]
+
+
+def test_numpy_gmr_step_hands_over_under_autograd_compile_vmap(gen, one_thread, numpy_spy):
+    g, stiff = gmr_model(gen)
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    q = torch.tensor([[0.7]], dtype=D64)
+    ref = _torch_path(reg.regress_with_stiffness, q)
+    with tp.validate_args(False):
+        # autograd on the query: the torch path, and the gradient flows
+        z = q.clone().requires_grad_(True)
+        numpy_spy.clear()
+        m, C, K = reg.regress_with_stiffness(z)
+        assert numpy_spy == [False] and K.grad_fn is not None
+        (m.sum() + K.sum()).backward()
+        assert z.grad is not None and bool(torch.isfinite(z.grad).all()) and float(z.grad.abs().sum()) > 0
+        for a, b in zip((m, C, K), ref):
+            torch.testing.assert_close(a.detach(), b)
+        # stiffness that requires grad, given per call
+        s = stiff.clone().requires_grad_(True)
+        numpy_spy.clear()
+        K = reg.regress_with_stiffness(q, s)[2]
+        assert numpy_spy == [False]
+        K.sum().backward()
+        torch.testing.assert_close(s.grad, reg.conditional_mixture(q)[0][0][:, None, None].expand(4, 3, 3))  # dK/dK_i = h_i
+        # a mixture whose parameters require grad: the torch path while grad is on, NumPy under no_grad
+        w = g.mixing_weights.clone().requires_grad_(True)
+        gl = GaussianMixture.from_parameters(w, g.means, g.covariances).regressor([0], [1, 2, 3], stiffness=stiff)
+        numpy_spy.clear()
+        out = gl.regress_with_stiffness(q)
+        assert numpy_spy == [False] and out[0].grad_fn is not None
+        out[0].sum().backward()
+        assert w.grad is not None and float(w.grad.abs().sum()) > 0
+        with torch.no_grad():
+            numpy_spy.clear()
+            out2 = gl.regress_with_stiffness(q)
+            assert numpy_spy == [True]
+        for a, b in zip(out2, out):
+            torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-12)
+        # forward-mode AD: the torch path keeps the tangent
+        import warnings
+
+        import torch.autograd.forward_ad as fwAD
+
+        with warnings.catch_warnings(), fwAD.dual_level():
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch's own torch.jit.script deprecation
+            numpy_spy.clear()
+            mt = fwAD.unpack_dual(reg(fwAD.make_dual(q, torch.ones_like(q)))[0]).tangent
+            assert numpy_spy == [False]
+        torch.testing.assert_close(mt, torch.func.jacrev(lambda z: reg(z)[0])(q).reshape(1, 3))
+        # torch.func: vmap, grad
+        numpy_spy.clear()
+        qs = torch.randn(5, 1, generator=gen, dtype=D64) * 3
+        vm = torch.func.vmap(lambda z: reg.regress_with_stiffness(z[None]))(qs)
+        assert not any(numpy_spy)
+        for a, b in zip(vm, _torch_path(reg.regress_with_stiffness, qs)):
+            torch.testing.assert_close(a[:, 0], b)
+        numpy_spy.clear()
+        gm = torch.func.grad(lambda z: reg.regress_with_stiffness(z)[0].sum())(q)
+        assert not any(numpy_spy)
+        torch.testing.assert_close(gm, torch.autograd.grad(reg.regress_with_stiffness(q.requires_grad_())[0].sum(), q)[0])
+
+
+@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+def test_numpy_gmr_step_hands_over_under_compile(gen, fresh_dynamo, one_thread, numpy_spy):
+    g, stiff = gmr_model(gen)
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    q = torch.tensor([[0.4]], dtype=D64)
+    with tp.validate_args(False):
+        step = torch.compile(lambda z: reg.regress_with_stiffness(z), fullgraph=True, backend="eager")
+        numpy_spy.clear()
+        out = step(q)
+        assert numpy_spy and not any(numpy_spy)  # traced: the torch path
+        for a, b in zip(out, _torch_path(reg.regress_with_stiffness, q)):
+            torch.testing.assert_close(a, b)
+
+
+def test_numpy_gmr_step_far_queries_as_torch_path(gen, one_thread, numpy_spy):
+    g, stiff = gmr_model(gen)
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    far = torch.tensor([[1e200]], dtype=D64)
+    with tp.validate_args(True):  # the far-query evaluation: finite responsibilities
+        out = reg.regress_with_stiffness(far)
+        assert numpy_spy[-1] is False and bool(torch.isfinite(out[2]).all())
+    with tp.validate_args(False):  # every logit overflows: NaN, without NumPy's warnings (they are errors here)
+        numpy_spy.clear()
+        out = reg.regress_with_stiffness(far)
+        assert numpy_spy == [False] and bool(torch.isnan(out[2]).all())
+        bad = torch.tensor([[float("nan")]], dtype=D64)
+        assert bool(torch.isnan(reg(bad)[0]).all())
+        # far from every component but no overflow (responsibilities near one-hot): still NumPy, the same result
+        for q in (torch.tensor([[300.0]], dtype=D64), torch.tensor([[-1e5], [0.3], [2e3]], dtype=D64)):
+            numpy_spy.clear()
+            out = reg.regress_with_stiffness(q)
+            assert numpy_spy == [True]
+            for a, b in zip(out, _torch_path(reg.regress_with_stiffness, q)):
+                torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+        numpy_spy.clear()
+        reg(torch.tensor([[0.3], [1e200]], dtype=D64))  # one far query among several: the torch path
+        assert numpy_spy == [False]

@@ -33,6 +33,7 @@ import numbers
 import warnings
 from typing import Callable, Dict, NamedTuple, Optional, Sequence, Tuple, Union
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
@@ -1251,6 +1252,7 @@ class GMR:
             self._S = -0.5 * torch.eye(k, dtype=dtype, device=device).repeat_interleave(i, dim=0)
         self._stiffness = None if stiffness is None else self._check_stiffness(stiffness)
         self._stiffness_dim = None if stiffness is None else int(math.isqrt(self._stiffness.shape[-1]))
+        self._np = None  # NumPy views of the per-step matrices, made by the first _numpy_step (False: none)
 
     # ------------------------------------------------------------------ checks
 
@@ -1342,6 +1344,115 @@ class GMR:
         cov = (h @ self._cov).unflatten(-1, (o, o)) + (d * hc).mT @ d  # (..., Q, O, O)
         return m.squeeze(-2), 0.5 * (cov + cov.mT)
 
+    def _numpy_arrays(self):
+        """NumPy views of the per-step matrices (and a few fused copies), or ``False`` where they
+        cannot be had (an accelerator, a batch of mixtures, the batched-solve form, tensors of a
+        functorch transform).  The second item says whether any of them requires grad (then the
+        torch path runs wherever grad is enabled)."""
+        if self._np is None:
+            self._np = False
+            if self._block and self._plain and self._device.type == "cpu":
+                parts = (self._neg_mu, self._E, self._W, self._mo, self._B, self._bias, self._S, self._cov)
+                try:  # detach(): the arrays are only read where nothing requires grad (see _numpy_step)
+                    neg_mu, E, W, mo, B, bias, S, cov = (t.detach().numpy() for t in parts)
+                except RuntimeError:  # tensors inside torch.func transforms have no storage
+                    return self._np
+                ki = W.shape[0]
+                # one query: [W | B] in one product, + [0 | mu_O] (adding zeros is exact), and
+                # h @ [Sigma_O | K^P] in one product for the stored stiffness
+                WB = np.concatenate([W, B], 1)  # (K*I, K*I + K*O)
+                pad = np.concatenate([np.zeros(ki, W.dtype), mo[0]])  # (K*I + K*O,)
+                st = None if self._stiffness is None else self._stiffness.detach().numpy()
+                CS = cov if st is None or st.ndim != 2 else np.concatenate([cov, st], 1)  # (K, O*O [+ D*D])
+                # queries with |x| < lim cannot overflow (|x - mu_k| <= |x| + max |mu|, times the
+                # products' norms, stays below sqrt(max) / 1e3, whose squares are finite); farther
+                # ones (and NaN) take the torch path, as before (_far while validating, NaN where it overflows)
+                norm = max(1.0, float(np.abs(W).sum(0).max()), float(np.abs(B).sum(0).max()))
+                lim = math.sqrt(float(np.finfo(W.dtype).max)) * 1e-3 / (ki * norm) - float(np.abs(neg_mu).max())
+                self._np = ((neg_mu, E, W, mo, B, bias, S, cov, WB, pad, CS, st, lim),
+                            any(t.requires_grad for t in parts) or (self._stiffness is not None and
+                                                                     self._stiffness.requires_grad))
+        return self._np
+
+    def _numpy_step(self, x: Tensor, s: Optional[Tensor]):
+        """The per-step call (:meth:`__call__`; :meth:`regress_with_stiffness` with flattened
+        stiffness ``s (K, D*D)``) in NumPy, or ``None`` where it does not apply.
+
+        At one query the torch path is ~20 small ops, each dominated by dispatch (3-5 µs); NumPy's
+        per-op overhead is a fraction of that (the same idea as ``ModelFreeController._numpy_step``).
+        The same law in the same order (the centred moment match, paper 003 eq. 17): the result
+        agrees with the torch path to a few ulps (BLAS kernels differ), not bitwise.  It applies to
+        one mixture on the CPU in the block form, ``(Q, I)`` queries of the mixture's dtype, and
+        only where nothing is differentiated or traced: autograd (a query, stiffness or mixture
+        tensor that requires grad), forward-mode AD, ``torch.func`` transforms and ``torch.compile``
+        all take the torch path.  ``x`` is checked already (:meth:`_check_x`).
+        """
+        if not _NUMPY_STEP or torch.compiler.is_compiling():
+            return None
+        if x.dim() != 2 or x.dtype != self._dtype or not x.is_cpu:
+            return None
+        arrays = self._np if self._np is not None else self._numpy_arrays()
+        if arrays is False:
+            return None
+        (neg_mu, E, W, mo, B, bias, S, cov, WB, pad, CS, st, lim), params_grad = arrays
+        if torch.is_grad_enabled() and (params_grad or x.requires_grad or (s is not None and s.requires_grad)):
+            return None
+        if getattr(torch.autograd.forward_ad, "_current_level", 0) != -1:  # inside a dual level: keep the tangents
+            return None
+        stored = s is not None and s is self._stiffness
+        if s is not None and (s.dim() != 2 or s.dtype != self._dtype or not s.is_cpu):
+            return None
+        try:  # tensors inside torch.func transforms have no storage: the torch path
+            xn = x.detach().numpy() if x.requires_grad else x.numpy()
+            sn = None if s is None else st if stored else (s.detach().numpy() if s.requires_grad else s.numpy())
+        except RuntimeError:
+            return None
+        q, k, i, o = xn.shape[0], self.n_components, self.n_in, self.n_out
+        if not (-lim < float(xn[0, 0]) < lim if q == 1 and i == 1 else np.abs(xn).max() < lim):
+            return None  # far (or NaN) queries: the torch path (see _numpy_arrays)
+        if q == 1:  # the control step: 1-D products
+            xr = xn[0]
+            diff = neg_mu[0] + xr if i == 1 else xr @ E + neg_mu[0]  # (K*I,) x - mu_k, stacked
+            r = diff @ WB + pad  # (K*I + K*O,): L_k^-1 (x - mu_k) and mu_O,k + gain_k^T L_k^-1 (x - mu_k)
+            white, mean = r[: k * i], r[k * i:].reshape(k, o)  # paper 003 eq. 14
+            ww = white * white
+            logits = bias[0] + (-0.5) * ww if i == 1 else bias[0] + ww @ S  # (K,)  paper 003 eq. 16
+            top = float(logits.max())
+            # every logit -inf or NaN (the torch path gives NaN) or, while validating, any
+            # not finite (the far-query evaluation of _posterior): the torch path
+            if not math.isfinite(top) or (validating() and not np.isfinite(logits).all()):
+                return None
+            e = np.exp(logits - top)  # softmax, as torch.softmax
+            h = e / e.sum()  # (K,)
+            m = h @ mean  # (O,)
+            d = mean - m  # (K, O) centred: no cancellation of large means
+            hc = h @ CS if stored and CS is not cov else h @ cov  # sum_k h_k Sigma_k [, sum_k h_k K^P_k]
+            c = hc[: o * o].reshape(o, o) + (d.T * h) @ d
+            out = (torch.from_numpy(m.reshape(1, o)), torch.from_numpy(((c + c.T) * 0.5).reshape(1, o, o)))
+            if sn is None:
+                return out
+            blend = hc[o * o:] if stored and CS is not cov else h @ sn
+        else:
+            diff = xn @ E + neg_mu  # (Q, K*I)
+            white = diff @ W  # (Q, K*I)
+            mean = (diff @ B + mo).reshape(q, k, o)  # (Q, K, O)
+            logits = bias + (-0.5) * (white * white) if i == 1 else bias + (white * white) @ S  # (Q, K)
+            top = logits.max(-1, keepdims=True)
+            if not np.isfinite(top).all() or (validating() and not np.isfinite(logits).all()):
+                return None
+            e = np.exp(logits - top)
+            h = e / e.sum(-1, keepdims=True)  # (Q, K)
+            hr = h[:, None, :]  # (Q, 1, K)
+            m = hr @ mean  # (Q, 1, O)
+            d = mean - m  # (Q, K, O)
+            c = (h @ cov).reshape(q, o, o) + (d.transpose(0, 2, 1) * hr) @ d  # (Q, O, O)
+            out = (torch.from_numpy(m.reshape(q, o)), torch.from_numpy((c + c.transpose(0, 2, 1)) * 0.5))
+            if sn is None:
+                return out
+            blend = h @ sn  # (Q, D*D)
+        kd = self._stiffness_dim if stored else math.isqrt(sn.shape[-1])
+        return out + (torch.from_numpy(blend.reshape(q, kd, kd)),)
+
     def conditional_mixture(self, x_in: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         """``(h (..., Q, K), means (..., Q, K, O), covariances (..., K, O, O))`` for ``x_in (..., Q, I)``."""
         h, mean = self._posterior(self._check_x(x_in))
@@ -1349,7 +1460,11 @@ class GMR:
 
     def __call__(self, x_in: Tensor) -> Tuple[Tensor, Tensor]:
         """Conditional mean ``(..., Q, O)`` and covariance ``(..., Q, O, O)`` (paper 003 eq. 17)."""
-        return self._moments(*self._posterior(self._check_x(x_in)))
+        x = self._check_x(x_in)
+        fast = self._numpy_step(x, None)
+        if fast is not None:
+            return fast
+        return self._moments(*self._posterior(x))
 
     def regress_with_stiffness(self, x_in: Tensor, stiffness: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
         """One control step of paper 003: GMR and the blended stiffness from the same responsibilities.
@@ -1372,11 +1487,19 @@ class GMR:
         if s is None:
             raise ValueError("regress_with_stiffness needs per-component stiffness: give stiffness= here or to "
                              "GaussianMixture.regressor(in_dims, out_dims, stiffness=...)")
-        h, mean = self._posterior(self._check_x(x_in))
+        x = self._check_x(x_in)
+        fast = self._numpy_step(x, s)
+        if fast is not None:
+            return fast
+        h, mean = self._posterior(x)
         mean, cov = self._moments(h, mean)
         d = self._stiffness_dim if stiffness is None else int(math.isqrt(s.shape[-1]))
         blend = torch.mm(h, s) if h.dim() == 2 and s.dim() == 2 else h @ s  # (..., Q, D*D)  sum_i h_i K^P_i
         return mean, cov, blend.view(blend.shape[:-1] + (d, d))
+
+
+# one GMR step on the CPU runs in NumPy (GMR._numpy_step); tests switch it off to compare with the torch path
+_NUMPY_STEP = True
 
 
 # ----------------------------------------------------------------------------------------------

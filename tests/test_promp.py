@@ -552,3 +552,99 @@ def test_condition_and_readouts_compile_fullgraph(fitted, gen, no_validation, dy
     got = torch.compile(step, fullgraph=True, backend="eager")(y)
     for a, b in zip(got, step(y)):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------- the NumPy per-step path
+
+
+@pytest.fixture
+def torch_step_only(monkeypatch):
+    """Calls inside ``with torch_step_only():`` take the torch path (``promp._NUMPY_STEP`` off)."""
+    import contextlib
+
+    import torchprim.promp as promp_mod
+
+    @contextlib.contextmanager
+    def off():
+        monkeypatch.setattr(promp_mod, "_NUMPY_STEP", False)
+        try:
+            yield
+        finally:
+            monkeypatch.setattr(promp_mod, "_NUMPY_STEP", True)
+
+    return off
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("dofs, t_obs", [(None, 1), ([0, 2], 1), ([1], 1), (None, 2), ([2, 0], 3)])
+@pytest.mark.parametrize("validate", [False, True])
+def test_conditioner_numpy_step_equals_torch_path(gen, torch_step_only, dtype, dofs, t_obs, validate):
+    """The NumPy step (one prior, one observation set, CPU, nothing differentiated) gives the torch
+    path's posterior, with and without the covariance, and returns tensors of the prior's dtype."""
+    Y, *_ = make_demos(gen, n_demos=40, T=50, D=3, N=6)
+    p = tp.ProMP(3, 6, dtype=dtype).fit(Y.to(dtype))
+    # float32: a larger noise keeps the innovation well conditioned (its rounding is what differs)
+    cond = p.conditioner(dofs, noise=1e-4 if dtype == torch.float64 else 1e-1)
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)
+    for _ in range(3):
+        z = torch.rand(t_obs, generator=gen, dtype=D64).to(dtype)
+        y = torch.randn(t_obs, cond.n_channels, generator=gen, dtype=D64).to(dtype)
+        with tp.validate_args(validate):
+            assert cond._numpy_step(z, y, True) is not None  # the NumPy step applies here
+            mean, cov = cond(z, y)
+            mean_only, none = cond(z, y, covariance=False)
+            with torch_step_only():
+                ref_mean, ref_cov = cond(z, y)
+                ref_mean_only, _ = cond(z, y, covariance=False)
+        assert none is None and mean.dtype == cov.dtype == mean_only.dtype == dtype
+        assert mean.shape == (18,) and cov.shape == (18, 18) and cov.is_contiguous()
+        torch.testing.assert_close(mean, ref_mean, **tol)
+        torch.testing.assert_close(cov, ref_cov, **tol)
+        torch.testing.assert_close(mean_only, ref_mean_only, **tol)
+        torch.testing.assert_close(mean_only, mean, **tol)
+    if validate:  # the value checks run before the dispatch
+        with pytest.raises(ValueError, match="y_obs contains NaN"):
+            cond(z, torch.full_like(y, float("nan")))
+
+
+def test_conditioner_numpy_step_yields_to_autograd_vmap_and_compile(fitted, gen, torch_step_only, no_validation):
+    """Where something is differentiated or traced the torch path runs: gradients flow through
+    ``y_obs`` and the prior, ``vmap`` / ``jacrev`` / ``torch.compile`` give the eager results."""
+    p, *_ = fitted
+    cond = p.conditioner(noise=1e-3)
+    z = torch.tensor([0.4], dtype=D64)
+    y = torch.randn(1, 2, generator=gen, dtype=D64, requires_grad=True)
+    assert cond._numpy_step(z, y, True) is None  # y requires grad
+    mean, cov = cond(z, y)
+    (g,) = torch.autograd.grad(mean.square().sum(), y)
+    with torch_step_only():
+        y2 = y.detach().requires_grad_(True)
+        (g_ref,) = torch.autograd.grad(cond(z, y2)[0].square().sum(), y2)
+    torch.testing.assert_close(g, g_ref, rtol=1e-12, atol=1e-13)
+    assert g.abs().sum() > 0
+    # a prior that requires grad: the NumPy step never applies, the gradient reaches the prior's mean
+    mu = p.mean.detach().clone().requires_grad_(True)
+    learn = tp.ProMP.from_gaussian(mu, p.covariance.detach(), 2, 8).conditioner(noise=1e-3)
+    assert learn._numpy_step(z, y.detach(), True) is None
+    (gm,) = torch.autograd.grad(learn(z, y.detach())[0].sum(), mu)
+    assert torch.isfinite(gm).all() and gm.abs().sum() > 0
+    # torch.func: vmap over observation sets and jacrev against the batched call / autograd
+    yb = torch.randn(4, 1, 2, generator=gen, dtype=D64)
+    vm = torch.func.vmap(lambda yy: cond(z, yy)[0])(yb)
+    with torch_step_only():
+        ref = torch.stack([cond(z, yy)[0] for yy in yb])
+    torch.testing.assert_close(vm, ref, rtol=1e-12, atol=1e-13)
+    yd = y.detach()
+    jac = torch.func.jacrev(lambda yy: cond(z, yy, covariance=False)[0])(yd)
+    jac_ref = torch.autograd.functional.jacobian(lambda yy: cond(z, yy, covariance=False)[0], yd)
+    torch.testing.assert_close(jac, jac_ref, rtol=1e-12, atol=1e-13)
+    assert jac.abs().sum() > 0
+    if torch._dynamo.is_dynamo_supported():
+        torch._dynamo.reset()
+        try:
+            got = torch.compile(lambda a, b: cond(a, b), fullgraph=True, backend="eager")(z, yd)
+        finally:
+            torch._dynamo.reset()
+        want = cond(z, yd)  # the NumPy step, eager
+        torch.testing.assert_close(got[0], want[0], rtol=1e-12, atol=1e-13)
+        torch.testing.assert_close(got[1], want[1], rtol=1e-12, atol=1e-13)

@@ -20,6 +20,7 @@ import math
 import numbers
 from typing import List, Optional, Sequence, Tuple, Union
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
@@ -736,6 +737,7 @@ class ViaPointConditioner:
             self._centers = b.centers.to(self._dtype)  # (N,)
             self._neg_half_inv_width = -0.5 / b.width.to(self._dtype)  # () or (N,)
             self._normalized = b.normalized
+        self._np = None  # NumPy views of the fixed factors for the CPU step (_numpy_step), built on first use
 
     def __call__(self, z_obs: Tensor, y_obs: Tensor, *, phase_speed: float = 1.0,
                  covariance: bool = True) -> Tuple[Tensor, Optional[Tensor]]:
@@ -753,6 +755,8 @@ class ViaPointConditioner:
             ``mean`` / ``covariance``; differentiable w.r.t. ``y_obs`` and the prior.  With validation off
             (``torchprim.set_validate_args(False)``) the NaN checks and the jitter retry are skipped: no
             host synchronisation, so the call runs under ``torch.compile(fullgraph=True)`` and ``vmap``.
+            One observation set on the CPU with nothing differentiated or traced runs in NumPy
+            (``_numpy_step``, the control-loop case; same result to a few ulps).
         """
         z, y = z_obs, y_obs
         # inputs that already match (the control-loop case) skip the conversion plumbing
@@ -776,6 +780,10 @@ class ViaPointConditioner:
                 raise ValueError("phase z contains NaN or inf")
             if not bool(torch.isfinite(y).all()):
                 raise ValueError("y_obs contains NaN or inf")
+        if _NUMPY_STEP:
+            out = self._numpy_step(z, y, covariance)
+            if out is not None:
+                return out
         T, N, K = z.shape[0], self.n_basis, self.d.shape[0]
         m, n = T * K, self.n_dof * N
         W = (self.n_dof + 1) * N
@@ -807,6 +815,94 @@ class ViaPointConditioner:
             return torch.addmv(self.mean, A.T, X[:, 0], alpha=-1.0), None  # mu + A^T L^-1 e  (n,)
         out = torch.addmm(self._mu_sigma, X.T, A, alpha=-1.0)  # [mu^T; 0; Sigma] - X^T A  (W, n)
         return out[0], out[N:]  # mean (n,), cov Sigma - A^T A (n, n): both contiguous
+
+    def _numpy_arrays(self):
+        """NumPy views (no copies) of the fixed factors, or ``False`` where the NumPy step cannot apply
+        (not on the CPU, or the prior requires grad: the torch path keeps the graph)."""
+        fixed = (self._r_full, self._mu_sigma, self._noise1, self._centers, self._neg_half_inv_width, self.noise)
+        if self._device.type != "cpu" or any(t.requires_grad for t in fixed) or \
+                self._dtype not in (torch.float32, torch.float64):
+            return False
+        r_full, mu_sigma, noise1, centers, nhiw, noise = (t.detach().numpy() for t in fixed)
+        _lapack(r_full.dtype)  # look the LAPACK / BLAS routines up now, not in the first control step
+        return (r_full, mu_sigma, noise1, centers, nhiw, noise, self.d.detach().cpu().numpy(),
+                self._obs_cols.detach().cpu().numpy())
+
+    def _numpy_step(self, z: Tensor, y: Tensor, covariance: bool) -> Optional[Tuple[Tensor, Optional[Tensor]]]:
+        """:meth:`_call_fast` in NumPy / LAPACK on the CPU, or ``None`` where it does not apply.
+
+        A 1 kHz loop conditions once per period on one via-point, and there torch's dispatch (a few
+        microseconds per operation, ~20 of them) costs far more than the arithmetic on ``m x m``
+        innovations; NumPy's per-operation overhead is a fraction of it (as in
+        ``ModelFreeController._numpy_step``).  Same operations up to rounding (BLAS kernels differ):
+        agrees with the torch path to a few ulps, not bitwise.  Applies only where nothing is
+        differentiated or traced: autograd (an input or the prior that requires grad), forward-mode AD,
+        ``torch.func`` transforms and ``torch.compile`` all take the torch path; so does a failed
+        Cholesky factorisation (the torch path owns the jitter retry and its errors).
+        """
+        if torch.compiler.is_compiling():
+            return None
+        np_ = self._np
+        if np_ is None:
+            np_ = self._np = self._numpy_arrays()
+        if np_ is False:
+            return None
+        if torch.is_grad_enabled() and (z.requires_grad or y.requires_grad):
+            return None
+        if getattr(torch.autograd.forward_ad, "_current_level", 0) != -1:  # inside a dual level: keep the tangents
+            return None
+        try:  # tensors inside torch.func transforms have no storage: the torch path
+            zn, yn = z.numpy(), y.numpy()
+        except RuntimeError:
+            return None
+        r_full, mu_sigma, noise1, centers, nhiw, noise, d, obs_cols = np_
+        potrf, potrs, trsm, trsv, one = _LAPACK.get(r_full.dtype) or _lapack(r_full.dtype)
+        T, N, K, D = zn.shape[0], self.n_basis, d.shape[0], self.n_dof
+        m, W = T * K, (D + 1) * N
+        # the basis (torchprim.basis: softmax subtracts the max, as torch.softmax does)
+        if T == 1:  # in place on one fresh (N,) array: each NumPy call costs about a microsecond here
+            phi = np.square(zn - centers)
+            phi *= nhiw
+            if self._normalized:
+                phi -= phi.max()
+                np.exp(phi, out=phi)
+                phi /= phi.sum()
+            else:
+                np.exp(phi, out=phi)
+            P = np.concatenate((phi, yn.reshape(m)))  # (N + K,)
+        else:
+            phi = np.square(zn[:, None] - centers) * nhiw  # (T, N)
+            if self._normalized:
+                phi = np.exp(phi - phi.max(-1, keepdims=True))
+                phi /= phi.sum(-1, keepdims=True)
+            else:
+                phi = np.exp(phi)
+            P = np.concatenate([phi, yn], -1)  # (T, N + K)
+        HSa = (P @ r_full).reshape(m, W)  # rows (t, k): [H mu - y, 0.. | H Sigma]
+        if T == 1:
+            S = (HSa.reshape(m * (D + 1), N) @ phi + noise1).reshape(m, D + 1)
+            S = S[:, 1:] if self._all_dofs else S[:, obs_cols]  # H Sigma H^T + R  (m, m)
+        else:
+            HS = HSa[:, N:].reshape(m, D, N)
+            if not self._all_dofs:
+                HS = HS[:, d, :]
+            S = (HS @ phi.T).transpose(0, 2, 1).reshape(m, m)
+            S = S + np.diag(np.tile(noise, T))
+        L, info = potrf(S, lower=1, clean=1)  # F-ordered lower factor (reads S's lower triangle, as torch does)
+        if info != 0:
+            return None
+        if not covariance:  # mu + (H Sigma)^T S^-1 e with S^-1 e from the factor (two m x m solves)
+            v = potrs(L, HSa[:, 0], lower=1)[0]  # -S^-1 e  (m,)
+            return torch.from_numpy(mu_sigma[0] - v @ HSa[:, N:]), None
+        # A = L^-1 H Sigma solved as A^T L^T = (H Sigma)^T (m x n = 7 x 140 in the control case), and
+        # L^-1 (H mu - y) apart: small BLAS calls stay on the calling thread (OpenBLAS threads a trsm of
+        # more than 1024 entries, and waking its pool on a loaded machine costs milliseconds)
+        A = trsm(one, L, HSa[:, N:].T, side=1, lower=1, trans_a=1).T  # (m, n)
+        white = trsv(L, HSa[:, 0], lower=1)  # -L^-1 e  (m,)
+        # Sigma - A^T A as a gemm (distinct operands: NumPy would take syrk, which OpenBLAS may thread)
+        cov = np.matmul(A.T, A.copy())  # (n, n)
+        np.subtract(mu_sigma[N:], cov, out=cov)  # in place: one fresh n x n buffer, not two
+        return torch.from_numpy(mu_sigma[0] - white @ A), torch.from_numpy(cov)
 
     def _call_general(self, z: Tensor, y: Tensor, phase_speed, covariance: bool) -> Tuple[Tensor, Optional[Tensor]]:
         """Batched priors / observation sets and velocity channels."""
@@ -840,6 +936,22 @@ class ViaPointConditioner:
         # Sigma - A^T A; symmetric up to rounding (ProMP.condition also symmetrises it)
         cov = torch.addmm(self.cov, A.T, A, alpha=-1.0) if A.dim() == 2 else self.cov - A.transpose(-1, -2) @ A
         return mean, cov
+
+
+# one via-point conditioning on the CPU runs in NumPy (ViaPointConditioner._numpy_step); tests switch
+# it off to compare with the torch path
+_NUMPY_STEP = True
+_LAPACK = {}  # NumPy dtype -> SciPy's (potrf, potrs, trsm, trsv, 1), module level: a conditioner holding them would not pickle
+
+
+def _lapack(dtype):
+    if dtype not in _LAPACK:
+        from scipy.linalg.blas import get_blas_funcs
+        from scipy.linalg.lapack import get_lapack_funcs
+
+        _LAPACK[dtype] = (get_lapack_funcs("potrf", dtype=dtype), get_lapack_funcs("potrs", dtype=dtype),
+                          get_blas_funcs("trsm", dtype=dtype), get_blas_funcs("trsv", dtype=dtype), dtype.type(1.0))
+    return _LAPACK[dtype]
 
 
 def blend(

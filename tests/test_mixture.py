@@ -1078,3 +1078,24 @@ def test_numpy_gmr_step_far_queries_as_torch_path(gen, one_thread, numpy_spy):
         numpy_spy.clear()
         reg(torch.tensor([[0.3], [1e200]], dtype=D64))  # one far query among several: the torch path
         assert numpy_spy == [False]
+
+
+def test_regressor_captures_its_stiffness(gen, one_thread):
+    """The regressor copies the stiffness when it is built: an in-place edit of the caller's tensor
+    afterwards changes neither the NumPy step nor the torch path (they agree)."""
+    import torchprim.mixture as M
+
+    g, stiff = gmr_model(gen)
+    q = torch.randn(1, 1, generator=gen, dtype=D64)
+    reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
+    before = reg.regress_with_stiffness(q)[2]
+    with torch.no_grad():
+        stiff.mul_(2.0)
+    a = reg.regress_with_stiffness(q)[2]
+    old, M._NUMPY_STEP = M._NUMPY_STEP, False
+    try:
+        b = reg.regress_with_stiffness(q)[2]
+    finally:
+        M._NUMPY_STEP = old
+    torch.testing.assert_close(a, before)
+    torch.testing.assert_close(b, before)

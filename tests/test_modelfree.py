@@ -278,3 +278,18 @@ def test_grid_controller_compiles_fullgraph(arm, gen, fresh_dynamo, monkeypatch)
             assert torch.equal(got[n], c(z[n], q[n], qd[n]))
         assert torch.equal(batch, c(z, q, qd))
     torch.testing.assert_close(torch.stack(got), numpy_step, rtol=1e-12, atol=1e-10)
+
+
+def test_learnable_backup_gains_keep_their_gradient(arm):
+    """A backup PD gain that requires grad sends a single CPU state to the torch path (the NumPy step
+    would drop the gain's gradient): far from the demos the command is the PD law, d u / d kp = -(q - q*)."""
+    mf, q, qd = arm
+    kp = torch.tensor(60.0, dtype=D64, requires_grad=True)
+    c = mf.controller(backup=PD(kp, 6.0), z_grid=torch.linspace(0, 1, 101, dtype=D64))
+    z, qq, qdd = torch.tensor(0.5, dtype=D64), q[0, 30] + 3.0, qd[0, 30]
+    out = c(z, qq, qdd)
+    assert out.grad_fn is not None
+    out.sum().backward()
+    assert kp.grad is not None and torch.isfinite(kp.grad) and kp.grad != 0
+    with torch.no_grad():  # nothing to differentiate: the NumPy step, the same command
+        torch.testing.assert_close(c(z, qq, qdd), out.detach())

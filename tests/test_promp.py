@@ -648,3 +648,25 @@ def test_conditioner_numpy_step_yields_to_autograd_vmap_and_compile(fitted, gen,
         want = cond(z, yd)  # the NumPy step, eager
         torch.testing.assert_close(got[0], want[0], rtol=1e-12, atol=1e-13)
         torch.testing.assert_close(got[1], want[1], rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # torch's forward AD import
+def test_conditioner_built_inside_forward_mode_transform_takes_the_torch_path():
+    """A conditioner built inside torch.func.jvp over the prior holds storage-less tensors: the NumPy
+    step hands over to torch (it used to fail on .numpy()); the tangent equals the difference quotient."""
+    from torch.nn.utils.stateless import _reparametrize_module
+
+    t = torch.linspace(0, 1, 50, dtype=torch.float64)
+    Y = torch.stack([torch.stack([torch.sin(3 * t + 0.1 * i), torch.cos(2 * t) + 0.05 * i], -1) for i in range(10)])
+    m = tp.ProMP(2, 10, dtype=torch.float64).fit(Y)
+    z, y = torch.tensor([0.5], dtype=torch.float64), torch.tensor([[0.3, 0.2]], dtype=torch.float64)
+
+    def g(mean):
+        with _reparametrize_module(m, {"mean": mean}):
+            return m.conditioner()(z, y)[0]
+
+    with tp.validate_args(False):
+        _, tangent = torch.func.jvp(g, (m.mean.clone(),), (torch.ones_like(m.mean),))
+        # the posterior mean is affine in the prior mean: a difference quotient is exact to rounding
+        fd = (g(m.mean + 1.0) - g(m.mean.clone())) / 1.0
+    torch.testing.assert_close(tangent, fd, rtol=1e-9, atol=1e-9)

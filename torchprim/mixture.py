@@ -1250,7 +1250,9 @@ class GMR:
             self._B = (blocks * Bt.unsqueeze(-2)).reshape(self._batch + (k * i, k * o))  # (..., K*I, K*O)
             # -|white_a|^2 / 2 summed per component: (..., Q, K*I) squares @ (K*I, K)
             self._S = -0.5 * torch.eye(k, dtype=dtype, device=device).repeat_interleave(i, dim=0)
-        self._stiffness = None if stiffness is None else self._check_stiffness(stiffness)
+        # a copy (on the autograd tape): the regressor captures the stiffness when it is built, like the
+        # mixture's factors, so an in-place edit of the caller's tensor reaches neither path
+        self._stiffness = None if stiffness is None else self._check_stiffness(stiffness).clone()
         self._stiffness_dim = None if stiffness is None else int(math.isqrt(self._stiffness.shape[-1]))
         self._np = None  # NumPy views of the per-step matrices, made by the first _numpy_step (False: none)
 

@@ -596,6 +596,8 @@ class ModelFreeController(nn.Module):
             return None
         neg = None
         if self.backup is not None:
+            if grad and (self.backup.kp.requires_grad or self.backup.kd.requires_grad):
+                return None  # learnable backup gains: the torch path keeps their gradient
             neg = self._pd_gains(q)[2]
             if neg is None:  # full gain matrices: the general law
                 return None

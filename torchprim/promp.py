@@ -823,7 +823,10 @@ class ViaPointConditioner:
         if self._device.type != "cpu" or any(t.requires_grad for t in fixed) or \
                 self._dtype not in (torch.float32, torch.float64):
             return False
-        r_full, mu_sigma, noise1, centers, nhiw, noise = (t.detach().numpy() for t in fixed)
+        try:
+            r_full, mu_sigma, noise1, centers, nhiw, noise = (t.detach().numpy() for t in fixed)
+        except RuntimeError:  # built inside a torch.func transform (no storage): the torch path
+            return False
         _lapack(r_full.dtype)  # look the LAPACK / BLAS routines up now, not in the first control step
         return (r_full, mu_sigma, noise1, centers, nhiw, noise, self.d.detach().cpu().numpy(),
                 self._obs_cols.detach().cpu().numpy())

@@ -103,7 +103,10 @@ def test_training_loss_is_the_dense_trajectory_gaussian(gen):
         return -(MultivariateNormal(mean @ H.T, cov).log_prob(y.flatten(-2)) / z.shape[0]).mean()
 
     params = dict(net.named_parameters())
-    ours = lambda p: lcp.trajectory_nll(promp, y, z, torch.func.functional_call(net, p, (ctx,))).mean()  # noqa: E731
+
+    def ours(p):
+        return lcp.trajectory_nll(promp, y, z, torch.func.functional_call(net, p, (ctx,))).mean()
+
     torch.testing.assert_close(ours(params), dense(params))
     g1, g2 = torch.func.grad(ours)(params), torch.func.grad(dense)(params)
     for k in params:

@@ -344,3 +344,24 @@ def test_vmap_over_the_pd_law_and_the_impedance_wrench():
     with tp.validate_args(False):
         torch.testing.assert_close(torch.func.vmap(pd)(q, qd, qdes), pd(q, qd, qdes))
         torch.testing.assert_close(torch.func.vmap(imp.wrench)(q, qd, qdes), imp.wrench(q, qd, qdes))
+
+
+def test_pd_scalar_gains_fast_law_equals_the_tensor_law_and_follows_edits():
+    """Scalar gains take the law with Python numbers; it equals the closed form (and the tensor-gain
+    law, reached through gains that require grad), and an in-place edit or a new gain tensor is used."""
+    gen = torch.Generator().manual_seed(3)
+    q, qd, qs, qds, g = (torch.randn(4, 7, generator=gen, dtype=torch.float64) for _ in range(5))
+    pd = PD(200.0, 20.0)
+    assert pd._scalars is not None
+    ref = 200.0 * (qs - q) + 20.0 * (qds - qd) + g
+    torch.testing.assert_close(pd(q, qd, qs, qds, gravity=g), ref, rtol=1e-14, atol=1e-12)
+    torch.testing.assert_close(pd(q, qd, qs), 200.0 * (qs - q) - 20.0 * qd, rtol=1e-14, atol=1e-12)
+    slow = PD(torch.tensor(200.0, requires_grad=True), torch.tensor(20.0, requires_grad=True))
+    assert slow._scalars is None
+    torch.testing.assert_close(pd(q, qd, qs, qds, gravity=g), slow(q, qd, qs, qds, gravity=g).detach(),
+                               rtol=1e-14, atol=1e-12)
+    with torch.no_grad():
+        pd.kp.mul_(2.0)  # an in-place edit of the gain is seen
+    torch.testing.assert_close(pd(q, qd, qs), 400.0 * (qs - q) - 20.0 * qd, rtol=1e-14, atol=1e-12)
+    pd.kd = torch.tensor(5.0)  # so is a new gain tensor
+    torch.testing.assert_close(pd(q, qd, qs), 400.0 * (qs - q) - 5.0 * qd, rtol=1e-14, atol=1e-12)

@@ -97,6 +97,11 @@ class PD:
     def __init__(self, kp, kd) -> None:
         self.kp = _gain(kp, "kp")
         self.kd = _gain(kd, "kd")
+        self._scalars = None  # (kp, kd, their versions, float kp, float kd) for scalar gains, see _torque
+        if self.kp.dim() == 0 and self.kd.dim() == 0 and not (self.kp.requires_grad or self.kd.requires_grad):
+            # read once here (a host read at construction, never per step): the law then takes the
+            # gains as Python numbers, 4 tensor operations instead of 8 (two of them dtype casts)
+            self._scalars = (self.kp, self.kd, self.kp._version, self.kd._version, float(self.kp), float(self.kd))
 
     def __call__(self, q: Tensor, qd: Tensor, q_des: Tensor, qd_des: Optional[Tensor] = None,
                  gravity: Optional[Tensor] = None) -> Tensor:
@@ -111,6 +116,13 @@ class PD:
 
     def _torque(self, q: Tensor, qd: Tensor, q_des: Tensor, qd_des: Optional[Tensor], gravity: Optional[Tensor]) -> Tensor:
         """The law on already-checked tensors (a controller's own per-step targets skip the checks)."""
+        c = self._scalars
+        if (c is not None and c[0] is self.kp and c[1] is self.kd and c[2] == self.kp._version
+                and c[3] == self.kd._version and not torch.compiler.is_compiling()):
+            # the same law with Python-number gains (the values the tensors hold): kp e + kd e_d + g
+            tau = (q_des - q).mul(c[4])
+            tau = torch.add(tau, qd, alpha=-c[5]) if qd_des is None else torch.add(tau, qd_des - qd, alpha=c[5])
+            return tau if gravity is None else tau + gravity
         e_d = -qd if qd_des is None else qd_des - qd
         tau = _apply_gain(self.kp.to(q), q_des - q, "kp") + _apply_gain(self.kd.to(q), e_d, "kd")
         return tau if gravity is None else tau + gravity

@@ -11,6 +11,10 @@ import torch
 # the README); make them importable for tests/experiments, as `torchprim run` does.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
+# compile tests (issue 22) need dynamo; it is missing on some platforms / Python versions, where
+# torch.compile cannot run at all: those tests skip with this reason instead of failing
+needs_dynamo = pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 

@@ -9,6 +9,7 @@ import torchprim as tp
 from mujoco_scenes import POINT_ON_TABLE
 from torchprim.control import PD, CartesianImpedance, HybridForceMotion, selection_matrix
 from torchprim.observer import MujocoMomentumObserver
+from conftest import needs_dynamo
 
 D64 = torch.float64
 
@@ -298,7 +299,7 @@ def test_validation_off_skips_the_value_checks_only():
         PD(torch.tensor([-1.0, 1.0], dtype=D64), 1.0)  # a tensor's values are not
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+@needs_dynamo
 @pytest.mark.parametrize("max_offset", [None, 2e-4])
 def test_hybrid_step_compiles_fullgraph_and_matches_eager(max_offset):
     eager, comp = _hybrid(max_offset), _hybrid(max_offset)
@@ -316,7 +317,7 @@ def test_hybrid_step_compiles_fullgraph_and_matches_eager(max_offset):
         assert float(eager.offset.norm()) == pytest.approx(max_offset)
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+@needs_dynamo
 def test_pd_and_cartesian_impedance_compile_fullgraph():
     gen = torch.Generator().manual_seed(3)
     pd = PD(torch.full((7,), 100.0, dtype=D64), torch.full((7,), 20.0, dtype=D64))

@@ -8,6 +8,7 @@ import torch
 
 import torchprim as tp
 from torchprim.dmp import DMP, CoupledDMP, canonical_basis, spatial_scale
+from conftest import needs_dynamo
 
 D64 = torch.float64
 T, DT = 200, 0.01
@@ -311,7 +312,6 @@ def test_coupled_rollout_from_the_robots_position_with_motion_scale():
 # With validation off the rollout reads no value on the host: vmap / grad / jacrev run through it and
 # torch.compile traces it whole.  Each transform is compared with the batched call or plain autograd.
 
-dynamo_ok = pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
 
 
 def _func_dmp(form="pastor", seed=0):
@@ -425,7 +425,7 @@ def test_python_and_tensor_tau_give_the_same_rollout_and_validation_off_skips_th
         d.rollout(steps=5, dt=torch.ones(2, dtype=D64))
 
 
-@dynamo_ok
+@needs_dynamo
 @pytest.mark.parametrize("integrator", ["euler", "rk4"])
 def test_rollout_compiles_fullgraph_without_graph_breaks(integrator, dynamo_reset):
     d, gen = _func_dmp()

@@ -8,6 +8,7 @@ import torch
 
 import torchprim as tp
 from torchprim.interaction import InteractionProMP, MixtureInteractionProMP, estimate_speed
+from conftest import needs_dynamo
 
 D64 = torch.float64
 
@@ -231,7 +232,7 @@ def test_vmap_interaction_condition(gen):
     torch.testing.assert_close(cov, ref.marginal(z).covariance_matrix, rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+@needs_dynamo
 def test_interaction_condition_compiles_fullgraph(gen):
     H = torch.randn(8, 20, 2, generator=gen, dtype=torch.float64).cumsum(1) * 0.1
     R = torch.randn(8, 20, 3, generator=gen, dtype=torch.float64).cumsum(1) * 0.1

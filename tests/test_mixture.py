@@ -12,6 +12,7 @@ from scipy.stats import multivariate_normal
 import torchprim as tp
 from torchprim.gaussian import NumericalWarning
 from torchprim.mixture import GaussianMixture, m_step, select_n_components, time_bins
+from conftest import needs_dynamo
 
 D64 = torch.float64
 
@@ -785,7 +786,7 @@ def test_grad_and_jacrev_through_the_gmr_step(gen, one_thread):
     torch.testing.assert_close(gm, z.grad)
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+@needs_dynamo
 def test_compile_gmr_step_with_stiffness_fullgraph(gen, fresh_dynamo, one_thread):
     g, stiff = gmr_model(gen)
     reg = g.regressor([0], [1, 2, 3], stiffness=stiff)
@@ -1041,7 +1042,7 @@ def test_numpy_gmr_step_hands_over_under_autograd_compile_vmap(gen, one_thread, 
         torch.testing.assert_close(gm, torch.autograd.grad(reg.regress_with_stiffness(q.requires_grad_())[0].sum(), q)[0])
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+@needs_dynamo
 def test_numpy_gmr_step_hands_over_under_compile(gen, fresh_dynamo, one_thread, numpy_spy):
     g, stiff = gmr_model(gen)
     reg = g.regressor([0], [1, 2, 3], stiffness=stiff)

@@ -11,6 +11,7 @@ import torch
 import torchprim as tp
 from torchprim.control import PD
 from torchprim.modelfree import ModelFreeProMP
+from conftest import needs_dynamo
 
 D64 = torch.float64
 T, DT, SUB = 101, 0.01, 20
@@ -260,7 +261,7 @@ def test_grid_controller_under_vmap_and_grad(arm, gen):
     torch.testing.assert_close(jac.sum(0), ref)
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+@needs_dynamo
 def test_grid_controller_compiles_fullgraph(arm, gen, fresh_dynamo, monkeypatch):
     """With validation off torch.compile(fullgraph=True) traces one control step (and a batch) of the
     controller with its backup-PD blend, without graph breaks; the compiled call equals the eager

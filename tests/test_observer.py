@@ -17,6 +17,7 @@ from torchprim.observer import (
     kalman_filter,
     kalman_smooth,
 )
+from conftest import needs_dynamo
 
 D64 = torch.float64
 
@@ -535,7 +536,7 @@ def _torch_arm(with_ct):
     return arm
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+@needs_dynamo
 @pytest.mark.parametrize("with_ct", [True, False])
 def test_observer_steps_compile_fullgraph_and_match_eager_and_the_numpy_model(with_ct):
     gen = torch.Generator().manual_seed(5)
@@ -564,7 +565,7 @@ def test_observer_steps_compile_fullgraph_and_match_eager_and_the_numpy_model(wi
         torch._dynamo.reset()
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
+@needs_dynamo
 def test_contact_force_compiles_fullgraph_and_vmaps():
     gen = torch.Generator().manual_seed(6)
     r, J = torch.randn(4, 7, generator=gen, dtype=D64), torch.randn(4, 3, 7, generator=gen, dtype=D64)

@@ -251,6 +251,7 @@ def _mixture(gen, K=3, D=3):
 
 
 def _check_ellipses(ax, means, covs, dims, sigmas):
+    """Assert the ellipses of ``ax`` are the ``sigmas`` contours of each Gaussian; returns how many there are."""
     ells = [p for p in ax.patches if isinstance(p, Ellipse)]
     assert len(ells) == len(means) * len(sigmas)
     for k in range(len(means)):
@@ -265,6 +266,7 @@ def _check_ellipses(ax, means, covs, dims, sigmas):
             # independent of the eigen-decomposition: every boundary point is at Mahalanobis distance s
             d = _boundary(e) - means[k][list(dims)]
             np.testing.assert_allclose(np.einsum("ni,ij,nj->n", d, np.linalg.inv(C), d), s**2, rtol=1e-9)
+    return len(ells)
 
 
 def test_gmm_ellipses_match_the_covariances(gen):
@@ -289,9 +291,9 @@ def test_gmm_ellipses_other_mixture_forms(gen):
     for form in ((means, covs), (g.mixing_weights, means, covs), MultivariateNormal(means, covs),
                  MixtureSameFamily(Categorical(probs=g.mixing_weights), MultivariateNormal(means, covs))):
         ax = tpp.gmm_ellipses(form, sigmas=(1.5,))
-        _check_ellipses(ax, means.numpy(), covs.numpy(), (0, 1), (1.5,))
+        assert _check_ellipses(ax, means.numpy(), covs.numpy(), (0, 1), (1.5,)) == 2
     ax = tpp.gmm_ellipses((means[1].numpy(), covs[1].numpy()), sigmas=(1, 2, 3))  # one Gaussian, NumPy
-    _check_ellipses(ax, means[1:].numpy(), covs[1:].numpy(), (0, 1), (1, 2, 3))
+    assert _check_ellipses(ax, means[1:].numpy(), covs[1:].numpy(), (0, 1), (1, 2, 3)) == 3
 
 
 def test_gmm_ellipses_tpgmm_frames(gen):

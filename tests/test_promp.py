@@ -7,6 +7,7 @@ from scipy.stats import multivariate_normal
 
 import torchprim as tp
 from torchprim.basis import GaussianBasis
+from conftest import needs_dynamo
 
 D64 = torch.float64
 
@@ -506,7 +507,6 @@ def test_grad_and_jacrev_through_condition_and_log_prob(fitted, gen, no_validati
 
 # ---------------------------------------------------------------------------------------- torch.compile (validation off)
 
-needs_dynamo = pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is unavailable here")
 
 
 @pytest.fixture

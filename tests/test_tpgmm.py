@@ -11,6 +11,7 @@ from scipy.stats import multivariate_normal
 import torchprim as tp
 from torchprim.mixture import time_bins
 from torchprim.tpgmm import TPGMM, check_frames, frame_data_covariance, frames_from_poses, to_frames
+from conftest import needs_dynamo
 
 D64 = torch.float64
 
@@ -345,7 +346,7 @@ def test_in_frames_under_vmap_equals_time_varying_frames(fitted):
         check_frames(torch.zeros(1, 3, 3, dtype=D64), torch.zeros(1, 3, dtype=D64))
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+@needs_dynamo
 def test_compile_frames_to_gmr_with_stiffness_fullgraph(fitted):
     """The per-step call of a TP-GMM controller whose frames move (paper 003's assembly): new frames,
     the product mixture, GMR and the blended stiffness in one graph."""

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import bench_step as bs
+from conftest import needs_dynamo
 
 TINY = bs.Config(**{**bs.QUICK, "calls": 5, "warmup": 1, "fullgraph_check": False})
 
@@ -42,7 +43,7 @@ def _breaking(x):
     return x
 
 
-@pytest.mark.skipif(not torch._dynamo.is_dynamo_supported(), reason="torch.compile is not supported here")
+@needs_dynamo
 def test_compile_path_checks_against_eager_and_reports_graph_breaks(monkeypatch):
     real = torch.compile
     monkeypatch.setattr(bs.torch, "compile", functools.partial(real, backend="eager"))  # inductor is too slow here

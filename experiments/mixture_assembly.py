@@ -109,7 +109,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     labels = np.concatenate([np.full(n, k) for k, n in enumerate(cfg.demos_per_pattern)])
     labels = labels[rng.permutation(labels.size)]  # unlabeled, shuffled
     H, R, _ = _interactions(cfg, kin, rng, labels)
-    mix = tp.MixtureInteractionProMP(1, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5)
+    mix = tp.MixtureInteractionProMP(1, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5, init_select="likelihood")
     mix.fit(H, R, candidates=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
     single = tp.InteractionProMP(3, 7, cfg.n_basis, cov_reg=1e-6, dtype=torch.float64).fit(H, R)
     W = mix.base.demo_weights(H, R)  # (B, W)

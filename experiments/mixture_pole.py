@@ -112,7 +112,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     demo_hits = sum(_touches_pole(mujoco, model, data, R[i].numpy(), pole_id, hand_ids) for i in range(cfg.n_demos))
     if demo_hits:
         raise RuntimeError(f"{demo_hits} scripted demonstrations touch the pole: increase side_offset")
-    sel = tp.MixtureInteractionProMP(1, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5)
+    sel = tp.MixtureInteractionProMP(1, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5, init_select="likelihood")
     sel.fit(H, R, candidates=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
     K = int(sel.n_components)
     z = tp.phase_grid(cfg.n_steps, dtype=torch.float64)
@@ -121,7 +121,8 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         keep = torch.arange(cfg.n_demos) != i
         obs = H[i] + cfg.obs_noise * torch.randn(H[i].shape, generator=gen, dtype=torch.float64)
         single = tp.InteractionProMP(3, 7, cfg.n_basis, cov_reg=1e-6, dtype=torch.float64).fit(H[keep], R[keep])
-        mix = tp.MixtureInteractionProMP(K, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5).fit(H[keep], R[keep], generator=gen)
+        mix = tp.MixtureInteractionProMP(K, 3, 7, cfg.n_basis, dtype=torch.float64, n_init=5,
+                                         init_select="likelihood").fit(H[keep], R[keep], generator=gen)
         out = {"single Gaussian": single.condition(z, obs, noise=cfg.obs_noise**2).mean_trajectory(z, "controlled"),
                f"mixture (K = {K})": mix.predict(z, obs, noise=cfg.obs_noise**2).chosen_mean_trajectory(z)}
         for name, q in out.items():

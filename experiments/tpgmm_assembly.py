@@ -202,9 +202,12 @@ def learn(cfg: Config, demos, generator) -> dict:
     A, b = _frames(col("leg_p").numpy(), col("leg_R").numpy())  # (B, n, 2, 9, 9)
     X = tp.to_frames(xi, A, b)  # (B, n, 2, 9)
     flat = X.reshape(-1, 2, 9)
+    # five EM restarts kept by their likelihood (the runner's choice before EM's default became the
+    # seeding with the smallest k-means inertia)
     sel = tp.TPGMM.select_n_components(flat, list(cfg.components), "bic", generator=generator, reg_covar=cfg.reg_covar,
-                                       n_init=5)
-    model = tp.TPGMM(cfg.n_components, 2, 9, reg_covar=cfg.reg_covar, n_init=5, dtype=D64).fit(flat, generator=generator)
+                                       n_init=5, init_select="likelihood")
+    model = tp.TPGMM(cfg.n_components, 2, 9, reg_covar=cfg.reg_covar, n_init=5, init_select="likelihood",
+                     dtype=D64).fit(flat, generator=generator)
     K = cfg.n_components
     resp = model.responsibilities(X).reshape(-1, K).T  # (K, N)
     g = model.in_frames(A.reshape(-1, 2, 9, 9), b.reshape(-1, 2, 9))  # one global mixture per sample

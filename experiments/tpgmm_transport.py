@@ -290,7 +290,7 @@ def learn(cfg: Config, demos, frames_list, generator) -> dict:
     sel = tp.TPGMM.select_n_components(flat, list(cfg.components), "bic", generator=generator, init_labels=labels,
                                        reg_covar=cfg.reg_covar)
     K = int(sel.best)
-    model = tp.TPGMM(K, 3, 4, reg_covar=cfg.reg_covar, dtype=D64).fit(flat, init_labels=labels(K), generator=generator)
+    model = sel.models[sel.candidates.index(K)]  # the selection's own fit of K (no refit)
     resp = model.responsibilities(X)  # (B, n, K)
     mu = []
     for i in range(len(demos)):  # each demonstration's components in its own frames

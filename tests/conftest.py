@@ -1,11 +1,25 @@
 """Shared fixtures: seeded generators, float64 by default in tests, devices to run on."""
 
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+# numba's on-disk JIT cache goes to a folder of this run only (issue 23): every run compiles the
+# kernels it tests, and no stale cache from another checkout or numba version is ever shared.
+# Set before anything imports numba (its config reads the variable once).
+_NUMBA_CACHE = tempfile.mkdtemp(prefix="torchprim-numba-cache-")
+os.environ["NUMBA_CACHE_DIR"] = _NUMBA_CACHE
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(_NUMBA_CACHE, ignore_errors=True)
+
 
 # The experiment runners live in the top-level experiments/ folder (not an installed package, see
 # the README); make them importable for tests/experiments, as `torchprim run` does.

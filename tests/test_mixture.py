@@ -150,7 +150,7 @@ def test_kmeans_plusplus_samples_proportional_to_squared_distance():
 def test_restarts_keep_the_best_likelihood(gen):
     x, *_ = three_clusters(gen)
     g1 = GaussianMixture(3, 2, dtype=D64, n_init=1).fit(x, generator=torch.Generator().manual_seed(5))
-    g5 = GaussianMixture(3, 2, dtype=D64, n_init=6).fit(x, generator=torch.Generator().manual_seed(5))
+    g5 = GaussianMixture(3, 2, dtype=D64, n_init=6, init_select="likelihood").fit(x, generator=torch.Generator().manual_seed(5))
     assert float(g5.fit_result.log_likelihood) >= float(g1.fit_result.log_likelihood) - 1e-9
 
 
@@ -1100,3 +1100,195 @@ def test_regressor_captures_its_stiffness(gen, one_thread):
         M._NUMPY_STEP = old
     torch.testing.assert_close(a, before)
     torch.testing.assert_close(b, before)
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 23: members leave the batch, seedings chosen by inertia, batched model selection, kernels
+# ---------------------------------------------------------------------------------------------
+
+
+def _blobs(gen, n=400, k=4, d=3, spread=0.4):
+    centres = torch.randn(k, d, generator=gen, dtype=D64) * 4
+    lab = torch.randint(0, k, (n,), generator=gen)
+    return centres[lab] + spread * torch.randn(n, d, generator=gen, dtype=D64)
+
+
+@pytest.mark.parametrize("make, data, sample_dim", [
+    ("gmm", lambda g: _blobs(g, 300, 3, 2), -2),
+    ("tpgmm", lambda g: _blobs(g, 240, 3, 4).reshape(240, 2, 2), -3),
+])
+@pytest.mark.parametrize("criterion", ["bic", "aic", "loo"])
+def test_batched_selection_equals_a_loop_of_fits(gen, make, data, sample_dim, criterion):
+    """All candidates in one padded batch give the scores, the choice and the fits of a loop of single fits
+    drawn from the same generator in the same order (k-means++ seeding, three seedings each)."""
+    x = data(gen)
+    if criterion == "loo":
+        x = x[:30]
+    cands = [1, 2, 3, 4] if criterion != "loo" else [1, 2, 3]
+    cls = tp.GaussianMixture if make == "gmm" else tp.TPGMM
+    shape = (x.shape[-1],) if make == "gmm" else tuple(x.shape[-2:])
+    sel = cls.select_n_components(x, cands, criterion, generator=torch.Generator().manual_seed(3)) if make == "tpgmm" \
+        else select_n_components(x, cands, criterion, generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)
+    ref = []
+    n = x.shape[sample_dim]
+    for k in cands:
+        if criterion == "loo":
+            keep = ~torch.eye(n, dtype=torch.bool)
+            idx = keep.nonzero(as_tuple=True)[1].reshape(n, n - 1)
+            sub = x[idx] if make == "gmm" else x[idx]
+            m = cls(k, *shape, dtype=D64).fit(sub, generator=g, warn_not_converged=False)
+            ref.append(float(m.log_prob(x.unsqueeze(sample_dim)).squeeze(-1).sum(-1)))
+        else:
+            m = cls(k, *shape, dtype=D64).fit(x, generator=g, warn_not_converged=False)
+            ref.append(float(m.bic(x) if criterion == "bic" else m.aic(x)))
+            fitted = sel.models[sel.candidates.index(k)]
+            torch.testing.assert_close(fitted.means, m.means, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(fitted.fit_result.history, m.fit_result.history, rtol=1e-10, atol=1e-10)
+            assert int(fitted.fit_result.n_iter) == int(m.fit_result.n_iter)
+    np.testing.assert_allclose(sel.scores.numpy(), ref, rtol=1e-9)
+    assert int(sel.best) == cands[int(np.argmax(ref) if criterion == "loo" else np.argmin(ref))]
+    assert (len(sel.models) == len(cands)) == (criterion != "loo")
+
+
+def test_batched_selection_with_init_labels_and_a_batch_of_datasets(gen):
+    """Time-bin labels (no randomness) and two datasets at once: the same as fitting each K and dataset alone."""
+    x = torch.stack([_blobs(gen, 200, 3, 2), _blobs(gen, 200, 3, 2)])  # (2, 200, 2)
+    labels = lambda k: time_bins(x[..., 0], k)  # noqa: E731
+    sel = select_n_components(x, [2, 3, 5], "bic", init_labels=labels)
+    for b in range(2):
+        for c, k in enumerate([2, 3, 5]):
+            m = GaussianMixture(k, 2, dtype=D64).fit(x[b], init_labels=time_bins(x[b, :, 0], k), warn_not_converged=False)
+            assert float(sel.scores[c, b]) == pytest.approx(float(m.bic(x[b])), rel=1e-9)
+            torch.testing.assert_close(sel.models[c].means[b], m.means, rtol=1e-9, atol=1e-9)
+
+
+def test_inertia_keeps_the_seeding_with_the_smallest_inertia_after_one_lloyd_step(gen):
+    """init_select="inertia": EM starts from the seeding whose within-cluster sum of squares after one
+    Lloyd step is smallest (brute force: the same seedings through the public kmeans++ / kmeans)."""
+    from torchprim.mixture import _standardise, kmeans, kmeans_plusplus
+
+    x = _blobs(gen, 300, 4, 2, spread=0.8)
+    R = 6
+    g = GaussianMixture(4, 2, dtype=D64, n_init=R).fit(x, generator=torch.Generator().manual_seed(11))
+    xs = _standardise(x, torch.ones(300, dtype=D64))[0]
+    # the fit draws R x K uniforms restart-major: the public seeding of R stacked copies draws the same
+    c0 = kmeans_plusplus(xs.expand(R, 300, 2), 4, generator=torch.Generator().manual_seed(11))  # (R, K, D)
+    c1, lab = kmeans(xs.expand(R, 300, 2), c0, 1)
+    inertia = ((xs - torch.gather(c1, 1, lab.unsqueeze(-1).expand(R, 300, 2))) ** 2).sum((-1, -2))  # (R,)
+    assert int(g.fit_result.restart) == int(inertia.argmin())
+    assert float(inertia.max()) > 1.05 * float(inertia.min())  # the seedings really differ
+
+
+def test_likelihood_restarts_each_run_to_their_own_convergence(gen, monkeypatch):
+    """init_select="likelihood": EM from every seeding; the kept one has the best final likelihood, and a
+    restart is not dropped for lagging (restart 0 trails the others for ~30 iterations here, then wins)."""
+    import torchprim.mixture as M
+
+    x = _blobs(gen, 400, 5, 2, spread=1.0)
+    seen = {}
+    orig = M._em_loop
+
+    def spy(*a):
+        out = orig(*a)
+        seen["log_lik"], seen["n_iter"] = out[3], out[1]
+        return out
+
+    monkeypatch.setattr(M, "_em_loop", spy)
+    g = GaussianMixture(5, 2, dtype=D64, n_init=8, init_select="likelihood", tol=1e-9, max_iter=400).fit(
+        x, generator=torch.Generator().manual_seed(2), warn_not_converged=False)
+    assert seen["log_lik"].shape == (8,)
+    assert int(g.fit_result.restart) == int(seen["log_lik"].argmax())
+    assert float(seen["log_lik"].max() - seen["log_lik"].min()) > 1.0  # the restarts end in different optima
+
+
+def test_converged_members_leave_the_batch_with_their_own_iterations(gen):
+    """Datasets that converge at different iterations: each keeps its own n_iter / history (= its lone fit),
+    and the batched history is held at the last value after it converged."""
+    xs = torch.stack([_blobs(gen, 200, 2, 2, spread=0.2), _blobs(gen, 200, 2, 2, spread=2.5)])
+    init = xs[:, :2]
+    g = GaussianMixture(2, 2, dtype=D64, tol=1e-7, max_iter=500).fit(xs, init_means=init, warn_not_converged=False)
+    iters = g.fit_result.n_iter.tolist()
+    assert iters[0] != iters[1]
+    for b in range(2):
+        one = GaussianMixture(2, 2, dtype=D64, tol=1e-7, max_iter=500).fit(xs[b], init_means=init[b],
+                                                                           warn_not_converged=False)
+        assert int(one.fit_result.n_iter) == iters[b]
+        h = one.fit_result.history
+        torch.testing.assert_close(g.fit_result.history[b, :h.shape[-1]], h, rtol=1e-12, atol=1e-12)
+        assert bool((g.fit_result.history[b, h.shape[-1]:] == h[-1]).all())
+
+
+def test_m_step_padding_components_are_inert(gen):
+    """valid=False components: weight 0, mean 0, factor I, never re-seeded; the others as the unpadded step."""
+    x = torch.randn(50, 2, generator=gen, dtype=D64)
+    resp = torch.softmax(torch.randn(3, 50, generator=gen, dtype=D64), 0)
+    ll = torch.randn(50, generator=gen, dtype=D64)
+    dc = torch.eye(2, dtype=D64)
+    w, mu, L, _ = m_step(x, resp, torch.ones(50, dtype=D64), 1e-3, "full", ll, dc)
+    rp = torch.cat([resp, torch.zeros(2, 50, dtype=D64)])
+    valid = torch.tensor([True, True, True, False, False])
+    wp, mup, Lp, n_empty = m_step(x, rp, torch.ones(50, dtype=D64), 1e-3, "full", ll, dc, valid=valid)
+    torch.testing.assert_close(wp[:3], w)
+    torch.testing.assert_close(mup[:3], mu)
+    torch.testing.assert_close(Lp[:3], L)
+    assert bool((wp[3:] == 0).all()) and bool((mup[3:] == 0).all())
+    torch.testing.assert_close(Lp[3:], torch.eye(2, dtype=D64).expand(2, 2, 2))
+    assert int(n_empty) == 0
+    with pytest.raises(ValueError, match="valid"):
+        m_step(x, rp, torch.ones(50, dtype=D64), 1e-3, "full", ll, dc, valid=valid[:4])
+
+
+def test_normalise_log_matches_logsumexp_and_softmax(gen):
+    from torchprim.mixture import _normalise_log
+
+    logp = torch.randn(4, 6, 30, generator=gen, dtype=D64) * 300  # terms far below exp's range
+    logp[0, :, 0] = -math.inf  # a sample no component explains
+    logp[1, 2:, :] = -math.inf  # padding
+    ll, resp = _normalise_log(logp)
+    ref = torch.logsumexp(logp, -2)
+    torch.testing.assert_close(ll, ref, rtol=1e-13, atol=0.0)
+    ok = torch.isfinite(ref)
+    torch.testing.assert_close(resp.transpose(-1, -2)[ok], torch.softmax(logp, -2).transpose(-1, -2)[ok],
+                               rtol=1e-13, atol=1e-300)
+    assert bool((resp[0, :, 0] == 0).all()) and bool((resp[1, 2:] <= 3e-308).all())  # the exp floor
+    buf = torch.empty_like(logp)
+    valid = torch.ones(4, 6, dtype=torch.bool)
+    valid[1, 2:] = False
+    ll2, resp2 = _normalise_log(logp, buf, valid)
+    assert torch.equal(ll2, ll) and resp2.data_ptr() == buf.data_ptr()
+    assert bool((resp2[1, 2:] == 0).all())  # padding masked: exactly no mass
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_seeding_and_lloyd_equal_the_torch_path(gen, monkeypatch, dtype):
+    """The numba k-means++ / Lloyd kernels against the torch code on the same uniforms: the same picks and
+    labels, centres to rounding (distances: direct differences vs the |x|^2 - 2 x.c + |c|^2 product)."""
+    import torchprim.mixture as M
+
+    x = _blobs(gen, 500, 5, 3).to(dtype).expand(2, 500, 3).contiguous()
+    x[1] = x[1].flip(0)
+    sw = torch.rand(2, 500, generator=gen, dtype=dtype) + 0.5
+    xs = M._unit_box(x)[0]
+    assert M._kmeans_kernels(xs) is not None
+    picks = M._seed_plusplus(xs, sw, 5, 3, torch.Generator().manual_seed(4))
+    cs = torch.gather(xs, 1, picks.permute(1, 0, 2).reshape(2, 15, 1).expand(2, 15, 3)).reshape(2, 3, 5, 3)
+    c1, l1, d1 = M._lloyd(xs, sw, cs, 10)
+    monkeypatch.setattr(M, "_KMEANS_KERNELS", False)
+    assert M._kmeans_kernels(xs) is None
+    assert torch.equal(M._seed_plusplus(xs, sw, 5, 3, torch.Generator().manual_seed(4)), picks)
+    c2, l2, d2 = M._lloyd(xs, sw, cs, 10)
+    assert torch.equal(l1, l2)
+    tol = dict(rtol=1e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(c1, c2, **tol)
+    torch.testing.assert_close(d1, d2, **tol)
+
+
+def test_em_with_defaults_reaches_scikit_learns_likelihood(gen):
+    """Default arguments (three seedings, the smallest inertia kept) against scikit-learn's defaults."""
+    sk = pytest.importorskip("sklearn.mixture")
+    for d in (4, 12):
+        x = _blobs(gen, 1500, 5, d, spread=0.6)
+        ours = GaussianMixture(5, d, dtype=D64).fit(x, generator=torch.Generator().manual_seed(0))
+        theirs = sk.GaussianMixture(5, random_state=0).fit(x.numpy())
+        assert float(ours.score(x)) >= theirs.score(x.numpy()) - 1e-6

@@ -40,7 +40,7 @@ from torch.distributions import Categorical, MixtureSameFamily, MultivariateNorm
 
 from . import _learnable
 from . import gaussian as G
-from ._checks import (FLOAT_DTYPES, as_real, check_dtype, check_finite, check_flag, check_generator, describe,
+from ._checks import (FLOAT_DTYPES, as_real, broadcast_shapes, check_dtype, check_finite, check_flag, check_generator, describe,
                       positive_int, real_number, validating)
 from ._state import BatchedState
 from .data.demonstrations import Demonstrations, stack_samples
@@ -72,7 +72,8 @@ class EMResult(NamedTuple):
     ``n_iter (...)`` EM iterations run, ``converged (...)`` whether the change of the mean
     log-likelihood per sample fell below ``tol``, ``log_likelihood (...)`` final total (weighted)
     log-likelihood, ``history (..., I)`` mean log-likelihood per sample at each iteration (held at
-    its last value after a member converged), ``restart (...)`` index of the restart kept.
+    its last value after a member converged), ``restart (...)`` index of the k-means++ seeding
+    kept (by its inertia or, with ``init_select="likelihood"``, by its likelihood after EM).
     Likelihoods are densities of the data in its own units.
     """
 
@@ -120,9 +121,14 @@ def _check_covariance_type(covariance_type) -> str:
     return covariance_type
 
 
-def _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter) -> Dict[str, object]:
+def _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter, init_select="inertia") -> Dict[str, object]:
     """The EM options of :class:`GaussianMixture` and :class:`~torchprim.tpgmm.TPGMM`, validated."""
+    if not isinstance(init_select, str):
+        raise TypeError(f"init_select must be one of {INIT_SELECT}; given {describe(init_select)}")
+    if init_select not in INIT_SELECT:
+        raise ValueError(f"init_select must be one of {INIT_SELECT}; given {init_select!r}")
     return dict(
+        init_select=init_select,
         covariance_type=_check_covariance_type(covariance_type),
         reg_covar=real_number(reg_covar, "reg_covar", nonnegative=True),
         tol=real_number(tol, "tol", nonnegative=True),
@@ -239,12 +245,56 @@ def component_log_prob(x: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
     if means.dim() < 2 or means.shape[-1] != d or scale_tril.dim() < 3 or scale_tril.shape[-3:] != means.shape[-2:] + (d,):
         raise ValueError(f"component_log_prob: expected x (..., n, D), means (..., K, D), scale_tril (..., K, D, D); "
                          f"given {tuple(x.shape)}, {tuple(means.shape)}, {tuple(scale_tril.shape)}")
-    diff = x.unsqueeze(-3) - means.unsqueeze(-2)  # (..., K, n, D)
-    Lb = scale_tril.expand(diff.shape[:-2] + scale_tril.shape[-2:])
-    white = torch.linalg.solve_triangular(Lb, diff.transpose(-1, -2), upper=False)  # (..., K, D, n)
-    maha = white.pow(2).sum(-2)  # (..., K, n)
-    log_det = 2.0 * scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (..., K)
-    return -0.5 * (maha + log_det.unsqueeze(-1) + d * math.log(2.0 * math.pi))
+    return _component_log_prob(x.transpose(-1, -2), means, scale_tril)
+
+
+def _buffer(ws: Optional[dict], name: str, shape, like: Tensor) -> Optional[Tensor]:
+    """A reusable work array ``shape`` of ``like``'s dtype / device from the EM workspace ``ws``
+    (``None`` without one).  Large temporaries allocated afresh every iteration cost more in page
+    faults than in arithmetic (12 MB of differences: 7.4 ms fresh, 1.3 ms reused, 10,000 x 30,
+    K = 5); the working set only shrinks, so a buffer's leading part is always big enough."""
+    if ws is None:
+        return None
+    shape = tuple(shape)
+    n = math.prod(shape)
+    buf = ws.get(name)
+    if buf is None or buf.numel() < n or buf.dtype != like.dtype or buf.device != like.device:
+        buf = like.new_empty(n)
+        ws[name] = buf
+    return buf[:n].view(shape)
+
+
+def _component_log_prob(xT: Tensor, means: Tensor, L: Tensor, ws: Optional[dict] = None) -> Tensor:
+    """:func:`component_log_prob` on samples stored as columns, ``xT (..., D, n)`` -> ``(..., K, n)``.
+
+    The differences are formed directly in the solve's layout ``(..., K, D, n)`` (no transposed
+    copy); with a workspace ``ws`` (EM without autograd) they, the whitened differences and the
+    result live in reused buffers, and the result is one of them: valid until the next call."""
+    d, n = xT.shape[-2], xT.shape[-1]
+    shape = broadcast_shapes(xT.shape[:-2] + (1,), means.shape[:-1]) + (d, n)  # (..., K, D, n)
+    Lb = L.expand(shape[:-2] + (d, d))
+    log_det = 2.0 * L.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (..., K)
+    const = (log_det + d * math.log(2.0 * math.pi)).unsqueeze(-1)  # (..., K, 1)
+    if ws is None:
+        white = torch.linalg.solve_triangular(Lb, xT.unsqueeze(-3) - means.unsqueeze(-1), upper=False)  # (..., K, D, n)
+        return -0.5 * (white.pow(2).sum(-2) + const)
+    out = _buffer(ws, "e_out", shape[:-2] + (n,), xT)  # (..., K, n)
+    c = _chunk(shape)
+    for s in range(0, n, c):  # blocks of samples: the temporaries stay in cache (see _chunk)
+        e = min(n, s + c)
+        blk = shape[:-1] + (e - s,)
+        diff = torch.sub(xT[..., s:e].unsqueeze(-3), means.unsqueeze(-1), out=_buffer(ws, "diff", blk, xT))
+        white = torch.linalg.solve_triangular(Lb, diff, upper=False, out=_buffer(ws, "work", blk, xT))
+        torch.sum(white.square_(), -2, out=out[..., s:e])
+    return out.add_(const).mul_(-0.5)
+
+
+def _chunk(shape) -> int:
+    """Samples per block for the ``(..., K, D, n)`` temporaries of the E and M steps: about 2^18
+    elements (2 MB in float64) per block, so they stay in cache and are allocated once, small
+    (10,000 x 30, K = 5: the E step 8.3 -> 7.5 ms, the M step 7.9 -> 6.1 ms)."""
+    per_sample = max(1, math.prod(shape[:-1]))
+    return max(256, (1 << 18) // per_sample)
 
 
 def _scaled_mahalanobis(q: Tensor, c: Tensor, g: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
@@ -326,11 +376,34 @@ def _frame_read_out(x: Tensor, loc: Tensor, tril: Tensor, mixing: Tensor, *, pos
     return torch.where(finite, -0.5 * maha, torch.full_like(maha, -math.inf)) + bias - const
 
 
-def _weighted_choice(p: Tensor, generator: Optional[torch.Generator]) -> Tensor:
-    """One index per row of ``p (B, n)`` with probability proportional to ``p``; uniform if a row is 0."""
-    tot = p.sum(-1, keepdim=True)
-    p = torch.where(tot > 0, p, torch.ones_like(p))
-    return torch.multinomial(p, 1, generator=generator).squeeze(-1)  # (B,)
+def _inverse_cdf(p: Tensor, u: Tensor) -> Tensor:
+    """One index per row of ``p (B, n)`` with probability proportional to ``p`` (uniform where a row
+    sums to 0), from uniforms ``u (B,)`` in ``[0, 1)``: the first ``j`` whose cumulative sum exceeds
+    ``u`` times the total (the rule of the compiled seeding as well)."""
+    n = p.shape[-1]
+    cdf = p.cumsum(-1)  # (B, n)
+    total = cdf[:, -1:]
+    idx = torch.searchsorted(cdf, u.unsqueeze(-1).to(p.dtype) * total, right=True).squeeze(-1).clamp_max(n - 1)
+    flat = (u * n).long().clamp_max(n - 1)
+    return torch.where(total.squeeze(-1) > 0, idx, flat)  # (B,)
+
+
+# the numba module of the k-means kernels (imported on first use), False once its import failed
+_KMEANS_KERNELS = None
+
+
+def _kmeans_kernels(x: Tensor):
+    """The compiled k-means kernels for ``x``, or ``None`` (another device or dtype, or no numba)."""
+    global _KMEANS_KERNELS
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return None
+    if _KMEANS_KERNELS is None:
+        try:
+            from . import _kmeans_kernels as kernels
+        except ImportError:  # numba missing or broken: the torch code does the same work
+            kernels = False
+        _KMEANS_KERNELS = kernels
+    return _KMEANS_KERNELS or None
 
 
 def _unit_box(x: Tensor, *others: Tensor) -> Tuple[Tensor, Tensor, Tuple[Tensor, ...]]:
@@ -353,6 +426,81 @@ def _check_points(x: Tensor, name: str, what: str) -> Tuple[int, int]:
     if x.dim() < 2:
         raise ValueError(f"{what}: {name} must be (..., n, D); given {tuple(x.shape)}")
     return x.shape[-2], x.shape[-1]
+
+
+def _seed_plusplus(xs: Tensor, sw: Tensor, k: int, restarts: int, generator: Optional[torch.Generator]) -> Tensor:
+    """``restarts`` k-means++ seedings of each member of ``xs (B, n, F)`` (unit-box data, see
+    :func:`_unit_box`), weights ``sw (B, n)``: the picked sample indices ``(R, B, K)``.
+
+    The squared distances to the new picks come from one ``(n, F) x (F, R)`` product per member
+    (``|x|^2 - 2 x.c + |c|^2``; in the unit box nothing cancels badly), so the seedings share the data
+    instead of copying it ``R`` times.  The draws take the rows restart-major, as a batch ``(R, B)``."""
+    B, n, F = xs.shape
+    # one uniform per pick, from the caller's generator: both paths draw the same picks
+    u = torch.rand((restarts, B, k), generator=generator, dtype=torch.float64, device=xs.device)  # (R, B, K)
+    kernels = _kmeans_kernels(xs)
+    if kernels is not None:
+        picks = np.empty((restarts, B, k), dtype=np.int64)
+        kernels.seed_plusplus(xs.detach().transpose(-1, -2).contiguous().numpy(),
+                              sw.detach().to(xs.dtype).contiguous().numpy(), u.numpy(), picks)
+        return torch.from_numpy(picks)
+    x2 = xs.square().sum(-1)  # (B, n)
+    swr = sw.unsqueeze(0).expand(restarts, B, n)  # (R, B, n)
+
+    def dist(idx):  # idx (R, B) -> squared distances of every sample to its restart's pick (B, n, R)
+        c = torch.gather(xs, 1, idx.transpose(0, 1).unsqueeze(-1).expand(B, restarts, F))  # (B, R, F)
+        return torch.baddbmm((x2.unsqueeze(-1) + c.square().sum(-1).unsqueeze(-2)), xs, c.transpose(-1, -2),
+                             alpha=-2.0).clamp_min_(0.0)
+
+    idx = _inverse_cdf(swr.reshape(-1, n), u[..., 0].reshape(-1)).reshape(restarts, B)
+    picks = [idx]
+    d2 = dist(idx)  # (B, n, R)
+    for j in range(1, k):  # loop over K (small), never over the batch
+        p = d2.permute(2, 0, 1) * swr  # (R, B, n)
+        idx = _inverse_cdf(p.reshape(-1, n), u[..., j].reshape(-1)).reshape(restarts, B)
+        picks.append(idx)
+        d2 = torch.minimum(d2, dist(idx))
+    return torch.stack(picks, -1)  # (R, B, K)
+
+
+def _lloyd(xs: Tensor, sw: Tensor, cs: Tensor, n_iter: int) -> Tuple[Tensor, Tensor, Tensor]:
+    """Lloyd iterations of ``R`` clusterings per member on unit-box data ``xs (B, n, F)`` from
+    centres ``cs (B, R, K, F)``, weights ``sw (B, n)``; empty clusters keep their centre.
+
+    Returns ``(centres (B, R, K, F), labels (B, n, R), d2 (B, n, R))`` with ``d2`` every sample's
+    squared distance to its nearest centre.  Stops early at the fixed point (labels unchanged)."""
+    B, R, K, F = cs.shape
+    n = xs.shape[1]
+    kernels = _kmeans_kernels(xs)
+    if kernels is not None:  # one pass over the data per step, each restart to its own fixed point
+        c = cs.detach().to(xs.dtype).contiguous().numpy().copy()  # (B, R, K, F), updated in place
+        labels, d2 = np.empty((B, R, n), dtype=np.int64), np.empty((B, R, n), dtype=c.dtype)
+        kernels.lloyd(xs.detach().transpose(-1, -2).contiguous().numpy(), sw.detach().to(xs.dtype).contiguous().numpy(),
+                      c, n_iter, labels, d2)
+        return torch.from_numpy(c), torch.from_numpy(labels).permute(0, 2, 1), torch.from_numpy(d2).permute(0, 2, 1)
+    tiny = torch.finfo(xs.dtype).tiny
+    x2 = xs.square().sum(-1)  # (B, n)
+    xw1 = torch.cat([xs, torch.ones_like(xs[..., :1])], -1) * sw.unsqueeze(-1)  # (B, n, F + 1) [w x, w]
+    prev = None
+    for it in range(n_iter + 1):
+        # nearest centre: argmin_k |c_k|^2 - 2 x . c_k (|x|^2 is the same for every k), one batched
+        # matmul for all R clusterings instead of all differences
+        score = torch.baddbmm(cs.square().sum(-1).reshape(B, 1, R * K), xs, cs.reshape(B, R * K, F).transpose(-1, -2),
+                              alpha=-2.0).reshape(B, n, R, K)
+        best, labels = score.min(-1)  # (B, n, R)
+        # the centres are a function of the labels only: the same labels again is the fixed point,
+        # so the remaining iterations would change nothing (one host sync per iteration)
+        if it == n_iter or (prev is not None and torch.equal(labels, prev)):
+            break
+        prev = labels
+        # the sums and counts of all R clusterings from one product with the assignment matrix
+        # (cluster k of restart r is column r K + k); a matmul, so repeatable on every device
+        assign = xs.new_zeros(B, n, R * K).scatter_(2, labels + torch.arange(R, device=xs.device) * K, 1.0)
+        sc = assign.transpose(-1, -2) @ xw1  # (B, R K, F + 1)
+        sums, count = sc[..., :F], sc[..., F]
+        new = (sums / count.clamp_min(tiny).unsqueeze(-1)).reshape(B, R, K, F)
+        cs = torch.where((count > 0).reshape(B, R, K, 1), new, cs)
+    return cs, labels, (x2.unsqueeze(-1) + best).clamp_min(0.0)
 
 
 def kmeans_plusplus(
@@ -383,15 +531,8 @@ def kmeans_plusplus(
             raise ValueError(f"kmeans_plusplus: sample_weight must be (..., {n}); given {describe(sample_weight)}")
         sw = sample_weight.detach().expand(batch + (n,)).reshape(-1, n)
         sw = sw / sw.amax(-1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
-    rows = torch.arange(xb.shape[0], device=x.device)
-    idx = _weighted_choice(sw, generator)
-    picks = [idx]
-    d2 = (xs - xs[rows, idx].unsqueeze(1)).pow(2).sum(-1)  # (B, n)
-    for _ in range(1, k):  # loop over K (small), never over the batch
-        idx = _weighted_choice(d2 * sw, generator)
-        picks.append(idx)
-        d2 = torch.minimum(d2, (xs - xs[rows, idx].unsqueeze(1)).pow(2).sum(-1))
-    centres = torch.stack([xb[rows, i] for i in picks], dim=1)  # (B, K, D) the data points themselves
+    picks = _seed_plusplus(xs, sw, k, 1, generator)[0]  # (B, K)
+    centres = torch.gather(xb, 1, picks.unsqueeze(-1).expand(picks.shape + (d,)))  # (B, K, D) the data points themselves
     return centres.reshape(batch + (k, d))  # (..., K, D)
 
 
@@ -418,17 +559,8 @@ def kmeans(x: Tensor, centres: Tensor, n_iter: int = 10, sample_weight: Optional
     xs, (mid, a), (cs,) = _unit_box(xb, cb)  # distances in the unit box: no overflow at any scale
     sw = torch.ones(xb.shape[:-1], dtype=x.dtype, device=x.device) if sample_weight is None else \
         sample_weight.to(x.dtype).expand(batch + (n,)).reshape(-1, n)
-    labels = None
-    for it in range(n_iter + 1):
-        dist = torch.cdist(xs, cs)  # (B, n, K)
-        labels = dist.argmin(-1)  # (B, n)
-        if it == n_iter:
-            break
-        onehot = nn.functional.one_hot(labels, k).to(x.dtype) * sw.unsqueeze(-1)  # (B, n, K)
-        count = onehot.sum(-2)  # (B, K)
-        sums = onehot.transpose(-1, -2) @ xs  # (B, K, D)
-        new = sums / count.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
-        cs = torch.where((count > 0).unsqueeze(-1), new, cs)
+    cs, labels, _ = _lloyd(xs, sw, cs.unsqueeze(1), n_iter)  # (B, 1, K, D), (B, n, 1)
+    cs, labels = cs[:, 0], labels[..., 0]
     return (mid + a * cs).reshape(batch + (k, d)), labels.reshape(batch + (n,))
 
 
@@ -440,6 +572,8 @@ def m_step(
     covariance_type: str = "full",
     log_lik: Optional[Tensor] = None,
     data_cov: Optional[Tensor] = None,
+    *,
+    valid: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """Maximisation step (paper 001 eqs. 6-8) with covariance regularisation and empty-component re-seeding.
 
@@ -455,6 +589,9 @@ def m_step(
             a number, or a tensor ``(...)`` broadcasting against the batch dims.
         covariance_type: ``"full"`` or ``"diag"``.
         log_lik: ``(..., n)`` per-sample log-likelihood (for re-seeding); data_cov: ``(..., D, D)``.
+        valid: optional ``(..., K)`` mask of the components that exist: the others (padding, when
+            mixtures of different ``K`` share one batch) get weight 0, mean 0 and covariance ``I``
+            and are never re-seeded; their responsibilities must be 0.
 
     Returns:
         ``(mixing_weights (..., K), means (..., K, D), scale_tril (..., K, D, D), n_empty (...))``.
@@ -464,23 +601,51 @@ def m_step(
     if resp.dim() < 2 or resp.shape[-1] != n or sample_weight.shape[-1:] != (n,):
         raise ValueError(f"m_step: expected resp (..., K, {n}) and sample_weight (..., {n}) for x {tuple(x.shape)}; "
                          f"given {tuple(resp.shape)}, {tuple(sample_weight.shape)}")
+    if valid is not None and (not torch.is_tensor(valid) or valid.dtype != torch.bool or valid.shape[-1:] != resp.shape[-2:-1]):
+        raise ValueError(f"m_step: valid must be a bool mask (..., {resp.shape[-2]}); given {describe(valid)}")
+    return _m_step(x, x.transpose(-1, -2), resp, sample_weight, reg_covar, covariance_type, log_lik, data_cov, valid)
+
+
+def _m_step(x: Tensor, xT: Tensor, resp: Tensor, sample_weight: Tensor, reg_covar, covariance_type: str,
+            log_lik: Optional[Tensor], data_cov: Optional[Tensor], valid: Optional[Tensor] = None,
+            ws: Optional[dict] = None) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`m_step` given also the samples as columns ``xT (..., D, n)``; with a workspace ``ws``
+    (EM without autograd) the ``(..., K, D, n)`` temporaries live in reused buffers."""
+    n, d = x.shape[-2:]
     k = resp.shape[-2]
     reg = reg_covar[..., None, None] if torch.is_tensor(reg_covar) else reg_covar  # (..., 1, 1) per member
     r = resp * sample_weight.unsqueeze(-2)  # (..., K, n)
     nk = r.sum(-1)  # (..., K)
     total = sample_weight.sum(-1, keepdim=True)  # (..., 1)
     tiny = torch.finfo(x.dtype).tiny
-    means = (r @ x) / nk.clamp_min(tiny).unsqueeze(-1)  # (..., K, D)
-    diff = x.unsqueeze(-3) - means.unsqueeze(-2)  # (..., K, n, D)
+    means = (r @ x) / nk.clamp_min(tiny).unsqueeze(-1)  # (..., K, D)  eq. 7
+    # eq. 8 from the differences in the layout (..., K, D, n): one batched product per component
+    shape = broadcast_shapes(xT.shape[:-2] + (1,), means.shape[:-1]) + (d, n)
     eye = torch.eye(d, dtype=x.dtype, device=x.device)
-    if covariance_type == "full":
-        cov = (r.unsqueeze(-1) * diff).transpose(-1, -2) @ diff  # (..., K, D, D)
-    else:
-        cov = torch.diag_embed((r.unsqueeze(-1) * diff.pow(2)).sum(-2))  # (..., K, D, D)
+    full = covariance_type == "full"
+    if ws is None:
+        diff = xT.unsqueeze(-3) - means.unsqueeze(-1)  # (..., K, D, n)
+        rdiff = diff * r.unsqueeze(-2)
+        cov = rdiff @ diff.transpose(-1, -2) if full else torch.diag_embed((rdiff * diff).sum(-1))  # (..., K, D, D)
+    else:  # blocks of samples in reused buffers, accumulated (see _chunk)
+        c = _chunk(shape)
+        cov = None
+        for s in range(0, n, c):
+            e = min(n, s + c)
+            blk = shape[:-1] + (e - s,)
+            diff = torch.sub(xT[..., s:e].unsqueeze(-3), means.unsqueeze(-1), out=_buffer(ws, "diff", blk, x))
+            rdiff = torch.mul(diff, r[..., s:e].unsqueeze(-2), out=_buffer(ws, "work", blk, x))
+            part = rdiff @ diff.transpose(-1, -2) if full else (rdiff.mul_(diff)).sum(-1)  # (..., K, D, D) / (..., K, D)
+            cov = part if cov is None else cov.add_(part)
+        if not full:
+            cov = torch.diag_embed(cov)
     reg_k = reg.unsqueeze(-3) if torch.is_tensor(reg) else reg  # (..., 1, 1, 1) against (..., K, D, D)
     cov = cov / nk.clamp_min(tiny)[..., None, None] + reg_k * eye
-    weights = nk / total  # (..., K)
+    weights = nk / total  # (..., K)  eq. 6
     empty = nk < 1e-8 * total  # (..., K)
+    if valid is not None:
+        empty = empty & valid
+        cov = torch.where(valid[..., None, None], cov, eye)  # padding: a harmless factor
     n_empty = empty.sum(-1)
     can_reseed = log_lik is not None and data_cov is not None
     if validating():
@@ -492,7 +657,7 @@ def m_step(
     if reseed:
         worst = torch.topk(-log_lik, min(k, n), dim=-1).indices  # (..., min(K, n)) worst-explained first
         rank = (torch.cumsum(empty.long(), -1) - 1).clamp(0, worst.shape[-1] - 1)  # (..., K)
-        batch = torch.broadcast_shapes(rank.shape[:-1], worst.shape[:-1], x.shape[:-2])
+        batch = broadcast_shapes(rank.shape[:-1], worst.shape[:-1], x.shape[:-2])
         pick = torch.gather(worst.expand(batch + worst.shape[-1:]), -1, rank.expand(batch + (k,)))  # (..., K)
         seed = torch.gather(x.expand(batch + x.shape[-2:]), -2, pick.unsqueeze(-1).expand(batch + (k, d)))  # (..., K, D)
         means = torch.where(empty.unsqueeze(-1), seed, means)
@@ -608,11 +773,161 @@ def _warn_not_converged(res: EMResult, enabled: bool, max_iter: int, tol: float,
                       f"max_iter = {max_iter} iterations (tol = {tol})", RuntimeWarning, stacklevel=3)
 
 
+INIT_SELECT = ("inertia", "likelihood")
+
+
+class _EMContext:
+    """What :func:`run_em` hands the model's callbacks besides the data of the members still iterating.
+
+    ``ws``: the workspace of reused buffers (``None`` when autograd records, see :func:`_buffer`);
+    ``valid``: ``(M, K)`` mask of the components that exist (``None`` unless mixtures of different
+    ``K`` share the batch); ``args``: the ``member_args`` tensors of these members ``(M,)``;
+    ``cache``: per working set (cleared whenever members leave), e.g. the samples as columns."""
+
+    __slots__ = ("ws", "valid", "args", "cache")
+
+    def __init__(self, ws: Optional[dict], valid: Optional[Tensor], args: Dict[str, Tensor]) -> None:
+        self.ws, self.valid, self.args, self.cache = ws, valid, args, {}
+
+
+def _initialise(xfb: Tensor, swb: Tensor, k: int, *, n_init: int, kmeans_iter: int, init_means: Optional[Tensor],
+                init_labels, generator, init_select: str):
+    """Initial hard assignments of one ``K`` for the ``Bn`` datasets ``xfb (Bn, n, F)``.
+
+    Returns ``labels (R, Bn, n)``, the squared distance of every sample to its centre ``(R, Bn, n)``
+    and ``chosen (Bn,)`` (the seeding kept by ``init_select="inertia"``, else ``None``) with ``R``
+    the initialisations that go on to EM."""
+    Bn, n, F = xfb.shape
+    xs, (mid, a), _ = _unit_box(xfb)  # (Bn, n, F): once, shared by every seeding
+    given = None
+    if init_labels is not None:
+        given = init_labels.reshape(Bn, n)
+        onehot = nn.functional.one_hot(given, k).to(xfb.dtype)  # (Bn, n, K)
+        count = onehot.sum(-2)
+        cs = ((onehot.transpose(-1, -2) @ xs) / count.clamp_min(1.0).unsqueeze(-1)).unsqueeze(1)  # (Bn, 1, K, F)
+        kmeans_iter = 0
+    elif init_means is not None:
+        cs = ((init_means.reshape(Bn, k, F) - mid) / a).unsqueeze(1)  # (Bn, 1, K, F)
+    else:
+        swn = swb / swb.amax(-1, keepdim=True).clamp_min(torch.finfo(xfb.dtype).tiny)
+        picks = _seed_plusplus(xs, swn, k, n_init, generator)  # (R, Bn, K)
+        cs = torch.gather(xs, 1, picks.permute(1, 0, 2).reshape(Bn, -1, 1).expand(Bn, n_init * k, F)).reshape(Bn, n_init, k, F)
+    restarts = cs.shape[1]
+    chosen = None
+    if init_select == "inertia" and restarts > 1:
+        # the seedings are compared after one Lloyd step (a bad seeding, two picks in one cluster,
+        # stands out by then) by their weighted within-cluster sum of squares, and only the best
+        # goes on: the other seedings' remaining Lloyd steps and their EM are not run
+        cs, labels, d2 = _lloyd(xs, swb, cs, min(kmeans_iter, 1))  # (Bn, R, K, F), (Bn, n, R), (Bn, n, R)
+        chosen = (swb.unsqueeze(-1) * d2).sum(1).argmin(-1)  # (Bn,)
+        cs = torch.take_along_dim(cs, chosen[:, None, None, None], 1)  # (Bn, 1, K, F)
+        kmeans_iter -= min(kmeans_iter, 1)
+    cs, labels, d2 = _lloyd(xs, swb, cs, kmeans_iter)  # (Bn, R, K, F), (Bn, n, R), (Bn, n, R)
+    labels, d2 = labels.permute(2, 0, 1), d2.permute(2, 0, 1)  # (R, Bn, n)
+    if given is not None:  # keep the given assignment (nearest-centre would redraw it)
+        labels = given.unsqueeze(0)
+        d2 = (xs - torch.gather(cs[:, 0], 1, given.unsqueeze(-1).expand(Bn, n, F))).pow(2).sum(-1).unsqueeze(0)
+    return labels, d2, chosen
+
+
+def _normalise_log(logp: Tensor, out: Optional[Tensor] = None, valid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    """``log sum_k exp(logp)`` ``(..., n)`` and the posteriors ``exp(logp - that)`` ``(..., K, n)`` of
+    ``logp (..., K, n)``, from one pass of exponentials shifted by each sample's largest term (no
+    overflow, no underflow of the largest).  A sample whose terms are all ``-inf`` gets ``-inf``
+    and zero posteriors (the shift is then 0), as ``torch.logsumexp`` would give ``-inf``.
+    ``out``: an optional buffer for the posteriors; ``valid (..., K)``: components that exist (the
+    others get exactly zero posterior)."""
+    m = logp.detach().amax(-2, keepdim=True)  # (..., 1, n) a constant shift: no gradient needed through it
+    fin = torch.isfinite(m)
+    m = torch.where(fin, m, torch.zeros_like(m))
+    # exponents below the smallest normal number's log are clamped there: their exp is ~1e-308
+    # (float64) instead of 0 or subnormal, which changes no sum, and exp's slow path for underflow
+    # and -inf (2-4x the normal cost) is never taken
+    floor = math.log(torch.finfo(logp.dtype).tiny)
+    if out is not None:
+        e = torch.sub(logp, m, out=out).clamp_min_(floor).exp_()  # (..., K, n)
+    else:
+        e = (logp - m).clamp_min(floor).exp()
+    if valid is not None:  # padding components: exactly no mass (the clamp gave them ~1e-308)
+        e = e.masked_fill_(~valid.unsqueeze(-1), 0.0) if out is not None else e.masked_fill(~valid.unsqueeze(-1), 0.0)
+    tot = e.sum(-2, keepdim=True)  # (..., 1, n) >= 1 where a term is finite
+    ll = torch.where(fin, tot.log() + m, torch.full_like(m, -math.inf))
+    tot = torch.where(fin, tot, torch.full_like(tot, math.inf))  # no finite term: zero posteriors
+    return ll.squeeze(-2), (e.div_(tot) if out is not None else e / tot)
+
+
+def _em_loop(xb, swb, dcb, args_b, data_of, params, valid, e_fn, m_fn, tol, max_iter, ws):
+    """EM on ``M`` members (``data_of (M,)``: the dataset row of each); a member leaves the batch as
+    soon as it converges.
+
+    Returns ``(params (M, ...), n_iter (M,), converged (M,), log_lik (M,), history (M, I), n_e (M,))``
+    with ``n_e`` the E steps each member ran (its own history length)."""
+    M, dev = data_of.shape[0], data_of.device
+    total_b = swb.sum(-1)  # (Bn,)
+    identity = M == xb.shape[0]  # the members are the datasets themselves (data_of = arange)
+
+    def gather(ids):
+        if identity and ids.shape[0] == M:
+            return xb, swb, dcb, args_b, valid, total_b
+        rows = data_of[ids]
+        return (xb.index_select(0, rows), swb.index_select(0, rows), dcb.index_select(0, rows),
+                {name: a.index_select(0, rows) for name, a in args_b.items()},
+                None if valid is None else valid.index_select(0, ids), total_b.index_select(0, rows))
+
+    ids = torch.arange(M, device=dev)
+    xw, sww, dcw, argsw, validw, totw = gather(ids)
+    ctx = _EMContext(ws, validw, argsw)
+    ll_all = swb.new_full((M,), -math.inf)
+    n_iter = torch.zeros(M, dtype=torch.long, device=dev)
+    n_e = torch.zeros(M, dtype=torch.long, device=dev)
+    prev = swb.new_full((M,), -math.inf)
+    hist, finished = [], []  # finished: (ids, params, converged, log_lik) chunks
+    exhausted = True
+    for it in range(max_iter):
+        logp = e_fn(xw, params, ctx)  # (M_w, K, n)
+        if validw is not None:  # padding components: exactly no mass
+            logp = logp.masked_fill(~validw.unsqueeze(-1), -math.inf)
+        # log p(x_j) by log-sum-exp and the responsibilities from the same exponentials (one exp pass)
+        ll_n, resp = _normalise_log(logp, _buffer(ws, "resp", logp.shape, logp), validw)  # (M_w, n), (M_w, K, n)
+        ll = (sww * ll_n).sum(-1) / totw  # (M_w,) mean per sample
+        ll_all = ll_all.index_copy(0, ids, ll)
+        hist.append(ll_all)
+        n_e[ids] += 1
+        conv = (ll - prev).abs() <= tol
+        stop = conv
+        if bool(stop.any()):  # one host sync per iteration (as the stopping test always had)
+            finished.append((ids[stop], tuple(p[stop] for p in params), conv[stop], ll[stop] * totw[stop]))
+            keep = ~stop
+            ids = ids[keep]
+            if ids.numel() == 0:
+                exhausted = False
+                break
+            params = tuple(p[keep] for p in params)
+            resp, ll_n, prev = resp[keep], ll_n[keep], ll[keep]
+            xw, sww, dcw, argsw, validw, totw = gather(ids)
+            ctx = _EMContext(ws, validw, argsw)
+        else:
+            prev = ll
+        params = m_fn(xw, sww, resp, ll_n, dcw, ctx)
+        n_iter[ids] += 1
+    if exhausted and ids.numel():  # members that hit max_iter: the likelihood of the parameters returned
+        logp = e_fn(xw, params, ctx)
+        if validw is not None:
+            logp = logp.masked_fill(~validw.unsqueeze(-1), -math.inf)
+        ll_last = (sww * torch.logsumexp(logp, dim=-2)).sum(-1)
+        finished.append((ids, params, torch.zeros_like(ids, dtype=torch.bool), ll_last))
+    order = torch.argsort(torch.cat([f[0] for f in finished]))  # back to member order
+    out = tuple(torch.cat([f[1][i] for f in finished])[order] for i in range(len(finished[0][1])))
+    converged = torch.cat([f[2] for f in finished])[order]
+    log_lik = torch.cat([f[3] for f in finished])[order]
+    return out, n_iter, converged, log_lik, torch.stack(hist, -1), n_e
+
+
 def run_em(
     x: Tensor,
     sw: Tensor,
     x_flat: Tensor,
-    k: int,
+    k,
     e_fn: Callable,
     m_fn: Callable,
     data_cov_fn: Callable,
@@ -622,91 +937,120 @@ def run_em(
     tol: float,
     max_iter: int,
     init_means: Optional[Tensor] = None,
-    init_labels: Optional[Tensor] = None,
+    init_labels=None,
     generator: Optional[torch.Generator] = None,
-) -> Tuple[Tuple[Tensor, ...], EMResult]:
+    init_select: str = "inertia",
+    member_args: Optional[Dict[str, Tensor]] = None,
+):
     """EM shared by :class:`GaussianMixture` and :class:`~torchprim.tpgmm.TPGMM`.
 
-    Restarts are a leading batch dim ``R``; k-means(++) runs on ``x_flat (..., n, F)``; the model
-    enters only through ``e_fn(x, params) -> log pi_k + log p(x_j | k)`` ``(..., K, n)`` and
-    ``m_fn(x, sw, resp (..., K, n), log_lik (..., n), data_cov) -> params``.  Members that
-    converged stop changing, so a batched fit equals a loop of single fits.  ``init_labels (..., n)``
-    (hard assignments, e.g. time bins) replaces the k-means initialisation.  The models call it on
-    standardised data (see :func:`_standardise`); it works in whatever units it is given.
+    k-means(++) runs on ``x_flat (..., n, F)``; the model enters only through
+    ``e_fn(x, params, ctx) -> log pi_k + log p(x_j | k)`` ``(M, K, n)`` and
+    ``m_fn(x, sw, resp (M, K, n), log_lik (M, n), data_cov, ctx) -> params``, called on the ``M``
+    members still iterating (``x (M, n, ...)``, ``ctx`` an :class:`_EMContext`); ``params`` is
+    ``(mixing weights (M, K), means (M, ..., K, D), scale_tril (M, ..., K, D, D))``.
 
-    Returns ``(params, EMResult)`` with the best restart picked per member.
+    * **Members leave the batch** as soon as they converge: batched datasets, restarts and the
+      candidates of a model selection cost nothing once done (each member's iterations are its own,
+      so a batched fit equals a loop of single fits).
+    * ``init_select="inertia"`` (default): of the ``n_init`` k-means++ seedings (each followed by
+      Lloyd iterations) only the one with the smallest within-cluster sum of squares goes on to EM;
+      ``"likelihood"``: EM from every seeding, the best final likelihood kept (each restart leaves
+      the batch when it converges; none is stopped for lagging behind: EM crosses plateaus, so a
+      restart's gain per iteration does not bound what it still reaches).
+    * ``k``: an int, or a sequence of ints (a model selection): every ``K`` is initialised in turn
+      (the generator is drawn from in the order a loop of fits would), padded to the largest and
+      fitted in the same batch; ``init_labels`` is then a sequence with one entry (or ``None``) per
+      ``K``, and the result a list with one ``(params, EMResult)`` per ``K``.
+    * ``init_labels (..., n)`` (hard assignments, e.g. time bins) or ``init_means (..., K, F)``
+      replace the k-means++ seeding (one initialisation).
+    * ``member_args``: tensors ``(...)`` per dataset that the callbacks need per member (e.g. a
+      per-dataset regulariser), handed over as ``ctx.args``.
+
+    The models call it on standardised data (see :func:`_standardise`); it works in whatever units it
+    is given.  Returns ``(params, EMResult)`` with the best restart picked per member (a list of
+    them for a sequence ``k``).
     """
+    if not isinstance(init_select, str) or init_select not in INIT_SELECT:
+        raise ValueError(f"init_select must be one of {INIT_SELECT}; given {init_select!r}")
+    single = isinstance(k, numbers.Integral) and not isinstance(k, bool)
+    ks = [positive_int(k, "n_components")] if single else [positive_int(c, "n_components") for c in k]
     n = x_flat.shape[-2]
-    k = positive_int(k, "n_components")
-    if k > n:
-        raise ValueError(f"n_components = {k} exceeds the number of samples n = {n}")
-    if init_means is not None and init_labels is not None:
+    if max(ks) > n:
+        raise ValueError(f"n_components = {max(ks)} exceeds the number of samples n = {n}")
+    labels_per_k = [init_labels] if single else (list(init_labels) if init_labels is not None else [None] * len(ks))
+    if len(labels_per_k) != len(ks):
+        raise ValueError(f"init_labels: expected one entry per K ({len(ks)}); given {len(labels_per_k)}")
+    if init_means is not None and any(lab is not None for lab in labels_per_k):
         raise ValueError("give at most one of init_means and init_labels")
-    if init_labels is not None:
-        given_labels = _check_labels(init_labels, x_flat.shape[:-1], k, x_flat.device)
-        onehot = nn.functional.one_hot(given_labels, k).to(x_flat.dtype)  # (..., n, K)
-        count = onehot.sum(-2)
-        init_means = (onehot.transpose(-1, -2) @ x_flat) / count.clamp_min(1.0).unsqueeze(-1)  # (..., K, F)
-        kmeans_iter = 0
-    if init_means is not None:
-        init = _check_init_means(init_means, k, x_flat.shape[-1], x_flat.shape[:-2], x_flat)
-        restarts = 1
-        centres = init.expand(x_flat.shape[:-2] + init.shape[-2:]).unsqueeze(0)
-    else:
-        restarts = n_init
-    lead = (restarts,)
-    xr = x.unsqueeze(0).expand(lead + x.shape)  # (R, ...) restarts as a batch dim
-    xfr = x_flat.unsqueeze(0).expand(lead + x_flat.shape)  # (R, ..., n, F)
-    swr = sw.unsqueeze(0).expand(lead + sw.shape)  # (R, ..., n)
-    if init_means is None:
-        centres = kmeans_plusplus(xfr, k, sample_weight=swr, generator=generator)
-    centres, labels = kmeans(xfr, centres, kmeans_iter, swr)
-    if init_labels is not None:  # keep the given assignment (nearest-centre would redraw it)
-        labels = given_labels.unsqueeze(0).expand(labels.shape)
-    resp = nn.functional.one_hot(labels, k).to(x.dtype).transpose(-1, -2)  # (R, ..., K, n)
-    data_cov = data_cov_fn(xr, swr)
-    var = data_cov[0].diagonal(dim1=-2, dim2=-1)  # (..., D) per-dimension data variance
+    if len(ks) > 1 and init_means is not None:
+        raise ValueError("init_means fixes K: give it for a single n_components only")
+    batch = sw.shape[:-1]
+    Bn = batch.numel()
+    xb = x.reshape((Bn,) + x.shape[len(batch):])  # (Bn, n, ...)
+    xfb = x_flat.reshape(Bn, n, x_flat.shape[-1])  # (Bn, n, F)
+    swb = sw.reshape(Bn, n)
+    data_cov = data_cov_fn(x, sw)
+    var = data_cov.diagonal(dim1=-2, dim2=-1)  # (..., D) per-dimension data variance
     const = var <= 1e-12 * var.amax(-1, keepdim=True).clamp_min(torch.finfo(var.dtype).tiny)
     if validating() and bool(const.any()):  # a diagnostic that reads values: skipped with validation off
         dims = sorted(set(const.nonzero()[:, -1].tolist()))
         warnings.warn(f"dimension(s) {dims} of the data are (nearly) constant; their variance comes only from "
                       f"the covariance regularisation", RuntimeWarning, stacklevel=3)
-    # the hard assignment may leave clusters empty: re-seed them at the samples farthest from their centre
-    d2 = (xfr - torch.gather(centres, -2, labels.unsqueeze(-1).expand(xfr.shape))).pow(2).sum(-1)  # (R, ..., n)
-    params = m_fn(xr, swr, resp, -d2, data_cov)
+    dcb = data_cov.reshape((Bn,) + data_cov.shape[len(batch):])
+    args_b = {name: a.expand(batch).reshape(Bn) for name, a in (member_args or {}).items()}
+    if init_means is not None:
+        init_means = _check_init_means(init_means, ks[0], xfb.shape[-1], batch, x_flat).expand(batch + (ks[0], xfb.shape[-1]))
 
-    total = swr.sum(-1)  # (R, ...)
-    active = torch.ones(total.shape, dtype=torch.bool, device=x.device)
-    n_iter = torch.zeros(total.shape, dtype=torch.long, device=x.device)
-    prev = torch.full(total.shape, -math.inf, dtype=x.dtype, device=x.device)
-    hist = []
-    for _ in range(max_iter):
-        logp = e_fn(xr, params)  # (R, ..., K, n)
-        ll_n = torch.logsumexp(logp, dim=-2)  # (R, ..., n)  log p(x_j), log-sum-exp: no underflow
-        ll = torch.where(active, (swr * ll_n).sum(-1) / total, prev)  # mean per sample
-        hist.append(ll)
-        active = active & ~((ll - prev).abs() <= tol)
-        if not bool(active.any()):
-            break
-        resp = (logp - ll_n.unsqueeze(-2)).exp()  # (R, ..., K, n)
-        new = m_fn(xr, swr, resp, ll_n, data_cov)
-        params = tuple(torch.where(active.reshape(active.shape + (1,) * (p.dim() - active.dim())), q, p)
-                       for p, q in zip(params, new))
-        n_iter = n_iter + active.long()
-        prev = ll
-    log_lik = hist[-1] * total
-    if bool(active.any()):  # members that hit max_iter: the likelihood of the parameters returned
-        ll_last = (swr * torch.logsumexp(e_fn(xr, params), dim=-2)).sum(-1)
-        log_lik = torch.where(active, ll_last, log_lik)
-    history = torch.stack(hist, -1)  # (R, ..., I)
-    best = log_lik.argmax(0)  # (...) restart with the best final likelihood
+    ws = None if torch.is_grad_enabled() else {}  # reused buffers, E and M steps alike (see _buffer)
+    k_max = max(ks)
+    padded = min(ks) < k_max  # mixtures of different K share the batch: mask the padding components
+    blocks = []  # per K: (members, restarts, chosen)
+    resp_all, d2_all, data_of_all, valid_all = [], [], [], []
+    for c, (kc, lab) in enumerate(zip(ks, labels_per_k)):  # in order: the generator's draws of a loop of fits
+        if lab is not None:
+            lab = _check_labels(lab, batch + (n,), kc, x.device)
+        labels, d2, chosen = _initialise(xfb, swb, kc, n_init=n_init, kmeans_iter=kmeans_iter, init_means=init_means,
+                                         init_labels=lab, generator=generator, init_select=init_select)
+        R = labels.shape[0]
+        data_of = torch.arange(R * Bn, device=x.device) % Bn  # member (r, b) -> dataset b
+        resp_all.append(nn.functional.one_hot(labels.reshape(R * Bn, n), k_max).to(x.dtype).transpose(-1, -2))
+        d2_all.append(d2.reshape(R * Bn, n))
+        data_of_all.append(data_of)
+        if padded:
+            valid_all.append((torch.arange(k_max, device=x.device) < kc).expand(R * Bn, k_max))
+        blocks.append((R * Bn, R, chosen))
+    data_of = torch.cat(data_of_all)
+    valid = torch.cat(valid_all) if valid_all else None
+    identity = data_of.shape[0] == Bn  # one member per dataset: the data as they are
+    rows = (lambda t: t) if identity else (lambda t: t.index_select(0, data_of))  # noqa: E731
+    ctx = _EMContext(ws, valid, {name: rows(a) for name, a in args_b.items()})
+    # one M step from the hard assignments of every K and restart (responsibilities (M, K_max, n));
+    # it re-seeds clusters the assignment left empty at the samples farthest from their centre
+    params = m_fn(rows(xb), rows(swb), torch.cat(resp_all), -torch.cat(d2_all), rows(dcb), ctx)
+    params, n_iter, conv, log_lik, history, n_e = _em_loop(xb, swb, dcb, args_b, data_of, params, valid, e_fn, m_fn,
+                                                           tol, max_iter, ws)
 
-    def pick(t: Tensor) -> Tensor:
-        idx = best.reshape((1,) + best.shape + (1,) * (t.dim() - 1 - best.dim()))
-        return torch.take_along_dim(t, idx.expand((1,) + t.shape[1:]), dim=0).squeeze(0)
+    results, off = [], 0
+    for (m, R, chosen), kc in zip(blocks, ks):
+        sl = slice(off, off + m)
+        off += m
+        ll = log_lik[sl].reshape(R, Bn)
+        best = ll.argmax(0) if R > 1 else torch.zeros(Bn, dtype=torch.long, device=x.device)  # (Bn,)
 
-    res = EMResult(pick(n_iter), pick(~active), pick(log_lik), pick(history), best)
-    return tuple(pick(p) for p in params), res
+        def pick(t: Tensor) -> Tensor:  # (R Bn, ...) -> (..., ...) the best restart of every dataset
+            t = t.reshape((R, Bn) + t.shape[1:])
+            idx = best.reshape((1, Bn) + (1,) * (t.dim() - 2))
+            return torch.take_along_dim(t, idx, dim=0).squeeze(0).reshape(batch + t.shape[2:])
+
+        w, mu, L = (p[sl] for p in params)
+        if kc < k_max:  # drop the padding
+            w, mu, L = w[..., :kc], mu[..., :kc, :], L[..., :kc, :, :]
+        steps = int(n_e[sl].max())
+        res = EMResult(pick(n_iter[sl]), pick(conv[sl]), pick(log_lik[sl]), pick(history[sl, :steps]),
+                       (best if chosen is None else chosen).reshape(batch))
+        results.append(((pick(w), pick(mu), pick(L)), res))
+    return results[0] if single else results
 
 
 def _prepare_fit(x: Tensor, sw: Tensor, reg_covar: float, reg_scale):
@@ -763,9 +1107,13 @@ class GaussianMixture(BatchedState):
             ``fit(..., reg_scale=1.0)`` keeps the absolute meaning.
         tol: ``>= 0``, convergence tolerance on the change of the mean log-likelihood per sample.
         max_iter: ``>= 1`` maximum EM iterations.
-        n_init: ``>= 1`` k-means++ restarts; the one with the best final likelihood is kept
-            (restarts run batched).
-        kmeans_iter: ``>= 0`` Lloyd iterations after k-means++ seeding.
+        n_init: ``>= 1`` k-means++ seedings, each followed by Lloyd iterations (batched).
+        init_select: which seedings run EM: ``"inertia"`` (default) only the one with the smallest
+            within-cluster sum of squares after one Lloyd step (it alone takes the remaining Lloyd
+            steps: the seedings cost ``O(n K D)`` per step, EM ``O(n K D^2)`` per iteration); ``"likelihood"`` every one, keeping the best final likelihood (each
+            restart leaves the batch when it converges).
+        kmeans_iter: ``>= 0`` Lloyd iterations after k-means++ seeding (fewer when the labels stop
+            changing: the fixed point).
         dtype: ``torch.float32`` / ``torch.float64`` of the initial buffers (a fit follows the data).
         learnable: hold the state as (constrained) parameters, see :meth:`learnable_`.
 
@@ -787,18 +1135,19 @@ class GaussianMixture(BatchedState):
         max_iter: int = 200,
         n_init: int = 3,
         kmeans_iter: int = 10,
+        init_select: str = "inertia",
         dtype: Optional[torch.dtype] = None,
         learnable: bool = False,
     ) -> None:
         super().__init__()
         k, d = positive_int(n_components, "n_components"), positive_int(dim, "dim")
         check_flag(learnable, "learnable")
-        opts = _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter)
+        opts = _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter, init_select)
         dtype = _model_dtype(dtype)
         self.n_components, self.dim = k, d
         self.covariance_type = opts["covariance_type"]
         self.reg_covar, self.tol, self.max_iter = opts["reg_covar"], opts["tol"], opts["max_iter"]
-        self.n_init, self.kmeans_iter = opts["n_init"], opts["kmeans_iter"]
+        self.n_init, self.kmeans_iter, self.init_select = opts["n_init"], opts["kmeans_iter"], opts["init_select"]
         self.fit_result: Optional[EMResult] = None
         self.register_buffer("mixing", torch.full((k,), 1.0 / k, dtype=dtype))
         self.register_buffer("loc", torch.zeros(k, d, dtype=dtype))
@@ -1043,32 +1392,51 @@ class GaussianMixture(BatchedState):
         sw = _sample_weights(x.shape[:-1], sample_weight, x)
         if init_means is not None:
             init_means = _check_init_means(init_means, k, self.dim, x.shape[:-2], x)
-        ctype = self.covariance_type
-
-        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            xs, centre, s, reg = _prepare_fit(x, sw, self.reg_covar, reg_scale)
-            if init_means is not None:
-                init_means = (init_means - centre.unsqueeze(-2)) / s[..., None, None]
-
-            def e_fn(x, params):
-                w_, mu, L = params
-                return component_log_prob(x, mu, L) + _log(w_).unsqueeze(-1)  # (..., K, n)
-
-            def m_fn(x, sw, resp, ll_n, data_cov):
-                return m_step(x, resp, sw, reg, ctype, ll_n, data_cov)[:3]
-
-            (w_, mu, L), res = run_em(xs, sw, xs, k, e_fn, m_fn, _data_covariance,
-                                      n_init=self.n_init, kmeans_iter=self.kmeans_iter, tol=self.tol,
-                                      max_iter=self.max_iter, init_means=init_means, init_labels=init_labels,
-                                      generator=generator)
-            sc = s[..., None, None]  # (..., 1, 1) back to the data's units
-            params = (w_, centre.unsqueeze(-2) + sc * mu, sc.unsqueeze(-1) * L)
-            res = _unstandardise_result(res, sw, s, self.dim)
+        ((params, res),) = self._fit_many(x, sw, (k,), init_means=init_means, init_labels=[init_labels],
+                                          generator=generator, reg_scale=reg_scale, differentiable=differentiable)
         # warn before assigning: with warnings as errors a fit that raises leaves the model as it was
         _warn_not_converged(res, warn_not_converged, self.max_iter, self.tol, _learnable.original_class(self).__name__)
         self._assign(*params)
         self.fit_result = res
         return self
+
+    def _set_fit(self, params, res: EMResult) -> None:
+        self._assign(*params)
+        self.fit_result = res
+
+    def _fit_many(self, x: Tensor, sw: Tensor, ks: Sequence[int], *, init_means=None, init_labels=None, generator=None,
+                  reg_scale=None, differentiable: bool = False) -> list:
+        """EM for every ``K`` in ``ks`` on checked data ``x (..., n, D)`` in one batch (see :func:`run_em`):
+        a list of ``((mixing_weights, means, scale_tril), EMResult)`` in the data's units."""
+        ctype = self.covariance_type
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            xs, centre, s, reg = _prepare_fit(x, sw, self.reg_covar, reg_scale)
+            if init_means is not None:
+                init_means = (init_means - centre.unsqueeze(-2)) / s[..., None, None]
+
+            def columns(x, ctx):  # the samples as columns (M, D, n), once per working set
+                xT = ctx.cache.get("xT")
+                if xT is None:
+                    xT = ctx.cache["xT"] = x.transpose(-1, -2).contiguous()
+                return xT
+
+            def e_fn(x, params, ctx):
+                w_, mu, L = params
+                lp = _component_log_prob(columns(x, ctx), mu, L, ctx.ws)  # (M, K, n)
+                log_w = _log(w_).unsqueeze(-1)
+                return lp + log_w if ctx.ws is None else lp.add_(log_w)
+
+            def m_fn(x, sw, resp, ll_n, data_cov, ctx):
+                return _m_step(x, columns(x, ctx), resp, sw, ctx.args.get("reg", reg), ctype, ll_n, data_cov,
+                               ctx.valid, ctx.ws)[:3]
+
+            out = run_em(xs, sw, xs, list(ks), e_fn, m_fn, _data_covariance, n_init=self.n_init,
+                         kmeans_iter=self.kmeans_iter, tol=self.tol, max_iter=self.max_iter, init_means=init_means,
+                         init_labels=init_labels, generator=generator, init_select=self.init_select,
+                         member_args={"reg": reg} if torch.is_tensor(reg) else None)
+            sc = s[..., None, None]  # (..., 1, 1) back to the data's units
+            return [((w_, centre.unsqueeze(-2) + sc * mu, sc.unsqueeze(-1) * L), _unstandardise_result(res, sw, s, self.dim))
+                    for (w_, mu, L), res in out]
 
     # ------------------------------------------------------------------ read-outs
 
@@ -1511,12 +1879,16 @@ _NUMPY_STEP = True
 
 class ModelSelection(NamedTuple):
     """``best`` candidate, the ``candidates`` tried, their ``scores (C, ...)`` (lower is better for
-    BIC/AIC, higher for LOO log-likelihood), and the ``criterion`` used."""
+    BIC/AIC, higher for LOO log-likelihood), the ``criterion`` used, and for BIC / AIC the fitted
+    ``models`` (one per candidate, batched like the data; refitting the best one is not needed:
+    ``sel.models[sel.candidates.index(int(sel.best))]``).  For ``"loo"`` ``models`` is empty (each
+    candidate was fitted on the ``n`` leave-one-out subsets, not on the data)."""
 
     best: Tensor
     candidates: Tuple[int, ...]
     scores: Tensor
     criterion: str
+    models: Tuple[nn.Module, ...] = ()
 
 
 def _check_candidates(candidates, n: int, criterion: str) -> Tuple[int, ...]:
@@ -1572,23 +1944,32 @@ def _select(
         subsets = x[(Ellipsis, idx) + trailing]  # (..., n, n-1, ...) n datasets in one batch
         if torch.is_tensor(reg_scale) and reg_scale.dim() > 0:
             reg_scale = reg_scale.unsqueeze(-1)  # (..., 1): the same for every subset of a member
-    scores = []
-    for k in candidates:  # a handful of K values; each fit is batched
+    labels = [None if init_labels is None else
+              _check_labels(init_labels(k), x.shape[:x.dim() + sample_dim + 1], k, x.device) for k in candidates]
+    if criterion == "loo":
+        data, labels = subsets, [None if lab is None else lab[..., idx] for lab in labels]
+    else:
+        data = x
+    sw = torch.ones(data.shape[:data.dim() + sample_dim + 1], dtype=data.dtype, device=data.device)
+    # every candidate in one batched EM (padded to the largest K; members leave once converged),
+    # initialised in the candidates' order, so the generator is drawn from as a loop of fits would
+    fits = make(candidates[0])._fit_many(data, sw, candidates, init_labels=labels, generator=generator,
+                                         reg_scale=reg_scale)
+    scores, models = [], []
+    for k, (params, res) in zip(candidates, fits):
         model = make(k)
-        labels = None if init_labels is None else _check_labels(init_labels(k), x.shape[:x.dim() + sample_dim + 1], k,
-                                                                  x.device)
+        model._set_fit(params, res)
         if criterion == "loo":
-            sub_labels = None if labels is None else labels[..., idx]
-            model.fit(subsets, init_labels=sub_labels, generator=generator, reg_scale=reg_scale, warn_not_converged=False)
             held = x.unsqueeze(sample_dim)  # (..., n, 1, ...): sample i against the mixture without it
             scores.append(model.log_prob(held).squeeze(-1).sum(-1))  # (...) total held-out log-likelihood
-        else:
-            model.fit(x, init_labels=labels, generator=generator, reg_scale=reg_scale, warn_not_converged=False)
-            scores.append(model.bic(x) if criterion == "bic" else model.aic(x))
+        else:  # EM's final log-likelihood is that of the returned parameters (no read-out again)
+            penalty = model.n_parameters() * (math.log(n) if criterion == "bic" else 2.0)
+            scores.append(-2.0 * res.log_likelihood + penalty)  # (...) lower is better
+            models.append(model)
     scores = torch.stack(scores)  # (C, ...)
     pos = scores.argmax(0) if criterion == "loo" else scores.argmin(0)
     best = torch.tensor(candidates, device=x.device)[pos]
-    return ModelSelection(best, candidates, scores, criterion)
+    return ModelSelection(best, candidates, scores, criterion, tuple(models))
 
 
 def select_n_components(

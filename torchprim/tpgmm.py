@@ -43,6 +43,8 @@ from .mixture import (
     _select,
     _unstandardise_result,
     _warn_not_converged,
+    _component_log_prob,
+    _m_step,
     component_log_prob,
     m_step,
     run_em,
@@ -181,17 +183,18 @@ class TPGMM(BatchedState):
         max_iter: int = 200,
         n_init: int = 3,
         kmeans_iter: int = 10,
+        init_select: str = "inertia",
         dtype: Optional[torch.dtype] = None,
     ) -> None:
         super().__init__()
         k, p, d = (positive_int(v, name) for name, v in
                    (("n_components", n_components), ("n_frames", n_frames), ("dim", dim)))
-        opts = _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter)
+        opts = _em_options(covariance_type, reg_covar, tol, max_iter, n_init, kmeans_iter, init_select)
         dtype = _model_dtype(dtype)
         self.n_components, self.n_frames, self.dim = k, p, d
         self.covariance_type = opts["covariance_type"]
         self.reg_covar, self.tol, self.max_iter = opts["reg_covar"], opts["tol"], opts["max_iter"]
-        self.n_init, self.kmeans_iter = opts["n_init"], opts["kmeans_iter"]
+        self.n_init, self.kmeans_iter, self.init_select = opts["n_init"], opts["kmeans_iter"], opts["init_select"]
         self.fit_result: Optional[EMResult] = None
         self.register_buffer("mixing", torch.full((k,), 1.0 / k, dtype=dtype))
         self.register_buffer("loc", torch.zeros(p, k, d, dtype=dtype))
@@ -276,37 +279,56 @@ class TPGMM(BatchedState):
         sw = _sample_weights(x.shape[:-2], sample_weight, x)
         if init_means is not None:
             init_means = _check_init_means(init_means, k, p * d, x.shape[:-3], x)
-        ctype = self.covariance_type
-
-        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
-            xs, centre, s, reg = _prepare_fit(x, sw, self.reg_covar, reg_scale)  # centre (..., P, D), s (...)
-            if torch.is_tensor(reg):
-                reg = reg.unsqueeze(-1)  # (..., 1): the same in every frame
-            if init_means is not None:
-                init_means = (init_means - centre.flatten(-2).unsqueeze(-2)) / s[..., None, None]
-
-            def e_fn(x, params):
-                w_, mu, L = params
-                return self._log_joint(x, mu, L, w_)
-
-            def m_fn(x, sw, resp, ll_n, data_cov):
-                xf = x.movedim(-2, -3)  # (..., P, n, D): frames as a batch dim, responsibilities shared
-                r = resp.unsqueeze(-3).expand(resp.shape[:-2] + (p,) + resp.shape[-2:])
-                w_, mu, L, _ = m_step(xf, r, sw.unsqueeze(-2), reg, ctype, ll_n.unsqueeze(-2), data_cov)
-                return w_[..., 0, :], mu, L  # the mixing weights are the same in every frame
-
-            (w_, mu, L), res = run_em(xs, sw, xs.flatten(-2), k, e_fn, m_fn, frame_data_covariance,
-                                      n_init=self.n_init, kmeans_iter=self.kmeans_iter, tol=self.tol,
-                                      max_iter=self.max_iter, init_means=init_means, init_labels=init_labels,
-                                      generator=generator)
-            sc = s[..., None, None, None]  # (..., 1, 1, 1) back to the data's units
-            params = (w_, centre.unsqueeze(-2) + sc * mu, sc.unsqueeze(-1) * L)
-            res = _unstandardise_result(res, sw, s, p * d)
+        ((params, res),) = self._fit_many(x, sw, (k,), init_means=init_means, init_labels=[init_labels],
+                                          generator=generator, reg_scale=reg_scale, differentiable=differentiable)
         # warn before assigning: with warnings as errors a fit that raises leaves the model as it was
         _warn_not_converged(res, warn_not_converged, self.max_iter, self.tol, type(self).__name__)
         self.mixing, self.loc, self.scale_tril = params
         self.fit_result = res
         return self
+
+    def _set_fit(self, params, res: EMResult) -> None:
+        self.mixing, self.loc, self.scale_tril = params
+        self.fit_result = res
+
+    def _fit_many(self, x: Tensor, sw: Tensor, ks, *, init_means=None, init_labels=None, generator=None,
+                  reg_scale=None, differentiable: bool = False) -> list:
+        """EM for every ``K`` in ``ks`` on checked data ``x (..., n, P, D)`` in one batch (see
+        :func:`~torchprim.mixture.run_em`): a list of ``((mixing, loc, scale_tril), EMResult)``."""
+        p, d, ctype = self.n_frames, self.dim, self.covariance_type
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            xs, centre, s, reg = _prepare_fit(x, sw, self.reg_covar, reg_scale)  # centre (..., P, D), s (...)
+            if init_means is not None:
+                init_means = (init_means - centre.flatten(-2).unsqueeze(-2)) / s[..., None, None]
+
+            def frames(x, ctx):  # (M, P, n, D) and the samples as columns (M, P, D, n), once per working set
+                if "xf" not in ctx.cache:
+                    ctx.cache["xf"] = x.movedim(-2, -3).contiguous()
+                    ctx.cache["xT"] = x.permute(0, 2, 3, 1).contiguous()
+                return ctx.cache["xf"], ctx.cache["xT"]
+
+            def e_fn(x, params, ctx):  # paper 003 eq. 4: the product over frames
+                w_, mu, L = params
+                lp = _component_log_prob(frames(x, ctx)[1], mu, L, ctx.ws)  # (M, P, K, n)
+                return lp.sum(-3) + _log(w_).unsqueeze(-1)  # (M, K, n)
+
+            def m_fn(x, sw, resp, ll_n, data_cov, ctx):  # eqs. 5-6 per frame, responsibilities shared
+                xf, xT = frames(x, ctx)
+                r = resp.unsqueeze(-3).expand(resp.shape[:-2] + (p,) + resp.shape[-2:])  # (M, P, K, n)
+                reg_ = ctx.args.get("reg")
+                reg_ = reg if reg_ is None else reg_.unsqueeze(-1)  # (M, 1): the same in every frame
+                valid = None if ctx.valid is None else ctx.valid.unsqueeze(-2)  # (M, 1, K)
+                w_, mu, L, _ = _m_step(xf, xT, r, sw.unsqueeze(-2), reg_, ctype, ll_n.unsqueeze(-2), data_cov, valid,
+                                       ctx.ws)
+                return w_[..., 0, :], mu, L  # the mixing weights are the same in every frame
+
+            out = run_em(xs, sw, xs.flatten(-2), list(ks), e_fn, m_fn, frame_data_covariance, n_init=self.n_init,
+                         kmeans_iter=self.kmeans_iter, tol=self.tol, max_iter=self.max_iter, init_means=init_means,
+                         init_labels=init_labels, generator=generator, init_select=self.init_select,
+                         member_args={"reg": reg} if torch.is_tensor(reg) else None)
+            sc = s[..., None, None, None]  # (..., 1, 1, 1) back to the data's units
+            return [((w_, centre.unsqueeze(-2) + sc * mu, sc.unsqueeze(-1) * L), _unstandardise_result(res, sw, s, p * d))
+                    for (w_, mu, L), res in out]
 
     def fit_demos(self, x, *, times=None, time_column: Optional[str] = None, **kwargs) -> "TPGMM":
         """Fit on demonstrations seen from each frame: ``(B, T, P, D)`` or a list of ``(T_i, P, D)``

@@ -37,11 +37,16 @@ class Config:
     stiffness_k: int = 5
     stiffness_n: int = 1000
     stiffness_k_many: int = 100
+    # TP-GMM model selection at paper 003's transport size: demos x samples, 3 frames of [t, x, y, z]
+    tpgmm_demos: int = 5
+    tpgmm_samples: int = 120
+    tpgmm_max_k: int = 10
     dtype: str = "float64"
     threads: int = 0
 
 
 QUICK = {"repeats": 2, "em_small": (24, 40, 3), "em_large": (500, 8, 3), "batch_mixtures": 8, "batch_n": 100,
+         "tpgmm_samples": 40, "tpgmm_max_k": 5,
          "gmr_queries": 200, "stiffness_k": 2, "stiffness_n": 200, "stiffness_k_many": 4, "max_iter": 30}
 
 
@@ -50,6 +55,29 @@ def clusters(n, d, k, gen, dtype):
     centres = 3.0 / (2 * d) ** 0.5 * torch.randn(k, d, generator=gen, dtype=dtype)
     lab = torch.randint(0, k, (n,), generator=gen)
     return centres[lab] + torch.randn(n, d, generator=gen, dtype=dtype)
+
+
+def transport_like(n_demos: int, n: int, gen, dtype):
+    """Paper 003's transport data shape: ``n_demos`` smooth reaches from a start frame to a target
+    frame (random positions and yaws; a third, irrelevant frame), ``[t, x, y, z]`` seen from each
+    frame: ``(n_demos n, 3, 4)``."""
+    t = torch.linspace(0, 1, n, dtype=dtype)
+    out = []
+    for _ in range(n_demos):
+        start, goal = torch.rand(3, generator=gen, dtype=dtype), torch.rand(3, generator=gen, dtype=dtype) + 0.5
+        s = 0.5 - 0.5 * torch.cos(torch.pi * t)  # (n,) smooth progress
+        path = start + s[:, None] * (goal - start) + 0.1 * torch.sin(torch.pi * t)[:, None] * torch.tensor([0, 0, 1.0])
+        path = path + 0.002 * torch.randn(n, 3, generator=gen, dtype=dtype)
+        xi = torch.cat([t[:, None], path], -1)  # (n, 4)
+        A = torch.eye(4, dtype=dtype).repeat(3, 1, 1)
+        b = torch.zeros(3, 4, dtype=dtype)
+        for j, origin in enumerate((start, goal, torch.rand(3, generator=gen, dtype=dtype) * 2)):
+            yaw = float(torch.rand((), generator=gen)) * 2 * torch.pi
+            c, s_ = torch.cos(torch.tensor(yaw, dtype=dtype)), torch.sin(torch.tensor(yaw, dtype=dtype))
+            A[j, 1:3, 1:3] = torch.stack([torch.stack([c, -s_]), torch.stack([s_, c])])
+            b[j, 1:] = origin
+        out.append(tp.to_frames(xi, A, b))  # (n, 3, 4)
+    return torch.cat(out)
 
 
 def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
@@ -85,6 +113,33 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     m.update(batch_em_s=median(tb), loop_em_s=median(tl), batch_em_max_diff=err)
     rows.append({"operation": f"EM, {B} mixtures of {n} x {d} (K = {k}), one batched call", "median_ms": 1e3 * median(tb), "ratio": 1.0})
     rows.append({"operation": f"EM, {B} mixtures, Python loop", "median_ms": 1e3 * median(tl), "ratio": median(tl) / median(tb)})
+
+    # TP-GMM: K = 2..max by BIC with time-bin initial labels (paper 003's transport learning), every
+    # candidate in one padded batch against the sequential sweep (a fit per K, as before issue 23)
+    flat = transport_like(cfg.tpgmm_demos, cfg.tpgmm_samples, gen, dtype)  # (B n, 3, 4)
+    labels = lambda k: tp.time_bins(flat[:, 0, 0], k)  # noqa: E731
+    cands = list(range(2, cfg.tpgmm_max_k + 1))
+    batched_sel = lambda: tp.TPGMM.select_n_components(flat, cands, "bic", init_labels=labels, reg_covar=1e-3)  # noqa: E731
+
+    def sequential_sel():
+        fits = [tp.TPGMM(k, 3, 4, reg_covar=1e-3, dtype=dtype).fit(flat, init_labels=labels(k), warn_not_converged=False)
+                for k in cands]
+        return torch.stack([f.bic(flat) for f in fits]), [int(f.fit_result.n_iter) for f in fits]
+
+    sel = batched_sel()
+    seq, iters = sequential_sel()
+    rel = float(((sel.scores - seq).abs() / seq.abs()).max())
+    if int(sel.best) != cands[int(seq.argmin())] or rel > 1e-8:
+        raise RuntimeError(f"batched and sequential TP-GMM selection disagree: K {int(sel.best)} vs "
+                           f"{cands[int(seq.argmin())]}, BIC rel. diff {rel:.1e}")
+    tb, ts = time_call(batched_sel, cfg.repeats), time_call(sequential_sel, max(1, cfg.repeats // 2))
+    m.update(tpgmm_select_batched_s=median(tb), tpgmm_select_sequential_s=median(ts), tpgmm_select_k=int(sel.best),
+             tpgmm_select_bic_rel_diff=rel, tpgmm_select_iterations=iters)
+    size = f"{cfg.tpgmm_demos * cfg.tpgmm_samples} x 3 frames x 4, K = 2..{cfg.tpgmm_max_k}"
+    rows.append({"operation": f"TP-GMM BIC selection, {size}, one batched call (K = {int(sel.best)})",
+                 "median_ms": 1e3 * median(tb), "ratio": 1.0})
+    rows.append({"operation": f"TP-GMM BIC selection, sequential fits ({sum(iters)} EM iterations; same K and BIC "
+                              f"to {rel:.0e})", "median_ms": 1e3 * median(ts), "ratio": median(ts) / median(tb)})
 
     # GMR on a [t, x, y, z] mixture, time as input (paper 003's reproduction)
     t = torch.rand(2000, 1, generator=gen, dtype=dtype)

@@ -4,14 +4,14 @@ For every operation the results are checked to agree first (or, where the librar
 differ -- their own basis functions, their own EM -- to solve the same task equally well), then
 timed: medians of ``repeats`` calls after one warm-up, at the papers' sizes and 100x larger.
 
-* DTW (paper 004's phase estimation): ``torchprim.dtw(squared=True)`` against
-  ``dtaidistance.dtw_ndim.distance_fast`` (C); the distances agree to 1e-9 (dtaidistance reports
-  the square root of the accumulated squared cost).  One pair of 500 x 3 samples, and 100 pairs
-  (torchprim batched in one call, dtaidistance in a loop).
+* DTW against dtaidistance: ``experiments/bench_dtw.py`` (``configs/bench_dtw.yaml``).
 * GMM EM (papers 001, 003): ``torchprim.GaussianMixture`` against scikit-learn's
-  ``GaussianMixture`` and ``gmr.GMM.from_samples``, from the same initial means, to convergence;
-  checked: the same optimum (mean log-likelihood per sample within 1e-6 of scikit-learn's,
-  component means within 1e-4).  500 x 4 (K = 5) and 50,000 x 4.
+  ``GaussianMixture`` and ``gmr.GMM.from_samples``.  (1) Both with their **default** arguments
+  (torchprim: three k-means++ seedings, EM from the one with the smallest inertia, tol 1e-5;
+  scikit-learn: one k-means initialisation, tol 1e-3) at 500 x 4, 10,000 x 30 and 50,000 x 4, K = 5;
+  checked: torchprim's mean log-likelihood per sample at least scikit-learn's.  (2) From the same
+  initial means to convergence (tol 1e-10); checked: the same optimum (mean log-likelihood within
+  1e-6, component means within 1e-4).  500 x 4 and 50,000 x 4.
 * GMR (paper 003): ``GaussianMixture.regressor`` against ``gmr.GMM.predict`` with the same mixture;
   agree to 1e-9.  One query (the per-step control call: p50 / p99 latency) and 10,000 queries.
 * ProMP (papers 000, 001): ``torchprim.ProMP`` against ``movement_primitives.promp.ProMP``
@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -42,7 +42,7 @@ from torchprim.outputs import RunResult
 
 from _common import median, peak_memory_mb, time_call
 
-PEERS = ("dtaidistance", "sklearn", "gmr", "movement_primitives", "mp_pytorch", "threadpoolctl")
+PEERS = ("sklearn", "gmr", "movement_primitives", "mp_pytorch", "threadpoolctl")
 D64 = torch.float64
 
 
@@ -50,11 +50,13 @@ D64 = torch.float64
 class Config:
     seed: int = 0
     repeats: int = 7
-    dtw_len: int = 500
-    dtw_pairs: int = 100
     gmm_n: int = 500
     gmm_scale: int = 100  # the large GMM has gmm_n * gmm_scale samples
     gmm_k: int = 5
+    # (n, D) of the defaults-vs-defaults EM rows (K = gmm_k)
+    gmm_default_sizes: Tuple[Tuple[int, int], ...] = ((500, 4), (10_000, 30), (50_000, 4))
+    select_size: Tuple[int, int] = (2500, 7)  # (n, D) of the BIC sweep over K = 2..select_max_k
+    select_max_k: int = 10
     gmr_queries: int = 10000
     latency_calls: int = 2000
     promp_demos: int = 48
@@ -71,18 +73,21 @@ class Config:
     threads: int = 1
 
     def __post_init__(self):
-        for name in ("repeats", "dtw_len", "dtw_pairs", "gmm_n", "gmm_scale", "gmm_k", "gmr_queries", "latency_calls",
+        for name in ("repeats", "select_max_k", "gmm_n", "gmm_scale", "gmm_k", "gmr_queries", "latency_calls",
                      "promp_demos", "promp_scale", "peer_promp_max_demos", "n_dof", "n_basis", "n_steps", "dmp_rollouts"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive int; given {getattr(self, name)!r}")
         if not isinstance(self.threads, int) or self.threads < 0:
             raise ValueError(f"threads must be an int >= 0 (0: the libraries' defaults); given {self.threads!r}")
+        sizes = self.gmm_default_sizes
+        if not sizes or not all(len(t) == 2 and all(isinstance(v, int) and v >= 1 for v in t) for t in sizes):
+            raise ValueError(f"gmm_default_sizes must be a list of [n, D] pairs of positive ints; given {sizes!r}")
         if self.gmm_n < 5 * self.gmm_k:
             raise ValueError(f"gmm_n must be >= 5 gmm_k; given {self.gmm_n}, {self.gmm_k}")
 
 
-QUICK = {"repeats": 2, "dtw_len": 60, "dtw_pairs": 4, "gmm_n": 100, "gmm_scale": 4, "gmr_queries": 200,
-         "latency_calls": 50, "promp_demos": 8, "promp_scale": 4, "peer_promp_max_demos": 16, "n_steps": 40, "dmp_rollouts": 4}
+QUICK = {"repeats": 2, "gmm_default_sizes": ((120, 4), (400, 6)), "select_size": (300, 3), "select_max_k": 6, "gmm_n": 100, "gmm_scale": 4, "gmr_queries": 200,
+         "latency_calls": 50, "promp_demos": 30, "promp_scale": 2, "peer_promp_max_demos": 30, "n_steps": 40, "dmp_rollouts": 4}
 
 
 def missing_peers() -> List[str]:
@@ -119,30 +124,6 @@ def _latency(fn: Callable[[], object], n: int) -> Dict[str, float]:
     return {"p50_us": 1e6 * float(np.percentile(ts, 50)), "p99_us": 1e6 * float(np.percentile(ts, 99))}
 
 
-def bench_dtw(cfg: Config, rng) -> List[dict]:
-    from dtaidistance import dtw_ndim
-
-    rows = []
-    A = rng.standard_normal((cfg.dtw_pairs, cfg.dtw_len, 3)).cumsum(1) * 0.05
-    B = rng.standard_normal((cfg.dtw_pairs, cfg.dtw_len, 3)).cumsum(1) * 0.05
-    tA, tB = torch.as_tensor(A), torch.as_tensor(B)
-    ours = torch.sqrt(tp.dtw(tA, tB, squared=True, return_path=False).distance).numpy()
-    theirs = np.array([dtw_ndim.distance_fast(A[i], B[i]) for i in range(cfg.dtw_pairs)])
-    err = float(np.abs(ours - theirs).max())
-    if err > 1e-9 * max(1.0, float(np.abs(theirs).max())):
-        raise RuntimeError(f"DTW distances disagree with dtaidistance by {err}")
-    chk = f"max |diff| {err:.1e}"
-    r = cfg.repeats
-    rows.append(_row("DTW distance, one pair", f"{cfg.dtw_len} x 3", time_call(
-        lambda: tp.dtw(tA[0], tB[0], squared=True, return_path=False), r), "dtaidistance (C)",
-        time_call(lambda: dtw_ndim.distance_fast(A[0], B[0]), r), chk))
-    ours_b = lambda: tp.dtw(tA, tB, squared=True, return_path=False)
-    peer_b = lambda: [dtw_ndim.distance_fast(A[i], B[i]) for i in range(cfg.dtw_pairs)]
-    rows.append(_memory(_row("DTW distance, batch", f"{cfg.dtw_pairs} pairs x {cfg.dtw_len} x 3", time_call(ours_b, r),
-                             "dtaidistance (C), loop", time_call(peer_b, r), chk), ours_b, peer_b))
-    return rows
-
-
 def _blobs(rng, n: int, k: int, d: int = 4):
     centres = rng.uniform(-5, 5, (k, d))
     lab = rng.integers(0, k, n)
@@ -159,7 +140,43 @@ def bench_gmm(cfg: Config, rng) -> List[dict]:
     from sklearn.mixture import GaussianMixture as SkGMM
 
     rows = []
-    for n in (cfg.gmm_n, cfg.gmm_n * cfg.gmm_scale):
+    for n, d in cfg.gmm_default_sizes:  # both libraries with their default arguments
+        X, _ = _blobs(rng, n, cfg.gmm_k, d)
+        tX = torch.as_tensor(X)
+
+        def ours_default():
+            return tp.GaussianMixture(cfg.gmm_k, d, dtype=D64).fit(tX, generator=torch.Generator().manual_seed(cfg.seed),
+                                                                   warn_not_converged=False)
+
+        def sk_default():
+            return SkGMM(cfg.gmm_k, random_state=cfg.seed).fit(X)
+
+        g, s = ours_default(), sk_default()
+        ll_ours, ll_sk = float(g.score(tX).mean()), float(s.score(X))
+        if ll_ours < ll_sk - 1e-6 * max(1.0, abs(ll_sk)):
+            raise RuntimeError(f"GMM EM with defaults ends below scikit-learn's: mean log-lik {ll_ours} vs {ll_sk}")
+        chk = (f"mean log-lik ours {ll_ours:.5f} >= scikit-learn {ll_sk:.5f}; EM iterations: ours {int(g.fit_result.n_iter)} "
+               f"(tol 1e-5), scikit-learn {s.n_iter_} (tol 1e-3)")
+        r = cfg.repeats if n * d <= 50_000 else max(2, cfg.repeats // 2)
+        rows.append(_row("GMM EM, default arguments", f"{n} x {d}, K = {cfg.gmm_k}", time_call(ours_default, r),
+                         "scikit-learn (defaults)", time_call(sk_default, r), chk))
+    # model selection: K = 2..10 by BIC, every candidate in one batched call vs a sequential sweep
+    n, d = cfg.select_size
+    X, _ = _blobs(rng, n, cfg.gmm_k, d)
+    tX = torch.as_tensor(X)
+    cands = list(range(2, cfg.select_max_k + 1))
+    ours_sel = lambda: tp.select_n_components(tX, cands, "bic", generator=torch.Generator().manual_seed(cfg.seed))  # noqa: E731
+    sk_sel = lambda: [SkGMM(k, random_state=cfg.seed).fit(X).bic(X) for k in cands]  # noqa: E731
+    sel, sk_bic = ours_sel(), sk_sel()
+    k_ours, k_sk = int(sel.best), cands[int(np.argmin(sk_bic))]
+    b_ours, b_sk = float(sel.scores.min()), float(np.min(sk_bic))
+    if b_ours > b_sk + 1e-6 * abs(b_sk):  # ours must find a model at least as good by the criterion
+        raise RuntimeError(f"BIC selection ends above scikit-learn's: {b_ours} (K = {k_ours}) vs {b_sk} (K = {k_sk})")
+    r = max(2, cfg.repeats // 2)
+    rows.append(_row("GMM select K by BIC (K = 2..%d), defaults" % cfg.select_max_k, f"{n} x {d}", time_call(ours_sel, r),
+                     "scikit-learn (sequential sweep)", time_call(sk_sel, r),
+                     f"K = {k_ours} (BIC {b_ours:.1f}), scikit-learn K = {k_sk} (BIC {b_sk:.1f})"))
+    for n in (cfg.gmm_n, cfg.gmm_n * cfg.gmm_scale):  # the same initial means, to convergence
         X, centres = _blobs(rng, n, cfg.gmm_k)
         init = centres + 0.3 * rng.standard_normal(centres.shape)
         tX, tinit = torch.as_tensor(X), torch.as_tensor(init)
@@ -184,7 +201,8 @@ def bench_gmm(cfg: Config, rng) -> List[dict]:
         large = n != cfg.gmm_n
         r = max(2, cfg.repeats // 2) if large else cfg.repeats
         t_ours = time_call(ours, r)
-        row = _row("GMM EM to convergence", f"{n} x 4, K = {cfg.gmm_k}", t_ours, "scikit-learn", time_call(sk, r), chk)
+        row = _row("GMM EM from the same means, to convergence", f"{n} x 4, K = {cfg.gmm_k}", t_ours, "scikit-learn",
+                   time_call(sk, r), chk)
         rows.append(_memory(row, ours, sk) if large else row)
 
         def gm():
@@ -383,7 +401,7 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         with threadpool_limits(cfg.threads or None):  # None: leave the peers' pools as they are
-            rows = bench_dtw(cfg, rng) + bench_gmm(cfg, rng)
+            rows = bench_gmm(cfg, rng)
             r_gmr, lat_gmr = bench_gmr(cfg, rng)
             r_promp, lat_promp = bench_promp(cfg, rng)
             rows += r_gmr + r_promp + bench_dmp(cfg, rng)

@@ -18,13 +18,12 @@ def test_there_are_configs():
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.stem for c in CONFIGS])
 def test_every_config_runs_quick(config, tmp_path, capsys):
-    if config.stem == "bench_peers":
-        import importlib.util
+    if config.stem in ("bench_peers", "bench_dtw"):  # the runners that time peer libraries
+        import importlib
 
-        missing = [p for p in ("dtaidistance", "sklearn", "gmr", "movement_primitives", "mp_pytorch")
-                   if importlib.util.find_spec(p) is None]
+        missing = importlib.import_module(config.stem).missing_peers()
         if missing:
-            pytest.skip(f"bench_peers needs the bench extra; missing {missing}")
+            pytest.skip(f"{config.stem} needs the bench extra; missing {missing}")
     import torch
     import yaml
 

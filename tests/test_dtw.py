@@ -79,8 +79,8 @@ def test_squared_costs_match_numpy_and_dtaidistance(gen):
     assert math.sqrt(float(res.distance)) == pytest.approx(dtai.distance(a.numpy(), b.numpy()), rel=1e-12)
 
 
-def test_batched_dtw_equals_loop(gen):
-    """12 pairs (the batched torch path) against one call per pair (the NumPy path)."""
+def test_batched_dtw_equals_loop(gen, dtw_path):
+    """12 pairs in one call against one call per pair."""
     a = torch.randn(12, 15, 2, generator=gen, dtype=D64)
     b = torch.randn(12, 9, 2, generator=gen, dtype=D64)
     res = dtw(a, b, open_end=True)
@@ -91,11 +91,16 @@ def test_batched_dtw_equals_loop(gen):
         assert torch.equal(res.path[n], single.path[0])
 
 
-@pytest.fixture(params=["numpy pairs", "torch batch"])
+@pytest.fixture(params=["numba", "numpy pairs", "torch batch"])
 def dtw_path(request, monkeypatch):
-    """Run a test through both implementations: CPU pair-by-pair NumPy (small batches) and the
-    batched torch path (large batches, other devices), by moving the batch-size threshold."""
+    """Run a test through every implementation: the numba kernels (CPU tensors), and without them
+    (numba unavailable) CPU pair-by-pair NumPy (small batches) and the batched torch path (large
+    batches, other devices), by moving the batch-size threshold."""
     mod = importlib.import_module("torchprim.dtw")  # the module (torchprim.dtw the name is the function)
+    if request.param == "numba":
+        assert mod._kernels() is not None  # numba is a dependency: its kernels must load here
+    else:
+        monkeypatch.setattr(mod, "_kernels", lambda: None)
     monkeypatch.setattr(mod, "_NUMPY_MAX_PAIRS", 10**9 if request.param == "numpy pairs" else 0)
     monkeypatch.setattr(mod, "_NUMPY_MIN_CELLS", 10**12)
     return request.param

@@ -1247,11 +1247,14 @@ def test_normalise_log_matches_logsumexp_and_softmax(gen):
     logp[1, 2:, :] = -math.inf  # padding
     ll, resp = _normalise_log(logp)
     ref = torch.logsumexp(logp, -2)
-    torch.testing.assert_close(ll, ref, rtol=1e-13, atol=0.0)
     ok = torch.isfinite(ref)
+    torch.testing.assert_close(ll[ok], ref[ok], rtol=1e-13, atol=0.0)
     torch.testing.assert_close(resp.transpose(-1, -2)[ok], torch.softmax(logp, -2).transpose(-1, -2)[ok],
                                rtol=1e-13, atol=1e-300)
-    assert bool((resp[0, :, 0] == 0).all()) and bool((resp[1, 2:] <= 3e-308).all())  # the exp floor
+    # no term: log(K tiny) and uniform posteriors instead of -inf and NaN (the exp floor)
+    assert float(ll[0, 0]) == pytest.approx(math.log(6 * torch.finfo(D64).tiny))
+    torch.testing.assert_close(resp[0, :, 0], torch.full((6,), 1 / 6, dtype=D64))
+    assert bool((resp[1, 2:] <= 3e-308).all())
     buf = torch.empty_like(logp)
     valid = torch.ones(4, 6, dtype=torch.bool)
     valid[1, 2:] = False

@@ -25,7 +25,7 @@ from .gaussian import (
 )
 from .control import PD, CartesianImpedance, HybridForceMotion, selection_matrix
 from .dmp import DMP, CoupledDMP, canonical_basis, spatial_scale
-from .dtw import DTWResult, dtw, soft_dtw, soft_phase
+from .dtw import DTWDistance, DTWResult, dtw, dtw_distance, soft_dtw, soft_phase
 from .interaction import InteractionProMP, MixtureInteractionProMP, MixturePrediction, SpeedEstimate, estimate_speed
 from .mixture import GMR, EMResult, GaussianMixture, ModelSelection, select_n_components, time_bins
 from .modelfree import FeedbackGains, ModelFreeController, ModelFreeProMP
@@ -108,9 +108,11 @@ __all__ = [
     "TauModel",
     "resample",
     "dtw",
+    "dtw_distance",
     "soft_dtw",
     "soft_phase",
     "DTWResult",
+    "DTWDistance",
     # kinematics (pytorch-kinematics)
     "Kinematics",
     "IKResult",

@@ -11,18 +11,43 @@ Soft-DTW (Cuturi & Blondel 2017) replaces ``min`` by ``softmin_gamma`` on square
 it is differentiable in both inputs (a custom backward pass) and tends to DTW (on squared costs)
 as ``gamma -> 0``.
 
-All recursions run along anti-diagonals: one vectorised step per diagonal (``r + v - 1`` steps for
-an ``r x v`` pair), batched over leading dims.  DTW's sweep works on strided views of a
-batch-innermost layout (no index tensors per step).  On the CPU, up to 8 pairs, or pairs of
-``r v >= 100,000`` cells, run pair by pair in NumPy with a scalar backtracking loop; other batches
-and other devices run batched in torch.  Both give the textbook program's values bitwise (the same
-operations in the same order).
+Which implementation runs (all give the same hard-DTW bits, soft-DTW to rounding):
+
+* **CPU tensors (float32 / float64), numba importable** (the default): compiled kernels
+  (:mod:`torchprim._dtw_kernels`, imported on the first call, not at ``import torchprim``) run
+  pair by pair, row by row, with a scalar backtracking loop; :func:`dtw_distance` without a
+  gradient keeps two rows of the accumulated costs (``O(v)`` memory per pair), :func:`dtw` the
+  full matrix (its path and phase need it); soft-DTW's forward and backward kernels take the cost
+  matrix from torch (whose autograd carries the gradient on to the sequences).  A batch of at
+  least 200,000 cells (20,000 for soft-DTW) is split over ``torch.get_num_threads()`` threads
+  (``torch.set_num_threads`` is the one knob); each pair's values do not depend on the split.
+  The first call of each kernel and dtype compiles it (about a second), cached on disk by numba
+  (``NUMBA_CACHE_DIR``) for later processes.
+* **Other devices** (CUDA): the torch sweeps, batched over all pairs, one vectorised step per
+  anti-diagonal (``r + v - 1`` steps for an ``r x v`` pair) on strided views of a batch-innermost
+  layout (no index tensors per step, no host round trip but an early-exit check every 16
+  backtracking steps).
+* **CPU without numba** (it cannot be imported): up to 8 pairs, or pairs of ``r v >= 100,000``
+  cells, run pair by pair in NumPy with a scalar backtracking loop; other batches the torch sweeps.
+
+Hard DTW is the textbook program bit for bit on every path (the same operations per cell: the
+squared coordinate differences summed in order ``k = 0 .. D - 1``, an IEEE square root unless
+``squared``, ``c + min(min(up, left), diag)``, ties of the backtracking diagonal, then up, then
+left).  The square root on CPU tensors is NumPy's: torch's CPU ``sqrt`` (MKL's vector math in this
+build) is off by one ulp in ~17 % of float32 and ~1 % of float64 results, so before the kernels
+the CPU sweeps' Euclidean (``squared=False``) distances could differ from the textbook program's
+in the last bits (CUDA's ``sqrt`` is correctly rounded, as NumPy's).  With validation off, NaN
+data propagate as ``np.minimum`` does (NaN distances); the kernels' end, phase and path through
+NaN cells are then the NumPy pairs', while the batched torch sweep's argmin prefers NaN
+candidates (another path).
 
 torch.func: soft-DTW's ``autograd.Function`` has ``setup_context`` and ``vmap`` rules, so ``grad``,
 ``jacrev`` and ``vmap`` work through :func:`soft_dtw`; the DTW distance's path search runs as a
 non-differentiable step inside them (:class:`_DTWSearch`), so ``grad`` / ``jacrev`` of
-``dtw(...).distance`` work too (and ``vmap`` with ``return_path=False``).  ``vmap`` needs validation off
-(``torchprim.validate_args(False)``): the NaN / range scan reads the data on the host.
+``dtw(...).distance`` and :func:`dtw_distance` work too (and ``vmap`` with ``return_path=False``).
+``vmap`` needs validation off (``torchprim.validate_args(False)``): the NaN / range scan reads the
+data on the host.  torch.compile: the kernel calls are ``torch.compiler.disable``-d (a graph
+break; dynamo must not trace into numba's dispatcher).
 """
 
 from __future__ import annotations
@@ -36,7 +61,8 @@ from torch import Tensor
 
 from ._checks import as_real, check_flag, describe, positive_int, real_number, validating
 
-__all__ = ["dtw", "DTWResult", "soft_dtw", "soft_phase", "phase_from_path", "pairwise_cost"]
+__all__ = ["dtw", "DTWResult", "dtw_distance", "DTWDistance", "soft_dtw", "soft_phase", "phase_from_path",
+           "pairwise_cost"]
 
 
 class DTWResult(NamedTuple):
@@ -65,10 +91,12 @@ def _check_pair(reference: Tensor, observed: Tensor):
     if a.shape[-2] < 1 or b.shape[-2] < 1:
         raise ValueError(f"reference and observed must hold at least one sample each (empty observation); given "
                          f"{tuple(a.shape)}, {tuple(b.shape)}")
-    try:
-        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
-    except RuntimeError:
-        raise ValueError(f"batch dims {tuple(a.shape[:-2])} and {tuple(b.shape[:-2])} do not broadcast") from None
+    batch = a.shape[:-2]
+    if b.shape[:-2] != batch:  # (torch.broadcast_shapes costs ~15 us, a third of these checks)
+        try:
+            batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+        except RuntimeError:
+            raise ValueError(f"batch dims {tuple(a.shape[:-2])} and {tuple(b.shape[:-2])} do not broadcast") from None
     if batch.numel() == 0:
         raise ValueError(f"the batch is empty: reference {tuple(a.shape)}, observed {tuple(b.shape)}")
     big = None
@@ -186,14 +214,81 @@ def _cost_layout(a: Tensor, b: Tensor, squared: bool) -> Tensor:
     for k in range(1, a.shape[-1]):
         torch.sub(at[:, None, k], bt[None, :, k], out=tmp).square_()
         d2.add_(tmp)
-    return d2 if squared else d2.sqrt_()
+    if squared:
+        return d2
+    if d2.device.type == "cpu":
+        # IEEE (correctly rounded) square roots, as NumPy's, numba's and CUDA's: torch's CPU sqrt
+        # (MKL's vector math here) is off by one ulp in ~17 % of float32 and ~1 % of float64 results
+        np.sqrt(d2.numpy(), out=d2.numpy())
+        return d2
+    return d2.sqrt_()
 
 
-# CPU batches run pair by pair in NumPy (see _dtw_numpy) up to this many pairs, or when each pair's
-# matrices are large (r v >= _NUMPY_MIN_CELLS: the batched sweep is then memory bound; 100 pairs of
-# 500 x 500 take 600 ms pair by pair and 780 ms batched here, with 4 instead of 390 MB)
+# Without numba, CPU batches run pair by pair in NumPy (see _dtw_numpy) up to this many pairs, or
+# when each pair's matrices are large (r v >= _NUMPY_MIN_CELLS: the batched sweep is then memory
+# bound; 100 pairs of 500 x 500 take 600 ms pair by pair and 780 ms batched here, with 4 instead
+# of 390 MB)
 _NUMPY_MAX_PAIRS = 8
 _NUMPY_MIN_CELLS = 100_000
+
+# the numba kernels split a batch over threads from this many cells (all pairs together) on:
+# starting a thread costs ~0.1 ms, a hard-DTW cell ~2 ns and a soft-DTW cell ~50 ns (both passes)
+_PARALLEL_MIN_CELLS = 200_000
+_SOFT_PARALLEL_MIN_CELLS = 20_000
+
+_KERNELS = None  # torchprim._dtw_kernels once imported, False where numba cannot be imported
+
+
+def _kernels():
+    """The compiled CPU kernels (:mod:`torchprim._dtw_kernels`), imported on the first call so that
+    ``import torchprim`` does not import numba; ``None`` where numba cannot be imported (the torch
+    and NumPy sweeps run instead)."""
+    global _KERNELS
+    if _KERNELS is None:
+        try:
+            from . import _dtw_kernels
+        except ImportError:
+            _KERNELS = False
+        else:
+            _KERNELS = _dtw_kernels
+    return _KERNELS or None
+
+
+def _cpu_kernels(x: Tensor):
+    """The kernels where they run for ``x`` (a CPU float32 / float64 tensor), else ``None``."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return None
+    return _kernels()
+
+
+def _threads(cells: int, threshold: int) -> int:
+    """Threads for a batch of ``cells`` cells: torch's intra-op setting (``torch.set_num_threads``
+    is the one knob for both), or 1 below ``threshold``."""
+    return 1 if cells < threshold else torch.get_num_threads()
+
+
+def _numpy_in(t: Tensor) -> np.ndarray:
+    """``t`` as a C-contiguous NumPy array (a copy only where ``t`` is not contiguous)."""
+    return t.detach().resolve_neg().contiguous().numpy()
+
+
+@torch.compiler.disable  # host code: torch.compile must not trace into numba's dispatcher
+def _dtw_kernel(K, a3: Tensor, b3: Tensor, squared: bool, open_end: bool, mode: int):
+    """:func:`_search` by the numba kernel: ``(B, r, D), (B, v, D)`` -> ``dist (B,)``, 1-based
+    ``end (B,)``, ``rho_idx (B, v)`` (``(B, 0)`` in mode 0) and the 1-based path cells from the
+    start ``(B, L, 2)`` padded with 0 with their counts ``(B,)`` (``(B, 0, 2)`` unless mode 2)."""
+    Bn, r, v = a3.shape[0], a3.shape[1], b3.shape[1]
+    a, b = _numpy_in(a3), _numpy_in(b3)
+    dist = np.empty(Bn, dtype=a.dtype)
+    end = np.empty(Bn, dtype=np.int64)
+    rho = np.empty((Bn, v if mode else 0), dtype=np.int64)
+    cells = np.zeros((Bn, r + v - 1 if mode == 2 else 0, 2), dtype=np.int64)
+    counts = np.zeros(Bn, dtype=np.int64)
+    K.launch(K.dtw_pairs, (a, b, squared, open_end, mode, dist, end, rho, cells, counts), Bn,
+             _threads(Bn * r * v, _PARALLEL_MIN_CELLS))
+    if mode == 2:
+        cells = cells[:, : int(counts.max())]  # (B, L, 2), L the longest path
+    return tuple(torch.from_numpy(x) for x in (dist, end, rho, cells, counts))
 
 
 def _accumulate(Ct: Tensor) -> Tensor:
@@ -285,15 +380,23 @@ def _backtrack_batch(D: Tensor, end: Tensor, v: int):
     return I, J, A, rho_idx
 
 
-def _search(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, need_cells: bool):
-    """The dynamic program and the path search of :func:`dtw` on ``(B, r, D), (B, v, D)`` (no autograd):
-    ``dist (B,)``, 1-based ``end (B,)``, ``rho_idx (B, v)`` and, with ``need_cells``, the 1-based path
-    cells from the start ``(B, L, 2)`` padded with 0 and their counts ``(B,)`` (else ``(B, 0, 2)`` and
-    zeros).  Host code by design (NumPy pair by pair, or the batched torch sweep with its host-side
-    early exit); :class:`_DTWSearch` runs it inside ``torch.func`` transforms."""
+def _search(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, mode: int):
+    """The dynamic program and the path search of :func:`dtw` / :func:`dtw_distance` on ``(B, r, D),
+    (B, v, D)`` (no autograd): ``dist (B,)``, 1-based ``end (B,)``, ``rho_idx (B, v)`` and the 1-based
+    path cells from the start ``(B, L, 2)`` padded with 0 with their counts ``(B,)``.  ``mode`` 0:
+    the distance and end only (``rho_idx`` is ``(B, 0)``); 1: also ``rho_idx``; 2: also the cells
+    (else ``(B, 0, 2)`` and zeros).
+
+    Host code by design: the numba kernels on CPU tensors (mode 0 in ``O(v)`` memory), else NumPy
+    pair by pair for small CPU batches, else the batched torch sweep (any device, no host round
+    trip but its early exit); :class:`_DTWSearch` runs it inside ``torch.func`` transforms."""
     r, v = a3.shape[-2], b3.shape[-2]
     Bn, dev = a3.shape[0], a3.device
+    K = _cpu_kernels(a3)
+    if K is not None:
+        return _dtw_kernel(K, a3, b3, squared, open_end, mode)
     pairwise = Bn <= _NUMPY_MAX_PAIRS or r * v >= _NUMPY_MIN_CELLS
+    members = None
     if a3.device.type == "cpu" and pairwise and a3.dtype in (torch.float32, torch.float64):
         dist, end, rho_idx, members = _dtw_numpy(a3, b3, squared, open_end)
     else:
@@ -303,11 +406,13 @@ def _search(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, need_cells: b
         else:
             end = torch.full((Bn,), r, dtype=torch.long, device=D.device)
         dist = D[end, v, torch.arange(Bn, device=D.device)]  # (B,)
-        I, J, A, rho_idx = _backtrack_batch(D, end, v)
-        members = None
-        if need_cells:
-            members = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0) for n in range(Bn)]
-    if need_cells:
+        if mode:
+            I, J, A, rho_idx = _backtrack_batch(D, end, v)
+            if mode == 2:
+                members = [torch.stack([I[n][A[n]], J[n][A[n]]], -1).flip(0) for n in range(Bn)]
+    if not mode:
+        rho_idx = torch.zeros((Bn, 0), dtype=torch.long, device=dev)
+    if mode == 2:
         cells = torch.nn.utils.rnn.pad_sequence([m.to(dev) for m in members], batch_first=True)  # (B, L, 2), 0 = pad
         counts = torch.tensor([m.shape[0] for m in members], dtype=torch.long, device=dev)
     else:
@@ -322,8 +427,8 @@ class _DTWSearch(torch.autograd.Function):
     its ``vmap`` rule folds the vmapped dimension into the batch (the search is batched already)."""
 
     @staticmethod
-    def forward(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, need_cells: bool):
-        return _search(a3.detach(), b3.detach(), squared, open_end, need_cells)
+    def forward(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, mode: int):
+        return _search(a3.detach(), b3.detach(), squared, open_end, mode)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
@@ -334,13 +439,51 @@ class _DTWSearch(torch.autograd.Function):
         return None, None, None, None, None
 
     @staticmethod
-    def vmap(info, in_dims, a3, b3, squared, open_end, need_cells):
+    def vmap(info, in_dims, a3, b3, squared, open_end, mode):
         n = info.batch_size
         a, b = (t.movedim(d, 0) if d is not None else t.expand((n,) + t.shape) for t, d in zip((a3, b3), in_dims[:2]))
         Bn = a.shape[1]
         out = _DTWSearch.apply(a.reshape((n * Bn,) + a.shape[2:]), b.reshape((n * Bn,) + b.shape[2:]), squared,
-                               open_end, need_cells)
+                               open_end, mode)
         return tuple(t.reshape((n, Bn) + t.shape[1:]) for t in out), (0, 0, 0, 0, 0)
+
+
+_transform_level = getattr(torch._C._functorch, "maybe_current_level", None)  # None outside torch.func transforms
+
+
+def _search_step(a3: Tensor, b3: Tensor, squared: bool, open_end: bool, mode: int):
+    """:func:`_search` as :class:`_DTWSearch` where it must be one (inside ``torch.func`` transforms,
+    whose wrapped tensors only an ``autograd.Function`` unwraps, and under ``torch.compile``),
+    else called directly: the same outputs, without the Function's ~70 us per call."""
+    if _transform_level is None or _transform_level() is not None or torch.compiler.is_compiling():
+        return _DTWSearch.apply(a3, b3, squared, open_end, mode)
+    return _search(a3.detach(), b3.detach(), squared, open_end, mode)
+
+
+def _pairs(reference, observed):
+    """Checked sequences as ``a3 (B, r, D)``, ``b3 (B, v, D)`` (batch dims broadcast and flattened),
+    rescaled by :func:`_range_scale`'s power of two where their squares would overflow / underflow;
+    returns ``(a3, b3, batch, scale)``."""
+    a, b, big = _check_pair(reference, observed)
+    batch, r, v, dim = a.shape[:-2], a.shape[-2], b.shape[-2], a.shape[-1]
+    a3, b3 = a.reshape((-1, r, dim)), b.reshape((-1, v, dim))  # (B, r, D), (B, v, D)
+    scale = _range_scale(big, a.dtype, dim, r + v)
+    if scale is not None:  # squared costs would overflow / underflow: work on exactly rescaled data
+        a3, b3 = a3 * scale, b3 * scale
+    return a3, b3, batch, scale
+
+
+def _along_path(dist: Tensor, a3: Tensor, b3: Tensor, cells: Tensor, squared: bool) -> Tensor:
+    """``dist (B,)`` (bitwise, from the search) with the gradient of the costs summed along each
+    optimal path, whose 1-based cells are ``cells (B, L, 2)`` (0: padding); only the path's cells
+    enter the graph."""
+    valid = cells[..., 0] > 0  # (B, L)
+    rows = torch.arange(a3.shape[0], device=a3.device)[:, None]
+    idx = (cells - 1).clamp_min(0)
+    d2 = (a3[rows, idx[..., 0]] - b3[rows, idx[..., 1]]).pow(2).sum(-1)  # (B, L) squared costs of the path cells
+    cost = d2 if squared else _safe_sqrt(d2)
+    on_path = torch.where(valid, cost, torch.zeros_like(cost)).sum(-1)  # (B,)
+    return dist + (on_path - on_path.detach())
 
 
 def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_path: bool = True,
@@ -351,15 +494,17 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
         reference: ``(..., r, D)``; observed: ``(..., v, D)`` (batch dims broadcast).
         open_end: align the (partial) observation with the start of the reference only: the path
             ends at ``(argmin_i D_{i,v}, v)`` instead of ``(r, v)``.
-        return_path: also return the paths (the phase vectors never need them).
+        return_path: also return the paths (the phase vectors never need them, but they need the
+            full ``(r + 1, v + 1)`` matrix of every pair: :func:`dtw_distance` does without).
         squared: match on squared Euclidean costs (the convention of e.g. dtaidistance, whose
             distance is the square root of this one's).
 
     Returns:
         :class:`DTWResult`.  ``distance`` is the accumulated (squared, with ``squared``) Euclidean
-        cost along the path, bitwise the textbook dynamic program.  It is differentiable almost
-        everywhere w.r.t. both sequences: its gradient is that of the costs summed along the optimal
-        path (the path itself is piecewise constant); :func:`soft_dtw` is the smooth alternative.
+        cost along the path, bitwise the textbook dynamic program (whichever implementation ran,
+        see the module docstring).  It is differentiable almost everywhere w.r.t. both sequences:
+        its gradient is that of the costs summed along the optimal path (the path itself is
+        piecewise constant); :func:`soft_dtw` is the smooth alternative.
 
     The path search is host code (it reads the accumulated costs), run as a non-differentiable
     step, so ``torch.func.grad`` / ``jacrev`` of the distance work, and ``torch.func.vmap`` works
@@ -369,24 +514,12 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
     """
     open_end, return_path, squared = (check_flag(open_end, "open_end"), check_flag(return_path, "return_path"),
                                       check_flag(squared, "squared"))
-    a, b, big = _check_pair(reference, observed)
-    batch, r, v = a.shape[:-2], a.shape[-2], b.shape[-2]
-    dim = a.shape[-1]
-    a3, b3 = a.reshape((-1, r, dim)), b.reshape((-1, v, dim))  # (B, r, D), (B, v, D)
-    scale = _range_scale(big, a.dtype, dim, r + v)
-    if scale is not None:  # squared costs would overflow / underflow: work on exactly rescaled data
-        a3, b3 = a3 * scale, b3 * scale
-    Bn = a3.shape[0]
+    a3, b3, batch, scale = _pairs(reference, observed)
+    r, v = a3.shape[-2], b3.shape[-2]
     grad = torch.is_grad_enabled() and (a3.requires_grad or b3.requires_grad)
-    dist, end, rho_idx, cells, counts = _DTWSearch.apply(a3, b3, squared, open_end, return_path or grad)
-    if grad:  # value bitwise from D, gradient of the costs along each optimal path (only its cells)
-        valid = cells[..., 0] > 0  # (B, L)
-        rows = torch.arange(Bn, device=a3.device)[:, None]
-        idx = (cells - 1).clamp_min(0)
-        d2 = (a3[rows, idx[..., 0]] - b3[rows, idx[..., 1]]).pow(2).sum(-1)  # (B, L) squared costs of the path cells
-        cost = d2 if squared else _safe_sqrt(d2)
-        on_path = torch.where(valid, cost, torch.zeros_like(cost)).sum(-1)  # (B,)
-        dist = dist + (on_path - on_path.detach())
+    dist, end, rho_idx, cells, counts = _search_step(a3, b3, squared, open_end, 2 if (return_path or grad) else 1)
+    if grad:  # value bitwise from D, gradient of the costs along each optimal path
+        dist = _along_path(dist, a3, b3, cells, squared)
     dist = _unscale(dist, scale, squared, "DTW distance")
     paths = None
     if return_path:  # 0-based (L, 2) per pair
@@ -394,6 +527,46 @@ def dtw(reference: Tensor, observed: Tensor, *, open_end: bool = False, return_p
     rho = rho_idx.to(a3.dtype) / r  # eq. 9
     phase = (rho_idx - 1).to(a3.dtype) / max(r - 1, 1)
     return DTWResult(dist.reshape(batch), end.reshape(batch) - 1, paths, rho.reshape(batch + (v,)), phase.reshape(batch + (v,)))
+
+
+class DTWDistance(NamedTuple):
+    """What :func:`dtw_distance` returns: ``distance (...)`` (the accumulated cost of the optimal
+    path, as :attr:`DTWResult.distance`) and ``end (...)``, the 0-based reference index the path
+    ends at (``argmin_i D_{i,v}`` with ``open_end``, else ``r - 1``), as :attr:`DTWResult.end`."""
+
+    distance: Tensor
+    end: Tensor
+
+
+def dtw_distance(reference: Tensor, observed: Tensor, *, open_end: bool = False, squared: bool = False) -> DTWDistance:
+    """The DTW distance alone: :func:`dtw`'s ``distance`` and ``end``, bitwise, without the path.
+
+    Args:
+        reference: ``(..., r, D)``; observed: ``(..., v, D)`` (batch dims broadcast).
+        open_end, squared: as in :func:`dtw`.
+
+    Returns:
+        :class:`DTWDistance` ``(distance (...), end (...))``.
+
+    On CPU tensors (with numba) the dynamic program keeps two rows of the accumulated costs: ``O(v)``
+    memory per pair instead of ``dtw``'s ``(r + 1) (v + 1)`` matrix, which the backtracking reads.
+    Differentiable as :func:`dtw`'s distance (the gradient of the costs along the optimal path):
+    when a gradient is needed the path is searched as well (the full matrix again).  Other devices,
+    and CPUs without numba, run :func:`dtw`'s sweeps on full matrices (the batched torch sweep
+    without its backtracking).  ``torch.func`` transforms work as for :func:`dtw` (``vmap`` with
+    validation off).
+
+    Raises:
+        TypeError / ValueError: as :func:`dtw`.
+    """
+    open_end, squared = check_flag(open_end, "open_end"), check_flag(squared, "squared")
+    a3, b3, batch, scale = _pairs(reference, observed)
+    grad = torch.is_grad_enabled() and (a3.requires_grad or b3.requires_grad)
+    dist, end, _, cells, _ = _search_step(a3, b3, squared, open_end, 2 if grad else 0)
+    if grad:
+        dist = _along_path(dist, a3, b3, cells, squared)
+    dist = _unscale(dist, scale, squared, "DTW distance")
+    return DTWDistance(dist.reshape(batch), end.reshape(batch) - 1)
 
 
 def phase_from_path(path: Tensor, v: int, r: int) -> Tensor:
@@ -455,8 +628,10 @@ def _soft_diagonals(r: int, v: int):
 class _SoftDTW(torch.autograd.Function):
     """Soft-DTW value of a batch of cost matrices ``(B, r, v)`` with the Cuturi-Blondel backward.
 
-    Both passes run one anti-diagonal per step on strided views of batch-innermost ``(r + 2,
-    v + 2, B)`` matrices, as :func:`_sweep` does for DTW: no index tensors per step.
+    On CPU tensors both passes are numba kernels (:mod:`torchprim._dtw_kernels`), whose ``R`` is
+    handed out as a ``(r + 2, v + 2, B)`` view of a batch-outermost array.  Otherwise (other
+    devices, no numba) they run one anti-diagonal per step on strided views of batch-innermost
+    ``(r + 2, v + 2, B)`` matrices, as :func:`_sweep` does for DTW: no index tensors per step.
 
     Stable for any ``gamma > 0`` (down to the hard-DTW limit): the forward evaluates
     ``R = C + m - gamma log sum exp(-(b - m) / gamma)`` with ``m`` the smallest predecessor, and the
@@ -476,6 +651,10 @@ class _SoftDTW(torch.autograd.Function):
     @staticmethod
     def forward(C: Tensor, gamma: float):
         Bn, r, v = C.shape
+        K = _cpu_kernels(C)
+        if K is not None:  # numba: batch-outermost (B, r + 2, v + 2), handed out as a (r + 2, v + 2, B) view
+            R = _soft_kernel(K, "soft_forward", C, (Bn, r + 2, v + 2), gamma, Bn * r * v)
+            return R[:, r, v].clone(), R.permute(1, 2, 0)
         W = v + 2
         Ct = C.detach().permute(1, 2, 0).contiguous()  # (r, v, B)
         R = C.new_full((r + 2, W, Bn), float("inf"))  # (r + 2, v + 2, B), inf borders
@@ -527,6 +706,9 @@ class _SoftDTWAlignment(torch.autograd.Function):
     @staticmethod
     def forward(R: Tensor, gamma: float) -> Tensor:
         r, v, Bn = R.shape[0] - 2, R.shape[1] - 2, R.shape[2]
+        K = _cpu_kernels(R)
+        if K is not None:  # R (B, r + 2, v + 2) in memory when it came from the kernel: no copy
+            return _soft_kernel(K, "soft_backward", R.permute(2, 0, 1), (Bn, r, v), gamma, Bn * r * v)
         W = v + 2
         # softmin weights of every cell's predecessors (diag, up, left), all cells at once:
         # P[:, i, j] = softmax(-(R[pred] - m) / gamma), zero on the padding (row r + 1, column v + 1)
@@ -564,6 +746,17 @@ class _SoftDTWAlignment(torch.autograd.Function):
         return E.reshape((n, -1) + E.shape[1:]), 0
 
 
+@torch.compiler.disable  # host code: torch.compile must not trace into numba's dispatcher
+def _soft_kernel(K, name: str, x: Tensor, out_shape, gamma: float, cells: int) -> Tensor:
+    """Soft-DTW's numba kernel ``name`` (``soft_forward``: costs ``(B, r, v)`` -> ``R (B, r + 2, v + 2)``;
+    ``soft_backward``: ``R`` -> the alignments ``E (B, r, v)``; ``cells = B r v``) with ``gamma`` in
+    the data's dtype (as torch's ops take a Python scalar)."""
+    xn = _numpy_in(x)
+    out = np.empty(out_shape, dtype=xn.dtype)
+    K.launch(getattr(K, name), (xn, xn.dtype.type(gamma), out), xn.shape[0], _threads(cells, _SOFT_PARALLEL_MIN_CELLS))
+    return torch.from_numpy(out)
+
+
 def _gamma(gamma) -> float:
     return real_number(gamma, "gamma", positive=True)
 
@@ -595,7 +788,9 @@ def soft_dtw(reference: Tensor, observed: Tensor, gamma: float = 0.1) -> Tensor:
     recursions are stable for any ``gamma > 0``).  Can be negative (it is not a distance).
 
     ``torch.func.grad`` / ``jacrev`` / ``vmap`` work (vmap with validation off, whose value checks
-    read the data on the host); the value and gradient are the batched call's, bitwise.
+    read the data on the host); the value and gradient are the batched call's, bitwise.  On CPU
+    tensors the recursions are numba kernels (see the module docstring), elsewhere torch sweeps;
+    the two agree to rounding (their ``exp`` / ``log`` differ in the last bit).
 
     Raises:
         TypeError: non-numeric, complex or half-precision input, a ``gamma`` that is not a number.

@@ -832,28 +832,23 @@ def _initialise(xfb: Tensor, swb: Tensor, k: int, *, n_init: int, kmeans_iter: i
 
 def _normalise_log(logp: Tensor, out: Optional[Tensor] = None, valid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """``log sum_k exp(logp)`` ``(..., n)`` and the posteriors ``exp(logp - that)`` ``(..., K, n)`` of
-    ``logp (..., K, n)``, from one pass of exponentials shifted by each sample's largest term (no
-    overflow, no underflow of the largest).  A sample whose terms are all ``-inf`` gets ``-inf``
-    and zero posteriors (the shift is then 0), as ``torch.logsumexp`` would give ``-inf``.
-    ``out``: an optional buffer for the posteriors; ``valid (..., K)``: components that exist (the
-    others get exactly zero posterior)."""
-    m = logp.detach().amax(-2, keepdim=True)  # (..., 1, n) a constant shift: no gradient needed through it
-    fin = torch.isfinite(m)
-    m = torch.where(fin, m, torch.zeros_like(m))
-    # exponents below the smallest normal number's log are clamped there: their exp is ~1e-308
-    # (float64) instead of 0 or subnormal, which changes no sum, and exp's slow path for underflow
-    # and -inf (2-4x the normal cost) is never taken
+    ``logp (..., K, n)`` (the E step), from one pass of exponentials shifted by each sample's largest
+    term.  Exponents below the log of the smallest normal number are clamped there: their exp is
+    ~1e-308 (float64) instead of 0 or subnormal, which changes no sum, and exp's slow path for
+    underflow and ``-inf`` (2-4x the normal cost) is never taken.  So a sample whose terms are all
+    ``-inf`` gets ``log(K tiny)`` (about -706 in float64) and uniform posteriors instead of ``-inf``
+    and NaN.  ``out``: an optional buffer for the posteriors; ``valid (..., K)``: the components that
+    exist (the others get exactly zero posterior)."""
+    m = torch.nan_to_num(logp.detach().amax(-2, keepdim=True), neginf=0.0)  # (..., 1, n) a constant shift
     floor = math.log(torch.finfo(logp.dtype).tiny)
     if out is not None:
         e = torch.sub(logp, m, out=out).clamp_min_(floor).exp_()  # (..., K, n)
     else:
         e = (logp - m).clamp_min(floor).exp()
-    if valid is not None:  # padding components: exactly no mass (the clamp gave them ~1e-308)
+    if valid is not None:  # padding components: exactly no mass
         e = e.masked_fill_(~valid.unsqueeze(-1), 0.0) if out is not None else e.masked_fill(~valid.unsqueeze(-1), 0.0)
-    tot = e.sum(-2, keepdim=True)  # (..., 1, n) >= 1 where a term is finite
-    ll = torch.where(fin, tot.log() + m, torch.full_like(m, -math.inf))
-    tot = torch.where(fin, tot, torch.full_like(tot, math.inf))  # no finite term: zero posteriors
-    return ll.squeeze(-2), (e.div_(tot) if out is not None else e / tot)
+    tot = e.sum(-2, keepdim=True)  # (..., 1, n) >= 1
+    return (tot.log() + m).squeeze(-2), (e.div_(tot) if out is not None else e / tot)
 
 
 def _em_loop(xb, swb, dcb, args_b, data_of, params, valid, e_fn, m_fn, tol, max_iter, ws):

@@ -314,7 +314,7 @@ class TPGMM(BatchedState):
 
             def m_fn(x, sw, resp, ll_n, data_cov, ctx):  # eqs. 5-6 per frame, responsibilities shared
                 xf, xT = frames(x, ctx)
-                r = resp.unsqueeze(-3).expand(resp.shape[:-2] + (p,) + resp.shape[-2:])  # (M, P, K, n)
+                r = resp.unsqueeze(-3)  # (M, 1, K, n): shared by the frames (broadcast, not copied)
                 reg_ = ctx.args.get("reg")
                 reg_ = reg if reg_ is None else reg_.unsqueeze(-1)  # (M, 1): the same in every frame
                 valid = None if ctx.valid is None else ctx.valid.unsqueeze(-2)  # (M, 1, K)

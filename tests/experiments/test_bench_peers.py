@@ -28,7 +28,7 @@ def one_thread_per_library():
         torch.set_num_threads(before)
 
 
-TINY = bp.Config(repeats=1, dtw_len=40, dtw_pairs=3, gmm_n=60, gmm_scale=2, gmr_queries=50, latency_calls=5,
+TINY = bp.Config(repeats=1, gmm_default_sizes=((80, 3), (150, 5)), select_size=(150, 2), select_max_k=5, gmm_n=60, gmm_scale=2, gmr_queries=50, latency_calls=5,
                  promp_demos=10, promp_scale=2, peer_promp_max_demos=10, n_steps=40, dmp_rollouts=3)
 
 
@@ -44,20 +44,23 @@ def _valid(rows):
             assert r["peer_ms"] is None or "not the same work" in r["check"]
 
 
-def test_dtw_and_gmm_agree_with_dtaidistance_and_scikit_learn(monkeypatch, one_thread_per_library):
+def test_gmm_agrees_with_scikit_learn(monkeypatch, one_thread_per_library):
     rng = np.random.default_rng(0)
-    rows = bp.bench_dtw(TINY, rng)
-    _valid(rows)
-    assert all(float(r["check"].split()[-1]) < 1e-9 for r in rows)  # "max |diff| <value>"
     rows = bp.bench_gmm(TINY, rng)
     _valid(rows)
+    defaults = [r for r in rows if r["peer"] == "scikit-learn (defaults)"]
+    assert len(defaults) == len(TINY.gmm_default_sizes)
+    for r in defaults:  # "mean log-lik ours A >= scikit-learn B; ..."
+        words = r["check"].split()
+        assert float(words[3]) >= float(words[6].rstrip(";")) - 1e-6
+    assert any(r["peer"] == "scikit-learn (sequential sweep)" and r["check"].startswith("K = ") for r in rows)
     sk = [r for r in rows if r["peer"] == "scikit-learn"]
     assert len(sk) == 2 and all(float(r["check"].split()[2].rstrip(",")) < 1e-6 for r in sk)  # log-lik diff
-    # the checks bite: a DTW that is off by 1e-6 relative is refused before anything is timed
-    real = bp.tp.dtw
-    monkeypatch.setattr(bp.tp, "dtw", lambda *a, **k: real(*a, **k)._replace(distance=real(*a, **k).distance * (1 + 1e-6)))
-    with pytest.raises(RuntimeError, match="disagree with dtaidistance"):
-        bp.bench_dtw(TINY, np.random.default_rng(0))
+    # the check bites: a fit that ends below scikit-learn's likelihood is refused before anything is timed
+    real = bp.tp.GaussianMixture.score
+    monkeypatch.setattr(bp.tp.GaussianMixture, "score", lambda self, x: real(self, x) - 1.0)
+    with pytest.raises(RuntimeError, match="below scikit-learn"):
+        bp.bench_gmm(TINY, np.random.default_rng(0))
 
 
 def test_gmr_promp_and_dmp_agree_with_gmr_and_movement_primitives(one_thread_per_library):
@@ -78,6 +81,8 @@ def test_bad_config():
         bp.Config(gmm_n=10, gmm_k=5)
     with pytest.raises(ValueError, match="threads"):
         bp.Config(threads=-1)
+    with pytest.raises(ValueError, match="gmm_default_sizes"):
+        bp.Config(gmm_default_sizes=((500,),))
 
 
 def test_run_limits_and_restores_the_thread_pools(tmp_path):

@@ -360,7 +360,11 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     write_model(ROBOT_XML.format(dt=cfg.dt), out_dir / "transport_robot.xml")
     frames_train = [_sample_frames(cfg, rng) for _ in range(cfg.n_demos)]
     demos = [demonstrate(cfg, rng, f) for f in tqdm(frames_train, desc="demonstrations", leave=False)]
+    state = gen.get_state()
     learned = learn(cfg, demos, frames_train, gen)
+    # learning again from the same generator state: the same model, timed without the process's
+    # one-time costs (numba's import and kernel load, cvxpy's first problem, torch's first calls)
+    warm = learn(cfg, demos, frames_train, torch.Generator().set_state(state))
     model, stiff, sel = learned["model"], learned["stiffness"], learned["selection"]
     bic = {int(k): float(s) for k, s in zip(sel.candidates, sel.scores)}
 
@@ -375,7 +379,8 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
         tp.blend_stiffness(h, stiff)
 
     lat = np.array(time_call(step_call, cfg.timing_repeats)) * 1e3
-    metrics_timing = {"learning_s": learned["learn_s"], "gmr_stiffness_step_ms_p50": float(np.percentile(lat, 50)),
+    metrics_timing = {"learning_first_call_s": learned["learn_s"], "learning_s": warm["learn_s"],
+                      "gmr_stiffness_step_ms_p50": float(np.percentile(lat, 50)),
                       "gmr_stiffness_step_ms_p99": float(np.percentile(lat, 99))}
 
     # influence of each frame (paper Fig. 6): move one frame by 0.3 m along x1 or x2 and measure how

@@ -1136,7 +1136,7 @@ def test_batched_selection_equals_a_loop_of_fits(gen, make, data, sample_dim, cr
         if criterion == "loo":
             keep = ~torch.eye(n, dtype=torch.bool)
             idx = keep.nonzero(as_tuple=True)[1].reshape(n, n - 1)
-            sub = x[idx] if make == "gmm" else x[idx]
+            sub = x[idx]  # (n, n - 1, ...) the leave-one-out subsets
             m = cls(k, *shape, dtype=D64).fit(sub, generator=g, warn_not_converged=False)
             ref.append(float(m.log_prob(x.unsqueeze(sample_dim)).squeeze(-1).sum(-1)))
         else:
@@ -1181,8 +1181,9 @@ def test_inertia_keeps_the_seeding_with_the_smallest_inertia_after_one_lloyd_ste
 
 
 def test_likelihood_restarts_each_run_to_their_own_convergence(gen, monkeypatch):
-    """init_select="likelihood": EM from every seeding; the kept one has the best final likelihood, and a
-    restart is not dropped for lagging (restart 0 trails the others for ~30 iterations here, then wins)."""
+    """init_select="likelihood": EM from every seeding, each leaving the batch at its own convergence; the
+    kept one has the best final likelihood, and a restart is not dropped for lagging: restart 0 trails
+    three others after 10 iterations here, then reaches the best optimum."""
     import torchprim.mixture as M
 
     x = _blobs(gen, 400, 5, 2, spread=1.0)
@@ -1191,15 +1192,58 @@ def test_likelihood_restarts_each_run_to_their_own_convergence(gen, monkeypatch)
 
     def spy(*a):
         out = orig(*a)
-        seen["log_lik"], seen["n_iter"] = out[3], out[1]
+        seen["log_lik"], seen["n_iter"], seen["conv"], seen["history"] = out[3], out[1], out[2], out[4]
         return out
 
     monkeypatch.setattr(M, "_em_loop", spy)
-    g = GaussianMixture(5, 2, dtype=D64, n_init=8, init_select="likelihood", tol=1e-9, max_iter=400).fit(
-        x, generator=torch.Generator().manual_seed(2), warn_not_converged=False)
-    assert seen["log_lik"].shape == (8,)
+    g = GaussianMixture(5, 2, dtype=D64, n_init=8, init_select="likelihood", tol=1e-6, max_iter=1000).fit(
+        x, generator=torch.Generator().manual_seed(2))
+    assert seen["log_lik"].shape == (8,) and bool(seen["conv"].all())
+    assert len(set(seen["n_iter"].tolist())) > 1  # they left the batch at different iterations
     assert int(g.fit_result.restart) == int(seen["log_lik"].argmax())
+    assert float(seen["log_lik"][0]) == pytest.approx(float(seen["log_lik"].max()), abs=1e-4)  # 0 reaches the best optimum (tol 1e-6 per sample)
+    early = seen["history"][:, 10]  # mean log-likelihood after 10 iterations
+    assert int((early > early[0]).sum()) >= 3  # restart 0 was behind 3 of the other 7 then
     assert float(seen["log_lik"].max() - seen["log_lik"].min()) > 1.0  # the restarts end in different optima
+
+
+def test_differentiable_fit_with_members_leaving_equals_single_fits(gen):
+    """differentiable=True through the loop whose members leave at different iterations: the gradient of a
+    loss on the batched fit equals the sum of the single fits' gradients."""
+    xs = torch.stack([_blobs(gen, 120, 2, 2, spread=0.2), _blobs(gen, 120, 2, 2, spread=1.5)]).requires_grad_(True)
+    init = xs[:, :2].detach()
+    kw = dict(dtype=D64, tol=1e-6, max_iter=200)
+    g = GaussianMixture(2, 2, **kw).fit(xs, init_means=init, differentiable=True, warn_not_converged=False)
+    assert g.fit_result.n_iter[0] != g.fit_result.n_iter[1]
+    (grad,) = torch.autograd.grad((g.means ** 2).sum() + g.covariances.sum(), xs)
+    for b in range(2):
+        xb = xs[b].detach().requires_grad_(True)
+        one = GaussianMixture(2, 2, **kw).fit(xb, init_means=init[b], differentiable=True, warn_not_converged=False)
+        (gb,) = torch.autograd.grad((one.means ** 2).sum() + one.covariances.sum(), xb)
+        torch.testing.assert_close(grad[b], gb, rtol=1e-9, atol=1e-12)
+
+
+def test_public_kmeans_gradient_is_that_of_the_cluster_means(gen):
+    """kmeans under autograd runs the torch code (the compiled kernels carry no gradient): d centre_k / d x_j
+    is 1 / n_k for the samples assigned to k."""
+    from torchprim.mixture import kmeans
+
+    x = _blobs(gen, 100, 3, 2).requires_grad_(True)
+    c, lab = kmeans(x, x[:3].detach(), 5)
+    (g,) = torch.autograd.grad(c.sum(), x)
+    counts = torch.bincount(lab, minlength=3).to(D64)
+    torch.testing.assert_close(g, (1.0 / counts[lab]).unsqueeze(-1).expand(100, 2), rtol=1e-12, atol=1e-14)
+
+
+def test_inverse_cdf_never_picks_a_zero_weight_sample():
+    """u total rounding up to total (float32) lands on the last sample of positive weight, as the kernel's."""
+    from torchprim.mixture import _inverse_cdf
+
+    p = torch.tensor([[1.0, 2.0, 3.0, 0.0]], dtype=torch.float32)
+    u = torch.tensor([1.0 - 2.0 ** -26], dtype=torch.float64)
+    assert int(_inverse_cdf(p, u)) == 2
+    assert int(_inverse_cdf(p, torch.tensor([0.0], dtype=torch.float64))) == 0
+    assert int(_inverse_cdf(torch.zeros(1, 4), torch.tensor([0.6], dtype=torch.float64))) == 2  # all zero: uniform
 
 
 def test_converged_members_leave_the_batch_with_their_own_iterations(gen):
@@ -1295,3 +1339,24 @@ def test_em_with_defaults_reaches_scikit_learns_likelihood(gen):
         ours = GaussianMixture(5, d, dtype=D64).fit(x, generator=torch.Generator().manual_seed(0))
         theirs = sk.GaussianMixture(5, random_state=0).fit(x.numpy())
         assert float(ours.score(x)) >= theirs.score(x.numpy()) - 1e-6
+
+
+def test_selection_split_into_groups_by_memory_equals_one_batch(gen, monkeypatch):
+    """Candidates whose covariance-sized arrays would exceed the group budget run group after group, in
+    order: the same draws, scores and fits as one batch."""
+    import torchprim.mixture as M
+
+    x = _blobs(gen, 200, 3, 2)
+    one = select_n_components(x, [1, 2, 3, 4], "bic", generator=torch.Generator().manual_seed(8))
+    assert M._share_batch([(0, 1, None, 1), (1, 4, None, 1)], 2 * 2)  # small: padding does not matter
+    assert not M._share_batch([(0, 1, None, 400), (1, 4, None, 400)], 300 * 300)  # large: padding 1.6x the work
+    monkeypatch.setattr(M, "_SMALL_ELEMENTS", 0)
+    monkeypatch.setattr(M, "_GROUP_ELEMENTS", 1)  # every candidate alone
+    calls = []
+    orig = M._em_group
+    monkeypatch.setattr(M, "_em_group", lambda group, *a, **k: calls.append(len(group)) or orig(group, *a, **k))
+    split = select_n_components(x, [1, 2, 3, 4], "bic", generator=torch.Generator().manual_seed(8))
+    assert calls == [1, 1, 1, 1]
+    torch.testing.assert_close(split.scores, one.scores, rtol=1e-12, atol=0.0)
+    for a, b in zip(split.models, one.models):
+        torch.testing.assert_close(a.means, b.means, rtol=1e-12, atol=1e-12)

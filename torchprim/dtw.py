@@ -59,6 +59,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import _numba
 from ._checks import as_real, check_flag, describe, positive_int, real_number, validating
 
 __all__ = ["dtw", "DTWResult", "dtw_distance", "DTWDistance", "soft_dtw", "soft_phase", "phase_from_path",
@@ -207,7 +208,8 @@ def _cost_layout(a: Tensor, b: Tensor, squared: bool) -> Tensor:
     """The costs of :func:`pairwise_cost` for the sweep, batch innermost and without autograd:
     ``(B, r, D), (B, v, D) -> (r, v, B)``.  In-place accumulation (2.5x faster than the
     differentiable form for 100 x 500 x 500, and no permuted copy); the same operations per
-    element, so bitwise equal to it."""
+    element, so bitwise equal to it for squared costs (the square root of Euclidean costs is
+    applied by the callers, NumPy's on CPU tensors, see the module docstring)."""
     at, bt = a.detach().permute(1, 2, 0), b.detach().permute(1, 2, 0)  # (r, D, B), (v, D, B)
     d2 = torch.sub(at[:, None, 0], bt[None, :, 0]).square_()  # (r, v, B)
     tmp = torch.empty_like(d2) if a.shape[-1] > 1 else None
@@ -241,16 +243,11 @@ _KERNELS = None  # torchprim._dtw_kernels once imported, False where numba canno
 
 def _kernels():
     """The compiled CPU kernels (:mod:`torchprim._dtw_kernels`), imported on the first call so that
-    ``import torchprim`` does not import numba; ``None`` where numba cannot be imported (the torch
-    and NumPy sweeps run instead)."""
+    ``import torchprim`` does not import numba; ``None`` where numba cannot be imported or cannot
+    compile them (the torch and NumPy sweeps run instead)."""
     global _KERNELS
     if _KERNELS is None:
-        try:
-            from . import _dtw_kernels
-        except ImportError:
-            _KERNELS = False
-        else:
-            _KERNELS = _dtw_kernels
+        _KERNELS = _numba.load("_dtw_kernels") or False  # see torchprim._numba: never fatal
     return _KERNELS or None
 
 
@@ -552,8 +549,8 @@ def dtw_distance(reference: Tensor, observed: Tensor, *, open_end: bool = False,
     memory per pair instead of ``dtw``'s ``(r + 1) (v + 1)`` matrix, which the backtracking reads.
     Differentiable as :func:`dtw`'s distance (the gradient of the costs along the optimal path):
     when a gradient is needed the path is searched as well (the full matrix again).  Other devices,
-    and CPUs without numba, run :func:`dtw`'s sweeps on full matrices (the batched torch sweep
-    without its backtracking).  ``torch.func`` transforms work as for :func:`dtw` (``vmap`` with
+    and CPUs without numba, run :func:`dtw`'s sweeps on full matrices (the batched torch sweep skips
+    its backtracking; the NumPy pairs, for up to 8 pairs, still backtrack).  ``torch.func`` transforms work as for :func:`dtw` (``vmap`` with
     validation off).
 
     Raises:

@@ -394,8 +394,11 @@ class MixtureInteractionProMP(BatchedState):
                 selection = select_n_components(W, list(candidates), criterion, generator=generator,
                                                 reg_covar=self.reg_covar, reg_scale=scale, **self.gmm_kwargs)
                 k = int(selection.best)
-            gmm = GaussianMixture(k, W.shape[-1], dtype=W.dtype, reg_covar=self.reg_covar, **self.gmm_kwargs)
-            gmm.fit(W, generator=generator, reg_scale=scale)
+            if selection is not None and selection.models:  # BIC / AIC: the selection's own fit of K
+                gmm = selection.models[selection.candidates.index(k)]
+            else:  # no selection, or leave-one-out (its fits are on the subsets): fit K on all demos
+                gmm = GaussianMixture(k, W.shape[-1], dtype=W.dtype, reg_covar=self.reg_covar, **self.gmm_kwargs)
+                gmm.fit(W, generator=generator, reg_scale=scale)
         self.base, self.gmm, self.selection, self.n_components = base, gmm, selection, k
         return self
 

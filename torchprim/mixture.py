@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
-from . import _learnable
+from . import _learnable, _numba
 from . import gaussian as G
 from ._checks import (FLOAT_DTYPES, as_real, broadcast_shapes, check_dtype, check_finite, check_flag, check_generator, describe,
                       positive_int, real_number, validating)
@@ -381,9 +381,12 @@ def _inverse_cdf(p: Tensor, u: Tensor) -> Tensor:
     sums to 0), from uniforms ``u (B,)`` in ``[0, 1)``: the first ``j`` whose cumulative sum exceeds
     ``u`` times the total (the rule of the compiled seeding as well)."""
     n = p.shape[-1]
-    cdf = p.cumsum(-1)  # (B, n)
+    cdf = p.double().cumsum(-1)  # (B, n) in float64, as the kernel accumulates
     total = cdf[:, -1:]
-    idx = torch.searchsorted(cdf, u.unsqueeze(-1).to(p.dtype) * total, right=True).squeeze(-1).clamp_max(n - 1)
+    idx = torch.searchsorted(cdf, u.unsqueeze(-1).double() * total, right=True).squeeze(-1)
+    # u total rounding up to total would land past the end: the last sample of positive weight
+    last = torch.where(p > 0, torch.arange(n, device=p.device), -1).amax(-1)  # (B,)
+    idx = torch.minimum(idx, last)
     flat = (u * n).long().clamp_max(n - 1)
     return torch.where(total.squeeze(-1) > 0, idx, flat)  # (B,)
 
@@ -393,16 +396,15 @@ _KMEANS_KERNELS = None
 
 
 def _kmeans_kernels(x: Tensor):
-    """The compiled k-means kernels for ``x``, or ``None`` (another device or dtype, or no numba)."""
+    """The compiled k-means kernels for ``x``, or ``None``: another device or dtype, no numba, or
+    autograd recording through ``x`` (the kernels' centres carry no gradient; the torch code's do)."""
     global _KMEANS_KERNELS
     if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
         return None
+    if x.requires_grad and torch.is_grad_enabled():
+        return None
     if _KMEANS_KERNELS is None:
-        try:
-            from . import _kmeans_kernels as kernels
-        except ImportError:  # numba missing or broken: the torch code does the same work
-            kernels = False
-        _KMEANS_KERNELS = kernels
+        _KMEANS_KERNELS = _numba.load("_kmeans_kernels") or False  # see torchprim._numba: never fatal
     return _KMEANS_KERNELS or None
 
 
@@ -436,7 +438,8 @@ def _seed_plusplus(xs: Tensor, sw: Tensor, k: int, restarts: int, generator: Opt
     (``|x|^2 - 2 x.c + |c|^2``; in the unit box nothing cancels badly), so the seedings share the data
     instead of copying it ``R`` times.  The draws take the rows restart-major, as a batch ``(R, B)``."""
     B, n, F = xs.shape
-    # one uniform per pick, from the caller's generator: both paths draw the same picks
+    # one uniform per pick, from the caller's generator: both paths draw the same picks (up to the
+    # rounding of float32 squared distances, which the kernel and torch compute differently)
     u = torch.rand((restarts, B, k), generator=generator, dtype=torch.float64, device=xs.device)  # (R, B, K)
     kernels = _kmeans_kernels(xs)
     if kernels is not None:
@@ -798,7 +801,9 @@ def _initialise(xfb: Tensor, swb: Tensor, k: int, *, n_init: int, kmeans_iter: i
     and ``chosen (Bn,)`` (the seeding kept by ``init_select="inertia"``, else ``None``) with ``R``
     the initialisations that go on to EM."""
     Bn, n, F = xfb.shape
-    xs, (mid, a), _ = _unit_box(xfb)  # (Bn, n, F): once, shared by every seeding
+    # (Bn, n, F): once, shared by every seeding; detached: EM takes only hard labels (and the
+    # distances' order) from here, so a differentiable fit still runs the compiled kernels
+    xs, (mid, a), _ = _unit_box(xfb.detach())
     given = None
     if init_labels is not None:
         given = init_labels.reshape(Bn, n)
@@ -839,6 +844,8 @@ def _normalise_log(logp: Tensor, out: Optional[Tensor] = None, valid: Optional[T
     ``-inf`` gets ``log(K tiny)`` (about -706 in float64) and uniform posteriors instead of ``-inf``
     and NaN.  ``out``: an optional buffer for the posteriors; ``valid (..., K)``: the components that
     exist (the others get exactly zero posterior)."""
+    if valid is not None:  # padding components never set the shift (their factor I may fit a sample best)
+        logp = logp.masked_fill(~valid.unsqueeze(-1), -math.inf)
     m = torch.nan_to_num(logp.detach().amax(-2, keepdim=True), neginf=0.0)  # (..., 1, n) a constant shift
     floor = math.log(torch.finfo(logp.dtype).tiny)
     if out is not None:
@@ -880,8 +887,6 @@ def _em_loop(xb, swb, dcb, args_b, data_of, params, valid, e_fn, m_fn, tol, max_
     exhausted = True
     for it in range(max_iter):
         logp = e_fn(xw, params, ctx)  # (M_w, K, n)
-        if validw is not None:  # padding components: exactly no mass
-            logp = logp.masked_fill(~validw.unsqueeze(-1), -math.inf)
         # log p(x_j) by log-sum-exp and the responsibilities from the same exponentials (one exp pass)
         ll_n, resp = _normalise_log(logp, _buffer(ws, "resp", logp.shape, logp), validw)  # (M_w, n), (M_w, K, n)
         ll = (sww * ll_n).sum(-1) / totw  # (M_w,) mean per sample
@@ -906,16 +911,87 @@ def _em_loop(xb, swb, dcb, args_b, data_of, params, valid, e_fn, m_fn, tol, max_
         params = m_fn(xw, sww, resp, ll_n, dcw, ctx)
         n_iter[ids] += 1
     if exhausted and ids.numel():  # members that hit max_iter: the likelihood of the parameters returned
-        logp = e_fn(xw, params, ctx)
-        if validw is not None:
-            logp = logp.masked_fill(~validw.unsqueeze(-1), -math.inf)
-        ll_last = (sww * torch.logsumexp(logp, dim=-2)).sum(-1)
+        ll_last = (sww * _normalise_log(e_fn(xw, params, ctx), None, validw)[0]).sum(-1)
         finished.append((ids, params, torch.zeros_like(ids, dtype=torch.bool), ll_last))
     order = torch.argsort(torch.cat([f[0] for f in finished]))  # back to member order
     out = tuple(torch.cat([f[1][i] for f in finished])[order] for i in range(len(finished[0][1])))
     converged = torch.cat([f[2] for f in finished])[order]
     log_lik = torch.cat([f[3] for f in finished])[order]
     return out, n_iter, converged, log_lik, torch.stack(hist, -1), n_e
+
+
+# Candidates of a model selection share one padded batch while its covariance-sized arrays
+# (members x K_max x F x D elements) stay under _SMALL_ELEMENTS (the overhead-bound regime:
+# paper 003's BIC sweep over K = 2..10 needs ~4,000), or else while the padding adds at most
+# _MAX_PADDING of work and they stay under _GROUP_ELEMENTS (2^25: 256 MB per float64 array).
+_SMALL_ELEMENTS = 1 << 16
+_MAX_PADDING = 1.25
+_GROUP_ELEMENTS = 1 << 25
+
+
+def _share_batch(group, fd: int) -> bool:
+    """Whether the candidates ``group`` (``(index, K, labels, members)``) may run as one batch."""
+    k_max = max(t[1] for t in group)
+    padded = sum(t[3] for t in group) * k_max * fd
+    if padded <= _SMALL_ELEMENTS:
+        return True
+    needed = sum(t[3] * t[1] for t in group) * fd
+    return padded <= _GROUP_ELEMENTS and padded <= _MAX_PADDING * needed
+
+
+def _em_group(group, xb, xfb, swb, dcb, args_b, batch, n, e_fn, m_fn, ws, *, n_init, kmeans_iter, tol, max_iter,
+              init_means, generator, init_select) -> list:
+    """One batched EM over the candidates ``group`` (``(index, K, labels, members)``, in order): each
+    ``K`` initialised in turn, all padded to the group's largest ``K``, one initial M step, then
+    :func:`_em_loop`.  Returns one ``(params, EMResult)`` per candidate, in the data's batch shape."""
+    Bn, dev, dtype = xb.shape[0], xb.device, xb.dtype
+    k_max = max(t[1] for t in group)
+    padded = min(t[1] for t in group) < k_max  # mixtures of different K share the batch: mask the padding
+    blocks = []  # per K: (members, restarts, chosen)
+    resp_all, d2_all, data_of_all, valid_all = [], [], [], []
+    for _, kc, lab, _ in group:  # in order: the generator's draws of a loop of fits
+        if lab is not None:
+            lab = _check_labels(lab, batch + (n,), kc, dev)
+        labels, d2, chosen = _initialise(xfb, swb, kc, n_init=n_init, kmeans_iter=kmeans_iter, init_means=init_means,
+                                         init_labels=lab, generator=generator, init_select=init_select)
+        R = labels.shape[0]
+        data_of = torch.arange(R * Bn, device=dev) % Bn  # member (r, b) -> dataset b
+        resp_all.append(nn.functional.one_hot(labels.reshape(R * Bn, n), k_max).to(dtype).transpose(-1, -2))
+        d2_all.append(d2.reshape(R * Bn, n))
+        data_of_all.append(data_of)
+        if padded:
+            valid_all.append((torch.arange(k_max, device=dev) < kc).expand(R * Bn, k_max))
+        blocks.append((R * Bn, R, chosen))
+    data_of = torch.cat(data_of_all)
+    valid = torch.cat(valid_all) if valid_all else None
+    identity = data_of.shape[0] == Bn  # one member per dataset: the data as they are
+    rows = (lambda t: t) if identity else (lambda t: t.index_select(0, data_of))  # noqa: E731
+    ctx = _EMContext(ws, valid, {name: rows(a) for name, a in args_b.items()})
+    # one M step from the hard assignments of every K and restart (responsibilities (M, K_max, n));
+    # it re-seeds clusters the assignment left empty at the samples farthest from their centre
+    params = m_fn(rows(xb), rows(swb), torch.cat(resp_all), -torch.cat(d2_all), rows(dcb), ctx)
+    params, n_iter, conv, log_lik, history, n_e = _em_loop(xb, swb, dcb, args_b, data_of, params, valid, e_fn, m_fn,
+                                                           tol, max_iter, ws)
+    results, off = [], 0
+    for (m, R, chosen), (_, kc, _, _) in zip(blocks, group):
+        sl = slice(off, off + m)
+        off += m
+        ll = log_lik[sl].reshape(R, Bn)
+        best = ll.argmax(0) if R > 1 else torch.zeros(Bn, dtype=torch.long, device=dev)  # (Bn,)
+
+        def pick(t: Tensor) -> Tensor:  # (R Bn, ...) -> (..., ...) the best restart of every dataset
+            t = t.reshape((R, Bn) + t.shape[1:])
+            idx = best.reshape((1, Bn) + (1,) * (t.dim() - 2))
+            return torch.take_along_dim(t, idx, dim=0).squeeze(0).reshape(batch + t.shape[2:])
+
+        w, mu, L = (p[sl] for p in params)
+        if kc < k_max:  # drop the padding
+            w, mu, L = w[..., :kc], mu[..., :kc, :], L[..., :kc, :, :]
+        steps = int(n_e[sl].max())
+        res = EMResult(pick(n_iter[sl]), pick(conv[sl]), pick(log_lik[sl]), pick(history[sl, :steps]),
+                       (best if chosen is None else chosen).reshape(batch))
+        results.append(((pick(w), pick(mu), pick(L)), res))
+    return results
 
 
 def run_em(
@@ -998,53 +1074,24 @@ def run_em(
         init_means = _check_init_means(init_means, ks[0], xfb.shape[-1], batch, x_flat).expand(batch + (ks[0], xfb.shape[-1]))
 
     ws = None if torch.is_grad_enabled() else {}  # reused buffers, E and M steps alike (see _buffer)
-    k_max = max(ks)
-    padded = min(ks) < k_max  # mixtures of different K share the batch: mask the padding components
-    blocks = []  # per K: (members, restarts, chosen)
-    resp_all, d2_all, data_of_all, valid_all = [], [], [], []
-    for c, (kc, lab) in enumerate(zip(ks, labels_per_k)):  # in order: the generator's draws of a loop of fits
-        if lab is not None:
-            lab = _check_labels(lab, batch + (n,), kc, x.device)
-        labels, d2, chosen = _initialise(xfb, swb, kc, n_init=n_init, kmeans_iter=kmeans_iter, init_means=init_means,
-                                         init_labels=lab, generator=generator, init_select=init_select)
-        R = labels.shape[0]
-        data_of = torch.arange(R * Bn, device=x.device) % Bn  # member (r, b) -> dataset b
-        resp_all.append(nn.functional.one_hot(labels.reshape(R * Bn, n), k_max).to(x.dtype).transpose(-1, -2))
-        d2_all.append(d2.reshape(R * Bn, n))
-        data_of_all.append(data_of)
-        if padded:
-            valid_all.append((torch.arange(k_max, device=x.device) < kc).expand(R * Bn, k_max))
-        blocks.append((R * Bn, R, chosen))
-    data_of = torch.cat(data_of_all)
-    valid = torch.cat(valid_all) if valid_all else None
-    identity = data_of.shape[0] == Bn  # one member per dataset: the data as they are
-    rows = (lambda t: t) if identity else (lambda t: t.index_select(0, data_of))  # noqa: E731
-    ctx = _EMContext(ws, valid, {name: rows(a) for name, a in args_b.items()})
-    # one M step from the hard assignments of every K and restart (responsibilities (M, K_max, n));
-    # it re-seeds clusters the assignment left empty at the samples farthest from their centre
-    params = m_fn(rows(xb), rows(swb), torch.cat(resp_all), -torch.cat(d2_all), rows(dcb), ctx)
-    params, n_iter, conv, log_lik, history, n_e = _em_loop(xb, swb, dcb, args_b, data_of, params, valid, e_fn, m_fn,
-                                                           tol, max_iter, ws)
-
-    results, off = [], 0
-    for (m, R, chosen), kc in zip(blocks, ks):
-        sl = slice(off, off + m)
-        off += m
-        ll = log_lik[sl].reshape(R, Bn)
-        best = ll.argmax(0) if R > 1 else torch.zeros(Bn, dtype=torch.long, device=x.device)  # (Bn,)
-
-        def pick(t: Tensor) -> Tensor:  # (R Bn, ...) -> (..., ...) the best restart of every dataset
-            t = t.reshape((R, Bn) + t.shape[1:])
-            idx = best.reshape((1, Bn) + (1,) * (t.dim() - 2))
-            return torch.take_along_dim(t, idx, dim=0).squeeze(0).reshape(batch + t.shape[2:])
-
-        w, mu, L = (p[sl] for p in params)
-        if kc < k_max:  # drop the padding
-            w, mu, L = w[..., :kc], mu[..., :kc, :], L[..., :kc, :, :]
-        steps = int(n_e[sl].max())
-        res = EMResult(pick(n_iter[sl]), pick(conv[sl]), pick(log_lik[sl]), pick(history[sl, :steps]),
-                       (best if chosen is None else chosen).reshape(batch))
-        results.append(((pick(w), pick(mu), pick(L)), res))
+    # which candidates share a batch (they run group after group, in order: the same draws):
+    # padding costs every member K_max components, so a batch pays off where the per-iteration
+    # overhead dominates (small problems) and not where the arithmetic does (LOO over 300-D weights)
+    fd = math.prod(x.shape[len(batch) + 1:]) * x.shape[-1]  # F x D: P D x D for TP-GMM
+    em_restarts = 1 if (init_means is not None or init_select == "inertia") else n_init
+    groups, cur = [], []
+    for c, (kc, lab) in enumerate(zip(ks, labels_per_k)):
+        trial = cur + [(c, kc, lab, (1 if lab is not None else em_restarts) * Bn)]
+        if cur and not _share_batch(trial, fd):
+            groups.append(cur)
+            trial = trial[-1:]
+        cur = trial
+    groups.append(cur)
+    results = []
+    for group in groups:
+        results += _em_group(group, xb, xfb, swb, dcb, args_b, batch, n, e_fn, m_fn, ws, n_init=n_init,
+                             kmeans_iter=kmeans_iter, tol=tol, max_iter=max_iter, init_means=init_means,
+                             generator=generator, init_select=init_select)
     return results[0] if single else results
 
 

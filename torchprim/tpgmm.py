@@ -46,7 +46,6 @@ from .mixture import (
     _component_log_prob,
     _m_step,
     component_log_prob,
-    m_step,
     run_em,
 )
 
@@ -257,7 +256,8 @@ class TPGMM(BatchedState):
             x: ``(..., n, P, D)`` samples seen from each frame (see :func:`to_frames`).
             sample_weight: optional sample weights ``(..., n)``.
             init_means: optional initial means in the concatenated frame space ``(..., K, P*D)``;
-                otherwise k-means++ with ``n_init`` restarts on the concatenated data.
+                otherwise ``n_init`` k-means++ seedings on the concatenated data, of which EM starts
+                from the one ``init_select`` picks (see :class:`~torchprim.mixture.GaussianMixture`).
             init_labels: optional initial hard assignment ``(..., n)``, e.g.
                 ``time_bins(x[..., 0, 0], K)`` for time-ordered components (recommended when the
                 frames vary a lot between demos, where k-means clusters by frame spread).

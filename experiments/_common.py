@@ -98,3 +98,17 @@ def peak_memory_mb(fn: Callable[[], object], timeout: float = 600.0):
     if data.startswith("error:"):
         raise RuntimeError(f"the measured call failed in the child process: {data[7:]}")
     return float(data) if data and status == 0 else None
+
+
+def missing_modules(names) -> List[str]:
+    """Which of the importable ``names`` (e.g. the bench extra's peer libraries) are not installed."""
+    import importlib.util
+
+    return [p for p in names if importlib.util.find_spec(p) is None]
+
+
+def peer_row(op: str, size: str, ours: List[float], peer: str, theirs: List[float], check: str) -> dict:
+    """One row of a peer benchmark: medians (ms), torchprim / peer ratio and the agreement check."""
+    a, b = median(ours), median(theirs)
+    return {"operation": op, "size": size, "torchprim_ms": 1e3 * a, "peer": peer, "peer_ms": 1e3 * b,
+            "ratio": a / b, "check": check}

@@ -36,7 +36,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib
-import importlib.util
 import json
 import os
 import subprocess
@@ -50,7 +49,7 @@ import torch
 import torchprim as tp
 from torchprim.outputs import RunResult
 
-from _common import median, peak_memory_mb, time_call
+from _common import missing_modules, peak_memory_mb, peer_row, time_call
 
 PEERS = ("dtaidistance", "threadpoolctl")
 D64 = torch.float64
@@ -88,13 +87,10 @@ QUICK = {"repeats": 2, "pair_len": 60, "batch_pairs": 12, "batch_len": 30, "long
 
 def missing_peers() -> List[str]:
     """The peer libraries (``pip install -e .[bench]``) that are not installed."""
-    return [p for p in PEERS if importlib.util.find_spec(p) is None]
+    return missing_modules(PEERS)
 
 
-def _row(op: str, size: str, ours: List[float], peer: str, theirs: List[float], check: str) -> dict:
-    a, b = median(ours), median(theirs)
-    return {"operation": op, "size": size, "torchprim_ms": 1e3 * a, "peer": peer, "peer_ms": 1e3 * b,
-            "ratio": a / b, "check": check}
+_row = peer_row
 
 
 @contextlib.contextmanager

@@ -31,7 +31,6 @@ Ratios are torchprim / peer (below 1: torchprim is faster).  The table is writte
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -40,7 +39,7 @@ import torch
 import torchprim as tp
 from torchprim.outputs import RunResult
 
-from _common import median, peak_memory_mb, time_call
+from _common import missing_modules, peak_memory_mb, peer_row, time_call
 
 PEERS = ("sklearn", "gmr", "movement_primitives", "mp_pytorch", "threadpoolctl")
 D64 = torch.float64
@@ -92,13 +91,10 @@ QUICK = {"repeats": 2, "gmm_default_sizes": ((120, 4), (400, 6)), "select_size":
 
 def missing_peers() -> List[str]:
     """The peer libraries (``pip install -e .[bench]``) that are not installed."""
-    return [p for p in PEERS if importlib.util.find_spec(p) is None]
+    return missing_modules(PEERS)
 
 
-def _row(op: str, size: str, ours: List[float], peer: str, theirs: List[float], check: str) -> dict:
-    a, b = median(ours), median(theirs)
-    return {"operation": op, "size": size, "torchprim_ms": 1e3 * a, "peer": peer, "peer_ms": 1e3 * b,
-            "ratio": a / b, "check": check}
+_row = peer_row
 
 
 _BASELINE: Dict[str, Optional[float]] = {}

@@ -816,7 +816,8 @@ def _initialise(xfb: Tensor, swb: Tensor, k: int, *, n_init: int, kmeans_iter: i
     else:
         swn = swb / swb.amax(-1, keepdim=True).clamp_min(torch.finfo(xfb.dtype).tiny)
         picks = _seed_plusplus(xs, swn, k, n_init, generator)  # (R, Bn, K)
-        cs = torch.gather(xs, 1, picks.permute(1, 0, 2).reshape(Bn, -1, 1).expand(Bn, n_init * k, F)).reshape(Bn, n_init, k, F)
+        idx = picks.permute(1, 0, 2).reshape(Bn, -1, 1).expand(Bn, n_init * k, F)  # (Bn, R K, F)
+        cs = torch.gather(xs, 1, idx).reshape(Bn, n_init, k, F)  # (Bn, R, K, F) the picked samples
     restarts = cs.shape[1]
     chosen = None
     if init_select == "inertia" and restarts > 1:

@@ -1,4 +1,4 @@
-"""The README's "Your own demonstrations" example runs as written and says what it prints."""
+"""The README's examples run as written and say what they print."""
 
 import math
 import re
@@ -37,3 +37,14 @@ def test_learning_example_runs_and_learns():
     assert names == ["mean", "parametrizations.scale_tril.original"]
     import torchprim as tp
     assert tp.get_validate_args()  # the block restored the switch
+
+
+def test_interaction_modelfree_and_dmp_example_runs():
+    # the block that once used undefined names (human, robot, q, ...): it now builds its own data
+    ns = {}
+    exec(compile(_block("**Interaction ProMPs, the model-free controller, DMPs**"), "README.md", "exec"), ns)
+    assert ns["robot_pred"].mean.shape == (100, 7) and ns["u0"].shape == (7,)
+    assert abs(float(ns["est"].alpha_mean) - 1.0) < 0.1  # the new interaction runs at the demos' speed
+    x = ns["x"]
+    assert x.shape == (400, 2)
+    torch.testing.assert_close(x[-1], torch.tensor([1.0, 0.5], dtype=x.dtype), atol=0.05, rtol=0)  # reaches the goal

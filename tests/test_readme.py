@@ -4,6 +4,8 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
+import pytest
 import torch
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -48,3 +50,61 @@ def test_interaction_modelfree_and_dmp_example_runs():
     x = ns["x"]
     assert x.shape == (400, 2)
     torch.testing.assert_close(x[-1], torch.tensor([1.0, 0.5], dtype=x.dtype), atol=0.05, rtol=0)  # reaches the goal
+
+
+def _write_session_bag(path: Path) -> None:
+    """The ROS 1 bag the README's bag block reads: a 3-joint arm's JointState at 100 Hz (two reaches with
+    rest between them) and a wrist F/T at 500 Hz on /wrist/wrench."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    t0 = 1_700_000_000 * 10**9
+
+    def header(ns):
+        stamp = T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+        return T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id="base")
+
+    t = np.arange(0, 6.0, 0.01)  # rest, a reach over 1-2.5 s, rest, a reach over 3.5-5 s, rest
+    s = np.clip((t - 1) / 1.5, 0, 1) + np.clip((t - 3.5) / 1.5, 0, 1)
+    smooth = np.floor(s) + 0.5 - 0.5 * np.cos(np.pi * (s - np.floor(s)))
+    pos = np.stack([0.5 * k * smooth for k in (1.0, -0.5, 0.3)], 1)  # (T, 3)
+    vel = np.gradient(pos, 0.01, axis=0)
+    msgs = []
+    with Writer(path) as w:
+        cj = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=ts)
+        cw = w.add_connection("/wrist/wrench", "geometry_msgs/msg/WrenchStamped", typestore=ts)
+        for i, ti in enumerate(t):
+            ns = t0 + int(round(ti * 1e9))
+            m = T["sensor_msgs/msg/JointState"](header=header(ns), name=["j1", "j2", "j3"], position=pos[i],
+                                                velocity=vel[i], effort=np.zeros(0))
+            msgs.append((ns, cj, ts.serialize_ros1(m, "sensor_msgs/msg/JointState")))
+        V = T["geometry_msgs/msg/Vector3"]
+        for ti in np.arange(0, 6.0, 0.002):
+            ns = t0 + int(round(ti * 1e9))
+            W = T["geometry_msgs/msg/Wrench"](force=V(x=0.0, y=0.0, z=1.0 + 0.1 * np.sin(ti)), torque=V(x=0.0, y=0.0, z=0.0))
+            m = T["geometry_msgs/msg/WrenchStamped"](header=header(ns), wrench=W)
+            msgs.append((ns, cw, ts.serialize_ros1(m, "geometry_msgs/msg/WrenchStamped")))
+        for ns, c, data in sorted(msgs, key=lambda m: m[0]):  # in receive order, as a recorder writes
+            w.write(c, ns, data)
+
+
+def test_every_python_block_runs_top_to_bottom(tmp_path, monkeypatch):
+    """Every Python block of the README, in order, in one namespace, as a reader would run them (the
+    ROS-bag block reads a bag written here; it needs the ros / dev extra)."""
+    pytest.importorskip("rosbags")
+    import torchprim as tp
+
+    monkeypatch.chdir(tmp_path)
+    _write_session_bag(tmp_path / "session.bag")
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert len(blocks) >= 6
+    ns = {}
+    try:
+        for i, code in enumerate(blocks):
+            exec(compile(code, f"README.md, python block {i}", "exec"), ns)
+    finally:
+        tp.set_validate_args(True)  # a block switches validation off process-wide
+    demos = ns["demos"]  # the last block's: the bag cut into its two reaches
+    assert len(demos) == 2 and demos.channels[:3] == ("j1", "j2", "j3") and "fz" in demos.channels

@@ -117,9 +117,13 @@ def run(cfg: Config, out_dir, quick: bool = False) -> RunResult:
     # TP-GMM: K = 2..max by BIC with time-bin initial labels (paper 003's transport learning), every
     # candidate in one padded batch against the sequential sweep (a fit per K, as before issue 23)
     flat = transport_like(cfg.tpgmm_demos, cfg.tpgmm_samples, gen, dtype)  # (B n, 3, 4)
-    labels = lambda k: tp.time_bins(flat[:, 0, 0], k)  # noqa: E731
     cands = list(range(2, cfg.tpgmm_max_k + 1))
-    batched_sel = lambda: tp.TPGMM.select_n_components(flat, cands, "bic", init_labels=labels, reg_covar=1e-3)  # noqa: E731
+
+    def labels(k):
+        return tp.time_bins(flat[:, 0, 0], k)
+
+    def batched_sel():
+        return tp.TPGMM.select_n_components(flat, cands, "bic", init_labels=labels, reg_covar=1e-3)
 
     def sequential_sel():
         fits = [tp.TPGMM(k, 3, 4, reg_covar=1e-3, dtype=dtype).fit(flat, init_labels=labels(k), warn_not_converged=False)

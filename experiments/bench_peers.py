@@ -161,8 +161,13 @@ def bench_gmm(cfg: Config, rng) -> List[dict]:
     X, _ = _blobs(rng, n, cfg.gmm_k, d)
     tX = torch.as_tensor(X)
     cands = list(range(2, cfg.select_max_k + 1))
-    ours_sel = lambda: tp.select_n_components(tX, cands, "bic", generator=torch.Generator().manual_seed(cfg.seed))  # noqa: E731
-    sk_sel = lambda: [SkGMM(k, random_state=cfg.seed).fit(X).bic(X) for k in cands]  # noqa: E731
+
+    def ours_sel():
+        return tp.select_n_components(tX, cands, "bic", generator=torch.Generator().manual_seed(cfg.seed))
+
+    def sk_sel():
+        return [SkGMM(k, random_state=cfg.seed).fit(X).bic(X) for k in cands]
+
     sel, sk_bic = ours_sel(), sk_sel()
     k_ours, k_sk = int(sel.best), cands[int(np.argmin(sk_bic))]
     b_ours, b_sk = float(sel.scores.min()), float(np.min(sk_bic))

@@ -1154,8 +1154,7 @@ def test_batched_selection_equals_a_loop_of_fits(gen, make, data, sample_dim, cr
 def test_batched_selection_with_init_labels_and_a_batch_of_datasets(gen):
     """Time-bin labels (no randomness) and two datasets at once: the same as fitting each K and dataset alone."""
     x = torch.stack([_blobs(gen, 200, 3, 2), _blobs(gen, 200, 3, 2)])  # (2, 200, 2)
-    labels = lambda k: time_bins(x[..., 0], k)  # noqa: E731
-    sel = select_n_components(x, [2, 3, 5], "bic", init_labels=labels)
+    sel = select_n_components(x, [2, 3, 5], "bic", init_labels=lambda k: time_bins(x[..., 0], k))
     for b in range(2):
         for c, k in enumerate([2, 3, 5]):
             m = GaussianMixture(k, 2, dtype=D64).fit(x[b], init_labels=time_bins(x[b, :, 0], k), warn_not_converged=False)

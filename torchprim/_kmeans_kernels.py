@@ -68,19 +68,10 @@ def seed_plusplus(xT, sw, u, picks):
     c = np.empty(F, dtype=xT.dtype)
     for r in range(R):
         for b in range(B):
-            total = 0.0
-            for j in range(n):
-                p[j] = sw[b, j]
-                total += p[j]
-            idx = _pick(p, total, u[r, b, 0])
-            picks[r, b, 0] = idx
-            for f in range(F):
-                c[f] = xT[b, f, idx]
-            _sq_dist(xT, b, c, d2)
-            for k in range(1, K):
+            for k in range(K):  # the first pick by weight alone, the next ones by weight x d2
                 total = 0.0
                 for j in range(n):
-                    p[j] = d2[j] * sw[b, j]
+                    p[j] = sw[b, j] if k == 0 else d2[j] * sw[b, j]
                     total += p[j]
                 idx = _pick(p, total, u[r, b, k])
                 picks[r, b, k] = idx
@@ -88,7 +79,7 @@ def seed_plusplus(xT, sw, u, picks):
                     c[f] = xT[b, f, idx]
                 _sq_dist(xT, b, c, new)
                 for j in range(n):
-                    d2[j] = min(d2[j], new[j])
+                    d2[j] = new[j] if k == 0 else min(d2[j], new[j])
 
 
 @njit(**_OPTS)

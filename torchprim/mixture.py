@@ -966,7 +966,10 @@ def _em_group(group, xb, xfb, swb, dcb, args_b, batch, n, e_fn, m_fn, ws, *, n_i
     data_of = torch.cat(data_of_all)
     valid = torch.cat(valid_all) if valid_all else None
     identity = data_of.shape[0] == Bn  # one member per dataset: the data as they are
-    rows = (lambda t: t) if identity else (lambda t: t.index_select(0, data_of))  # noqa: E731
+
+    def rows(t: Tensor) -> Tensor:  # (Bn, ...) per dataset -> (M, ...) per member
+        return t if identity else t.index_select(0, data_of)
+
     ctx = _EMContext(ws, valid, {name: rows(a) for name, a in args_b.items()})
     # one M step from the hard assignments of every K and restart (responsibilities (M, K_max, n));
     # it re-seeds clusters the assignment left empty at the samples farthest from their centre

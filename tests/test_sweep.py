@@ -492,3 +492,70 @@ def test_a_packaged_config_sweeps_from_any_folder(tmp_path, monkeypatch, capsys)
     assert a["n"] == 2 and a["mean"] == pytest.approx(np.mean(err)) and a["std"] == pytest.approx(np.std(err, ddof=1))
     assert "posterior_std_at_via" not in s["aggregates"]["default"]  # a list: not aggregated
     assert "seed: 1" in (out / "runs" / "default" / "seed_1" / "config.yaml").read_text()
+
+
+# ---------------------------------------------------------------------------------------------
+# Reports of a finished sweep
+
+
+def _paired_summary(rng):
+    """Two grid points over 8 seeds, each run with metrics a and b; seed 3 of point q failed."""
+    a, b = rng.normal(1.0, 0.5, (2, 8)), rng.normal(0.7, 0.5, (2, 8))
+    runs = []
+    for i, point in enumerate(("p-1", "p-2")):
+        for s in range(8):
+            ok = not (point == "p-2" and s == 3)
+            runs.append({"point": point, "overrides": {"p": i + 1}, "seed": s, "status": "ok" if ok else "failed",
+                         "returncode": 0 if ok else 1, "seconds": 1.0,
+                         "metrics": {"a": a[i, s], "b": b[i, s]} if ok else {}, "nonfinite": [],
+                         "error": "" if ok else "boom", "folder": "", "log": ""})
+    return sw.summarize(runs, {"p": [1, 2]}, list(range(8))), a, b
+
+
+def test_paired_difference_is_scipys_paired_t_interval(rng):
+    summary, a, b = _paired_summary(rng)
+    d = sw.paired_difference(summary, "p-1:a", "p-1:b")  # two metrics of the same runs
+    diff = a[0] - b[0]
+    lo, hi = stats.t.interval(0.95, 7, loc=diff.mean(), scale=stats.sem(diff))
+    assert d["n"] == 8 and d["seeds"] == list(range(8))
+    assert d["mean"] == pytest.approx(diff.mean(), rel=1e-12) and (d["lo"], d["hi"]) == pytest.approx((lo, hi), rel=1e-12)
+    assert (d["positive"], d["negative"]) == (int((diff > 0).sum()), int((diff < 0).sum()))
+    # across points: only the seeds where both passed are paired (seed 3 of p-2 failed)
+    d = sw.paired_difference(summary, "p-2:a", "p-1:a", confidence=0.9)
+    keep = [s for s in range(8) if s != 3]
+    diff = a[1, keep] - a[0, keep]
+    lo, hi = stats.t.interval(0.9, 6, loc=diff.mean(), scale=stats.sem(diff))
+    assert d["seeds"] == keep and (d["lo"], d["hi"]) == pytest.approx((lo, hi), rel=1e-12)
+
+
+@pytest.mark.parametrize("a, b, msg", [("a", "b", "has 2 grid points"), ("p-9:a", "p-1:b", "expected a grid point"),
+                                       ("p-1:zz", "p-1:b", "no passing run has this metric"), ("", "p-1:b", "POINT:METRIC")])
+def test_paired_difference_errors(rng, a, b, msg):
+    summary = _paired_summary(rng)[0]
+    with pytest.raises(ValueError, match=msg):
+        sw.paired_difference(summary, a, b)
+
+
+def test_report_cells_are_the_aggregates_and_bad_requests_are_refused(rng):
+    summary, a, b = _paired_summary(rng)
+    text = sw.report(summary, ["a", "b"], diffs=[("p-1:a", "p-1:b")], digits=4)
+    agg = summary["aggregates"]["p-2"]["a"]
+    assert f"| a | {a[0].mean():.4g} [" in text and f"{agg['mean']:.4g} [{agg['lo']:.4g}, {agg['hi']:.4g}]" in text
+    assert "p-1: n = 8, p-2: n = 7" in text and "| p-1:a - p-1:b |" in text
+    assert sw.report(summary, ["a"], points=["p-2"]).count("|---|") == 1
+    for kw, msg in [(dict(metrics=["zz"]), "no chosen point has it"), (dict(metrics=["a"], points=["p-3"]), "expected one of"),
+                    (dict(metrics=[]), "at least one"), (dict(metrics=["a"], digits=0), "digits")]:
+        with pytest.raises(ValueError, match=msg):
+            sw.report(summary, **kw)
+
+
+def test_report_command_reads_a_finished_sweep(local_sweep, tmp_path, capsys):
+    out = local_sweep[0]
+    assert main(["report", str(out), "--metric", "m,nested.sq", "--diff", "x-1:nested.sq,x-1:m"]) == 0
+    text = capsys.readouterr().out
+    # the toy's x-1 point: m = seed + 1 over seeds 0, 1 (see _check_toy_sweep), sq = m^2
+    assert "| m | 1.5 [" in text and "| x-1:nested.sq - x-1:m | 1 [" in text and "x-1: n = 2" in text
+    assert main(["report", str(tmp_path / "none")]) == 2 and "no such file" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["report", str(tmp_path / "bad.json"), "--metric", "m"]) == 2 and "written by `torchprim sweep`" in capsys.readouterr().err
+    assert main(["report", str(out), "--diff", "x-1:m"]) == 2 and "expected A,B" in capsys.readouterr().err

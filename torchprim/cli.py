@@ -7,6 +7,7 @@
     torchprim sweep CONFIG --seeds 0-9 [--set key=a,b ...] [--jobs N] [--engine local|dask] [--scheduler ADDRESS]
                    [--quick] [--out DIR] [--overwrite]   # seeds x grid, aggregated; see torchprim.sweep
     torchprim bench [--quick] [--out DIR] [--only NAME ...]   # every packaged bench*.yaml -> bench.json / bench.md
+    torchprim report SWEEP [--metric M ...] [--point P ...] [--diff A,B ...]   # a finished sweep's table, paired differences
 
 CONFIG is a YAML file or the name of a packaged config (``torchprim run promp_demo``); a file's
 ``experiment:`` names a packaged experiment or the user's own ``module:function`` (see
@@ -416,6 +417,33 @@ def _configs_folder(given: Optional[str]) -> Path:
     return folder
 
 
+def _cmd_report(args) -> int:
+    import json
+
+    from . import sweep as sw
+
+    path = Path(args.sweep)
+    if path.is_dir():
+        path = path / "sweep.json"
+    if not path.is_file():
+        raise ValueError(f"expected a sweep's folder or its sweep.json; given {args.sweep!r} (no such file: {path})")
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable sweep.json ({e})") from None
+    if not isinstance(summary, dict) or not {"points", "runs", "aggregates", "confidence"} <= set(summary):
+        raise ValueError(f"{path}: expected a sweep.json written by `torchprim sweep` (points, runs, aggregates, confidence)")
+    diffs = []
+    for d in args.diff or []:
+        parts = d.split(",")
+        if len(parts) != 2:
+            raise ValueError(f"--diff: expected A,B (each POINT:METRIC or METRIC); given {d!r}")
+        diffs.append((parts[0].strip(), parts[1].strip()))
+    metrics = [m for item in (args.metric or []) for m in item.split(",") if m.strip()]
+    print(sw.report(summary, [m.strip() for m in metrics], points=args.point, diffs=diffs, digits=args.digits), end="")
+    return 0
+
+
 def _cmd_list(args) -> int:
     from .config import load_yaml, packaged_experiments
 
@@ -574,6 +602,17 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--overwrite", action="store_true", help="allow a non-empty --out folder")
     sw.add_argument("--runs-root", default="runs", help="parent folder of timestamped sweeps (default: runs)")
     sw.set_defaults(func=_cmd_sweep)
+    rp = sub.add_parser("report", help="a finished sweep's metrics as mean [interval] per grid point, and paired differences",
+                        description="Print a Markdown table of a finished sweep (its folder or sweep.json): one row per\n"
+                                    "--metric, one column per grid point, each cell mean [95% t-interval]; and per --diff A,B\n"
+                                    "the per-seed difference A - B (POINT:METRIC terms) aggregated over the paired seeds.",
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    rp.add_argument("sweep", help="a sweep's --out folder, or its sweep.json")
+    rp.add_argument("--metric", action="append", metavar="M[,M...]", help="metrics to show (flattened names, as in sweep.json)")
+    rp.add_argument("--point", action="append", metavar="POINT", help="grid points to show, in order (default: all)")
+    rp.add_argument("--diff", action="append", metavar="A,B", help="a paired difference A - B; A, B are POINT:METRIC (or METRIC in a one-point sweep)")
+    rp.add_argument("--digits", type=int, default=3, help="significant digits (default: 3)")
+    rp.set_defaults(func=_cmd_report)
     ls = sub.add_parser("list", help="list the packaged experiment configs (or those in --configs DIR)")
     ls.add_argument("--configs", default=None, help="a folder of configs to list instead of the packaged ones")
     ls.set_defaults(func=_cmd_list)

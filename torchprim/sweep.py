@@ -43,6 +43,8 @@ __all__ = [
     "SweepTask", "make_tasks", "child_command", "run_task", "run_local", "run_dask", "run_tasks", "discard_unfinished", "ENGINES",
     # statistics and outputs
     "flatten_metrics", "aggregate", "mean_interval", "proportion_interval", "summarize", "write_summary",
+    # reports of a finished sweep
+    "paired_difference", "report",
 ]
 
 ENGINES = ("local", "dask")
@@ -989,3 +991,129 @@ def write_summary(summary: Mapping[str, Any], out_dir, title: str = "sweep") -> 
     atomic_write_text(paths["md"], "\n".join(md))
     atomic_write_json(paths["json"], summary)
     return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# Reports: the tables docs/results.md quotes, read back from a finished sweep's sweep.json
+
+
+def _split_term(term: str, points: Sequence[str]) -> Tuple[str, str]:
+    """``"POINT:METRIC"`` -> ``(point, metric)``; a bare ``"METRIC"`` needs a one-point sweep."""
+    if not isinstance(term, str) or not term.strip():
+        raise ValueError(f"expected POINT:METRIC or METRIC; given {term!r}")
+    if ":" in term:
+        point, metric = (s.strip() for s in term.split(":", 1))
+    elif len(points) == 1:
+        point, metric = points[0], term.strip()
+    else:
+        raise ValueError(f"{term!r}: this sweep has {len(points)} grid points; name one as POINT:METRIC "
+                         f"(points: {', '.join(points)})")
+    if point not in points:
+        raise ValueError(f"{term!r}: expected a grid point of the sweep ({', '.join(points)}); given {point!r}")
+    return point, metric
+
+
+def _run_values(summary: Mapping[str, Any], point: str, metric: str) -> Dict[int, float]:
+    """seed -> the metric's value in that point's passing runs (finite values only)."""
+    return {int(r["seed"]): float(r["metrics"][metric]) for r in summary["runs"]
+            if r["point"] == point and r["status"] == "ok" and metric in r["metrics"]
+            and math.isfinite(float(r["metrics"][metric]))}
+
+
+def paired_difference(summary: Mapping[str, Any], a: str, b: str, confidence: Optional[float] = None) -> Dict[str, Any]:
+    """The per-seed difference ``a - b`` of two metrics of a sweep, aggregated over the seeds where
+    both runs passed: the paired comparison (two methods inside one run, or two grid points run
+    on the same seeds), whose interval is the one that decides "A is better than B".
+
+    Args:
+        summary: a sweep's summary (:func:`summarize`, or ``sweep.json`` loaded).
+        a, b: ``"POINT:METRIC"`` (or ``"METRIC"`` in a one-point sweep); metrics as flattened in
+            ``sweep.json`` (:func:`flatten_metrics`).
+        confidence: the interval's level; ``None``: the sweep's own.
+
+    Returns:
+        :func:`aggregate`'s dict of the differences, plus ``"seeds"`` (the paired seeds) and
+        ``"positive"`` / ``"negative"`` (how many differences are > 0 / < 0).
+
+    Raises:
+        ValueError: an unknown point or metric, or no seed where both passed.
+    """
+    points = list(summary["points"])
+    conf = summary["confidence"] if confidence is None else confidence
+    (pa, ma), (pb, mb) = _split_term(a, points), _split_term(b, points)
+    va, vb = _run_values(summary, pa, ma), _run_values(summary, pb, mb)
+    for v, p, m in ((va, pa, ma), (vb, pb, mb)):
+        if not v:
+            known = sorted({k for r in summary["runs"] if r["point"] == p for k in r["metrics"]})
+            raise ValueError(f"{p}:{m}: no passing run has this metric (metrics: {', '.join(known) or 'none'})")
+    seeds = sorted(set(va) & set(vb))
+    if not seeds:
+        raise ValueError(f"{a} - {b}: no seed where both runs passed")
+    d = [va[s] - vb[s] for s in seeds]
+    out = aggregate(d, conf)
+    out.update(seeds=seeds, positive=sum(x > 0 for x in d), negative=sum(x < 0 for x in d))
+    return out
+
+
+def _fmt(x: Optional[float], digits: int) -> str:
+    return "n/a" if x is None else f"{x:.{digits}g}"
+
+
+def _cell(agg: Optional[Mapping[str, Any]], digits: int) -> str:
+    if agg is None:
+        return "-"
+    if agg["lo"] is None:
+        return f"{_fmt(agg['mean'], digits)} (n = 1)"
+    return f"{_fmt(agg['mean'], digits)} [{_fmt(agg['lo'], digits)}, {_fmt(agg['hi'], digits)}]"
+
+
+def report(summary: Mapping[str, Any], metrics: Sequence[str], points: Optional[Sequence[str]] = None,
+           diffs: Sequence[Tuple[str, str]] = (), digits: int = 3) -> str:
+    """A Markdown report of a sweep: one row per metric, one column per grid point, each cell
+    ``mean [lo, hi]`` (the sweep's Student-t interval), then one row per paired difference
+    (:func:`paired_difference`) with how many seeds had it positive / negative.
+
+    Args:
+        summary: a sweep's summary (``sweep.json`` loaded).
+        metrics: metric names (flattened, as in ``sweep.json``); a metric a point lacks shows ``-``.
+        points: the grid points (columns) in order; ``None``: all, in the sweep's order.
+        diffs: ``(a, b)`` pairs of ``"POINT:METRIC"`` terms.
+        digits: significant digits.
+
+    Returns:
+        The Markdown text.
+
+    Raises:
+        ValueError: an unknown point, a metric no chosen point has, bad ``digits``, or a bad
+        difference term.
+    """
+    from .outputs import markdown_table
+
+    if isinstance(digits, bool) or not isinstance(digits, int) or not 1 <= digits <= 12:
+        raise ValueError(f"digits: expected an integer in 1..12; given {digits!r}")
+    known = list(summary["points"])
+    points = known if points is None else list(points)
+    for p in points:
+        if p not in known:
+            raise ValueError(f"point: expected one of {', '.join(known)}; given {p!r}")
+    if not metrics and not diffs:
+        raise ValueError("report: expected at least one metric or difference")
+    aggs = summary["aggregates"]
+    for m in metrics:
+        if not any(m in aggs.get(p, {}) for p in points):
+            have = sorted({k for p in points for k in aggs.get(p, {})})
+            raise ValueError(f"metric {m!r}: no chosen point has it (metrics: {', '.join(have)})")
+    pct = f"{100 * summary['confidence']:g}"
+    counts = ", ".join(f"{p}: n = {sum(r['point'] == p and r['status'] == 'ok' for r in summary['runs'])}" for p in points)
+    lines = [f"Mean [{pct} % Student-t interval] over the passing seeds of each grid point ({counts}).", ""]
+    if metrics:
+        rows = [{"metric": m, **{p: _cell(aggs.get(p, {}).get(m), digits) for p in points}} for m in metrics]
+        lines += [markdown_table(rows, ["metric", *points]).rstrip(), ""]
+    if diffs:
+        rows = []
+        for a, b in diffs:
+            d = paired_difference(summary, a, b)
+            rows.append({"paired difference": f"{a} - {b}", "mean [interval]": _cell(d, digits),
+                         "seeds > 0 / < 0 / n": f"{d['positive']} / {d['negative']} / {d['n']}"})
+        lines += [markdown_table(rows, ["paired difference", "mean [interval]", "seeds > 0 / < 0 / n"]).rstrip(), ""]
+    return "\n".join(lines)

@@ -1027,8 +1027,9 @@ def paired_difference(summary: Mapping[str, Any], a: str, b: str, confidence: Op
 
     Args:
         summary: a sweep's summary (:func:`summarize`, or ``sweep.json`` loaded).
-        a, b: ``"POINT:METRIC"`` (or ``"METRIC"`` in a one-point sweep); metrics as flattened in
+        a: ``"POINT:METRIC"`` (or ``"METRIC"`` in a one-point sweep); metrics as flattened in
             ``sweep.json`` (:func:`flatten_metrics`).
+        b: the term subtracted, written like ``a``.
         confidence: the interval's level; ``None``: the sweep's own.
 
     Returns:
@@ -1085,7 +1086,7 @@ def report(summary: Mapping[str, Any], metrics: Sequence[str], points: Optional[
 
     Raises:
         ValueError: an unknown point, a metric no chosen point has, bad ``digits``, or a bad
-        difference term.
+            difference term.
     """
     from .outputs import markdown_table
 

@@ -57,8 +57,8 @@ from torchprim.sim import HumanPartner
 from .._common import pyplot
 from ..metrics import path_distances
 from .task import (D64, HANDLE_RADIUS, Movement, Setup, check_noise_choice, check_sensing, choice_metrics,
-                   continue_movement, fit_models, force_samples_until, handle_points, heldout_variances, sample_reach,
-                   sensing_rng)
+                   continue_movement, fit_models, force_samples_until, forces_at_robot_instants, handle_points,
+                   heldout_variances, sample_reach, sensing_rng)
 
 PAPER_TABLE2 = {"successful": (2.3482, 0.2704, 0.1697), "unsuccessful": (3.3793, 0.8941, 0.2202)}  # DTW mu, var; RMSE
 CONDITIONS = ("eq16", "tuned", "observed", "fixed")
@@ -249,9 +249,7 @@ def tune_tau(cfg: Config, sim: Simulation, ph: tp.PHRIP, out_dir, quick: bool, n
     # the F/T samples (force rate) at the robot's sample instants, by time: the robot's clock starts at
     # the movement's start, the F/T one m.f_t0 s later (its first sample); robot instants before the
     # first F/T sample or after the last one hold the first / last force
-    forces_on_x = [tp.data.resample(torch.as_tensor(m.f), m.f_t0 + torch.arange(len(m.f), dtype=D64) / setup.force_rate,
-                                    torch.arange(len(m.x), dtype=D64) / setup.robot_rate, extrapolate=True)
-                   for m in demos]
+    forces_on_x = [forces_at_robot_instants(m, setup.robot_rate, setup.force_rate) for m in demos]
     dm = tuning.PairsDataModule([torch.as_tensor(m.x) for m in demos], forces_on_x, val_fraction=0.25, seed=cfg.seed)
     tau_net = tuning.MonotoneTau(n_hidden=cfg.tune_hidden, increasing=True, scale=float(np.median(gam)), seed=cfg.seed)
     # each demonstration plays its own reference (goal, DTW phase, length gamma), as a same-intent

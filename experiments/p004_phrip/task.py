@@ -432,6 +432,17 @@ class Continuation(NamedTuple):
     weights: torch.Tensor
 
 
+def forces_at_robot_instants(m: Movement, robot_rate: float, force_rate: float) -> torch.Tensor:
+    """The movement's F/T samples ``m.f (Tf, 3)`` linearly interpolated, by time, to its robot
+    samples' instants: ``(T, 3)`` with ``T = len(m.x)``.  The robot's clock starts at the
+    movement's start (sample ``i`` at ``i / robot_rate``), the F/T clock ``m.f_t0`` s later (sample
+    ``k`` at ``m.f_t0 + k / force_rate``); robot instants before the first F/T sample or after the
+    last hold the first / last force."""
+    t_f = m.f_t0 + torch.arange(len(m.f), dtype=torch.float64) / force_rate  # (Tf,)
+    t_x = torch.arange(len(m.x), dtype=torch.float64) / robot_rate  # (T,)
+    return tp.data.resample(torch.as_tensor(m.f, dtype=torch.float64), t_f, t_x, extrapolate=True)
+
+
 def force_samples_until(v: int, robot_rate: float, force_rate: float, f_t0: float = 0.0) -> int:
     """The number of F/T samples up to (and at) the time of robot sample ``v - 1`` (the release):
     the ``k >= 0`` with ``f_t0 + k / force_rate <= (v - 1) / robot_rate`` (``f_t0``: the first F/T

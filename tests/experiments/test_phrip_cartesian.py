@@ -51,3 +51,23 @@ def test_eq16_in_seconds_keeps_its_shape_and_maps_lengths_to_durations():
 def test_zones_and_blocks():
     pts = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.051, 0.0, 0.0]])
     np.testing.assert_array_equal(pc.in_box(pts, np.zeros(3), np.full(3, 0.05)), [True, True, False])
+
+
+def test_forces_reach_the_robot_instants_by_time_with_the_ft_clock_offset():
+    """F/T samples at 500 Hz starting f_t0 = 3 ms after the movement's start, put on the robot's
+    100 Hz instants: NumPy's np.interp per axis, holding the end values outside the F/T span."""
+    from torchprim_experiments.p004_phrip.task import Movement, forces_at_robot_instants
+
+    rng = np.random.default_rng(3)
+    f = rng.normal(size=(61, 3))  # 0.003 .. 0.123 s
+    x = np.zeros((14, 3))  # 0 .. 0.13 s: the last robot instant is after the last F/T sample
+    m = Movement(x=x, q=None, qd=None, f=f, xf=None, qf=None, intent=None, raw={}, i0=0, f_t0=0.003)
+    got = forces_at_robot_instants(m, robot_rate=100.0, force_rate=500.0).numpy()
+    t_f, t_x = 0.003 + np.arange(61) / 500.0, np.arange(14) / 100.0
+    want = np.stack([np.interp(t_x, t_f, f[:, c]) for c in range(3)], axis=1)  # np.interp holds the ends
+    assert got.shape == (14, 3)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(got[0], f[0])  # t = 0 is before the first F/T sample: held
+    # with f_t0 = 0 the 500 Hz sample 5 i falls exactly on robot instant i
+    m0 = m._replace(f_t0=0.0, x=np.zeros((13, 3)))
+    np.testing.assert_allclose(forces_at_robot_instants(m0, 100.0, 500.0).numpy(), f[::5][:13], rtol=0, atol=1e-12)

@@ -82,4 +82,5 @@ nav:
       - Command line and configs: api/cli.md
   - Seed sweeps: sweeps.md
   - Results: results.md
+  - Results before issue 25 (archive): archive/results-before-issue-25.md
   - Benchmarks: benchmarks.md

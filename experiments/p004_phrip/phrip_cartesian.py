@@ -32,6 +32,11 @@
 * **Sensing** (``sensing``): realistic by default (encoders, F/T noise / offset / drift with
   taring, model mismatch), ``"ideal"`` the ablation; the way round a block develops from
   ``detour_onset``; pHRIP's sigma^2 by held-out likelihood (``"heldout"``) or by config (0.05 N^2).
+* **The user** corrects a steady error by sight (``user_correction``, HumanPartner's
+  ``correction_time``): under realistic sensing the gravity compensation's model errors make the
+  held arm sag by up to ~2-3 cm, which a spring-only user carried into the block below a way
+  over it; a person watching the handle would take the sag up, so the simulated one does while
+  holding still and keeps the correction while moving.
 * **Reported**: success rate and Table 2 (DTW mean / variance and RMSE of successful vs failed
   trials) for each ``tau``; the paths coloured by success (Fig. 11a); the forcing-term magnitude
   along the continuations (Fig. 11b); the tau models against the demonstrations.
@@ -76,8 +81,11 @@ class Config:
                                                     (-0.05, 0.28, -0.08))
     block_at: Tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)  # block centre, as a fraction of the way from start to end
     block_half: Tuple[Tuple[float, float, float], ...] = ((0.03, 0.03, 0.03),) * 4  # block half sizes (m)
-    ways_round: Tuple[Tuple[float, float, float], ...] = ((0.0, 0.0, 0.18), (-0.12, -0.07, 0.0), (0.16, 0.0, 0.0),
-                                                          (0.0, 0.0, 0.15))  # the user's way round the block (a via-point offset, m)
+    # the user's way round the block (a via-point offset, m); configuration 2's goes round the inner
+    # side (-x): round the outer side (+0.16 m, before issue 25's scene fix) the hand neared the arm's
+    # full extension, where the lagging arm overshot into the stretched-elbow singularity and stuck
+    ways_round: Tuple[Tuple[float, float, float], ...] = ((0.0, 0.0, 0.18), (-0.12, -0.07, 0.0), (-0.16, 0.0, 0.0),
+                                                          (0.0, 0.0, 0.15))
     zone_half: float = 0.05  # end zones: cubes of this half size about the end centre (m)
     target_spread: float = 0.015  # m, +- spread (x-y) of the target point in its zone
     duration_base: float = 0.9  # s; duration = base + per_m * distance (longer reaches take longer)
@@ -85,11 +93,12 @@ class Config:
     duration_std: float = 0.08  # relative trial-to-trial spread of the duration (log-normal)
     detour_std: float = 0.01  # m, trial-to-trial spread of the way round
     stiffness: float = 300.0  # N/m, the user's arm
+    user_correction: Optional[float] = 0.2  # s, time constant of the user's visual correction of a steady error (HumanPartner's correction_time, a visuomotor reaction time; None: the pure spring, the scene before issue 25's fix)
     sensing: str = "realistic"  # "realistic": encoders, F/T noise/offset/drift with taring, model mismatch; "ideal": simulator truth (ablation)
     coulomb: float = 0.4  # N m, the plant's unmodelled Coulomb friction per joint when realistic (ModelMismatch.typical's)
-    detour_onset: float = 0.2  # fraction of the duration before which the path heads straight for the end zone (0: the way round from t = 0, the old scene)
-    detour_peak: float = 0.4  # fraction of the duration where the way round reaches its full offset (the old scene: 0.5)
-    detour_plateau: float = 0.2  # fraction of the duration it stays there, past the block (the old scene: 0)
+    detour_onset: float = 0.15  # fraction of the duration before which the path heads straight for the end zone (0: the way round from t = 0, the scene before issue 25; 0.2 in its first sweep)
+    detour_peak: float = 0.4  # fraction of the duration where the way round reaches its full offset (before issue 25: 0.5)
+    detour_plateau: float = 0.05  # fraction of the duration it stays there, past the block (before issue 25: 0; 0.2 in its first sweep)
     tau_convention: str = "seconds"  # "seconds": eq. 16 rescaled by kappa calibrated on the demos (a duration in s); "paper": eq. 16 uncalibrated (kappa = 100, the paper's rate convention)
     release: Tuple[float, float] = (0.5, 1.0)  # s after the movement's start, where the user lets go
     sim_dt: float = 0.001  # s, the physics timestep
@@ -114,6 +123,9 @@ class Config:
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not np.isfinite(c) or c < 0:
             raise ValueError(f"coulomb must be a finite number >= 0; given {c!r}")
         check_noise_choice(self.force_noise_var, "force_noise_var")
+        u = self.user_correction  # s: None or finite and > 0
+        if u is not None and (isinstance(u, bool) or not isinstance(u, (int, float)) or not (np.isfinite(u) and u > 0)):
+            raise ValueError(f"user_correction must be None or a finite number > 0 (s); given {u!r}")
         if self.tau_convention not in ("seconds", "paper"):
             raise ValueError(f"tau_convention must be one of ('seconds', 'paper'); given {self.tau_convention!r}")
         if not (0 <= self.detour_onset < self.detour_peak and self.detour_peak + self.detour_plateau < 1
@@ -207,7 +219,7 @@ def simulate(cfg: Config, out_dir) -> Simulation:
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
     setup = Setup(out_dir, sensing_rng(cfg.seed), sim_dt=cfg.sim_dt, sensing=cfg.sensing, coulomb=cfg.coulomb)
-    human = HumanPartner(stiffness=cfg.stiffness, damping=0.1 * cfg.stiffness, rng=rng)
+    human = HumanPartner(stiffness=cfg.stiffness, damping=0.1 * cfg.stiffness, correction_time=cfg.user_correction, rng=rng)
     start = setup.start
     ends = [start + np.asarray(e, float) for e in cfg.ends]
     scene = Scene(ends, [start + a * (e - start) for a, e in zip(cfg.block_at, ends)],

@@ -25,6 +25,10 @@ def test_bad_config_is_refused():
         pc.Config(coulomb=-0.4)
     with pytest.raises(ValueError, match="coulomb must be a finite number >= 0; given inf"):
         pc.Config(coulomb=float("inf"))
+    for bad in (0.0, -0.2, float("nan"), True):
+        with pytest.raises(ValueError, match=r"user_correction must be None or a finite number > 0 \(s\)"):
+            pc.Config(user_correction=bad)
+    assert pc.Config(user_correction=None).user_correction is None  # the spring-only user: allowed
 
 
 def test_paper_tau_convention_is_eq16_as_a_rate_at_100_hz():

@@ -12,6 +12,7 @@ from torchprim.sim import (
     Dataset,
     HumanPartner,
     Lock,
+    Reach,
     Recorder,
     arm7_xml,
     ft_wrench,
@@ -446,3 +447,43 @@ def test_control_loop_reproduces_the_step_by_step_loop_and_its_checks():
         ControlLoop(new, None)
     with pytest.raises(ValueError, match="RK4"):
         ControlLoop(ArmEnv(arm7_xml("handle").replace('integrator="Euler"', 'integrator="RK4"')), controller)
+
+
+def _hold_against_load(h: HumanPartner, load: np.ndarray, *, mass: float = 2.0, seconds: float = 3.0, dt: float = 1e-3):
+    """A point mass held by the human at a still intent against a constant load: final position error."""
+    reach = Reach(np.zeros(3), np.zeros(3), 1.0, np.zeros(3))  # intent: the origin, at rest throughout
+    x, v = np.zeros(3), np.zeros(3)
+    for k in range(int(seconds / dt)):
+        f = h.force(reach, k * dt, x, v) + load
+        v = v + dt * f / mass  # semi-implicit Euler
+        x = x + dt * v
+    return x
+
+
+def test_human_visual_correction_removes_a_steady_sag_and_keeps_it_while_moving():
+    load = np.array([0.0, 0.0, -6.0])  # N, e.g. a gravity compensation that is 6 N short
+    spring = _hold_against_load(HumanPartner(stiffness=300.0, damping=30.0), load)
+    np.testing.assert_allclose(spring, load / 300.0, atol=1e-5)  # the pure spring: x = F / K at rest
+    corrected = _hold_against_load(HumanPartner(stiffness=300.0, damping=30.0, correction_time=0.2), load)
+    assert np.linalg.norm(corrected) < 1e-3 * np.linalg.norm(spring)  # the integral action: no steady error
+    # the correction is kept (not integrated) while the intent moves faster than correction_speed
+    h = HumanPartner(stiffness=300.0, damping=30.0, correction_time=0.2, correction_speed=0.02)
+    r = Reach(np.zeros(3), np.array([0.3, 0.0, 0.0]), 1.0, np.zeros(3))
+    x_off = np.array([0.0, 0.0, -0.01])  # the robot 1 cm below the intent
+    f_still = h.force(r, -0.1, x_off, np.zeros(3))  # before the start: still, corrects
+    f_still2 = h.force(r, 0.0, x_off, np.zeros(3))  # 0.1 s later, still at rest: b grew by 0.1 / 0.2 * 1 cm
+    np.testing.assert_allclose(f_still2 - f_still, [0.0, 0.0, 300.0 * 0.005], atol=1e-9)
+    xi, xdi = r.intent(0.5)
+    f1 = h.force(r, 0.5, xi + x_off, xdi)  # moving at ~0.56 m/s: the correction is only kept
+    f2 = h.force(r, 0.6, r.intent(0.6)[0] + x_off, r.intent(0.6)[1])
+    np.testing.assert_allclose(f1, f2, atol=1e-9)
+    np.testing.assert_allclose(f1, [0.0, 0.0, 300.0 * (0.01 + 0.005)], atol=1e-9)
+    # a new reach starts without correction: the pure spring's force
+    r2 = Reach(np.zeros(3), np.zeros(3), 1.0, np.zeros(3))
+    np.testing.assert_allclose(h.force(r2, 0.0, x_off, np.zeros(3)), [0.0, 0.0, 3.0], atol=1e-9)
+    for bad in (0.0, -0.1, float("nan"), float("inf"), True, "0.2"):
+        with pytest.raises(ValueError, match="correction_time"):
+            HumanPartner(correction_time=bad)
+    for bad in (-0.01, float("nan"), True):
+        with pytest.raises(ValueError, match="correction_speed"):
+            HumanPartner(correction_speed=bad)

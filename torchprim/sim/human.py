@@ -8,6 +8,17 @@ variability); the target itself is jittered per trial.  The force the hand appli
 so it points where the human wants to go -- the premise of paper 004 -- and vanishes when the
 robot follows.  Optional perturbations add force pulses.  All randomness comes from a seeded
 ``numpy.random.Generator``.
+
+With ``correction_time`` the user also corrects by sight: a steady error (a robot that sags
+because its gravity compensation has model errors, a drag the spring alone would leave) shifts
+the hand's set point by ``b`` with ``b' = (x_intent - x_contact) / correction_time``, so the force
+is ``K (x_intent + b - x_contact) + D (...)`` and the contact point converges to the intent at
+rest.  The user corrects while their intent is (nearly) still -- the intent's speed at most
+``correction_speed`` -- and keeps the correction while moving: integrating the lag of a fast
+movement would wind up and overshoot at its end, which a person watching the handle does not
+do.  ``|b|`` is held to ``max_force / K``, the correction the clipped force can express.  The
+correction belongs to one reach: it restarts when a different :class:`Reach` is passed or time
+goes back.
 """
 
 from __future__ import annotations
@@ -63,12 +74,16 @@ class HumanPartner:
         duration: nominal reach duration (s); duration_std: its relative spread (speed variability).
         target_std: target jitter (m); detour_std: lateral via-point spread (m).
         max_force: clip of the applied force (N).
+        correction_time: time constant (s, > 0) of the visual correction of steady errors; ``None``
+            (default): no correction, the pure spring-damper.
+        correction_speed: the intent's speed (m/s, >= 0) up to which the user corrects.
         rng: ``numpy.random.Generator`` (seed it for repeatable trials).
     """
 
     def __init__(self, *, stiffness: float = 300.0, damping: float = 30.0, duration: float = 1.5,
                  duration_std: float = 0.1, target_std: float = 0.01, detour_std: float = 0.02,
-                 max_force: float = 40.0, rng: Optional[np.random.Generator] = None) -> None:
+                 max_force: float = 40.0, correction_time: Optional[float] = None, correction_speed: float = 0.02,
+                 rng: Optional[np.random.Generator] = None) -> None:
         for name, v in (("stiffness", stiffness), ("damping", damping), ("duration", duration), ("max_force", max_force)):
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be finite and > 0; given {v}")
@@ -77,7 +92,16 @@ class HumanPartner:
                 raise ValueError(f"{name} must be finite and >= 0; given {v}")
         self.K, self.D, self.duration = float(stiffness), float(damping), float(duration)
         self.duration_std, self.target_std, self.detour_std = duration_std, target_std, detour_std
+        if correction_time is not None and (isinstance(correction_time, bool) or not isinstance(correction_time, (int, float))
+                                            or not (correction_time > 0 and math.isfinite(correction_time))):
+            raise ValueError(f"correction_time must be None or a finite number > 0 (s); given {correction_time!r}")
+        if isinstance(correction_speed, bool) or not isinstance(correction_speed, (int, float)) or not (
+                correction_speed >= 0 and math.isfinite(correction_speed)):
+            raise ValueError(f"correction_speed must be a finite number >= 0 (m/s); given {correction_speed!r}")
         self.max_force = float(max_force)
+        self.correction_speed = float(correction_speed)
+        self.correction_time = None if correction_time is None else float(correction_time)
+        self._corr = None  # (reach, last t, set-point shift b (3,)) of the visual correction
         self.rng = rng if rng is not None else np.random.default_rng(0)
 
     def sample_reach(self, start: Sequence[float], target: Sequence[float]) -> Reach:
@@ -96,7 +120,19 @@ class HumanPartner:
     def force(self, reach: Reach, t: float, x: np.ndarray, xd: np.ndarray, perturbation: Optional[np.ndarray] = None) -> np.ndarray:
         """Force ``(3,)`` the hand applies at the contact point ``x`` moving at ``xd``, at time ``t``."""
         xi, xdi = reach.intent(t)
-        f = self.K * (xi - np.asarray(x)) + self.D * (xdi - np.asarray(xd))
+        e = xi - np.asarray(x, float)  # (3,) position error towards the intent
+        if self.correction_time is not None:
+            t = float(t)
+            if self._corr is None or self._corr[0] is not reach or t < self._corr[1]:
+                self._corr = (reach, t, np.zeros(3))  # a new reach (or a replay): no correction yet
+            _, t_last, b = self._corr
+            if float(np.linalg.norm(xdi)) <= self.correction_speed:  # corrects while still, keeps it while moving
+                b = b + (t - t_last) / self.correction_time * e  # explicit Euler of b' = e / T_c
+            nb, cap = float(np.linalg.norm(b)), self.max_force / self.K
+            b = b * (cap / nb) if nb > cap else b  # anti-windup: no more than the clipped force can push
+            self._corr = (reach, t, b)
+            e = e + b
+        f = self.K * e + self.D * (xdi - np.asarray(xd))
         if perturbation is not None:
             f = f + np.asarray(perturbation)
         n = np.linalg.norm(f)

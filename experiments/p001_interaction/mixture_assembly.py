@@ -39,7 +39,8 @@ from torchprim.plot import save_figure
 from torchprim.sim import arm7_xml, minimum_jerk
 
 from .._common import pyplot
-from .task import RobotRig, check_noise_choice, check_positive, check_sensing, mocap, sensing_rng
+from .task import (SELECTIONS, RobotRig, check_noise_choice, check_positive, check_sensing, mocap, select_mixture,
+                   sensing_rng)
 
 HOME = np.array([0.0, 0.3, 0.0, -1.6, 0.0, 1.0, 0.0])
 PATTERNS = ("plate hand-over", "screw hand-over", "holding the box")
@@ -96,10 +97,15 @@ class Config:
     reg_candidates: Tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.05, 0.1, 0.3)  # reg_covar values the held-out choice tries
     reg_folds: int = 5  # folds of the held-out choice of reg_covar
     select_reg_covar: float = 0.05  # reg_covar at which K is selected when reg_covar is "heldout" (the library default)
+    selection: str = "sequential"  # "sequential": K at select_reg_covar, then reg_covar; "joint": (K, reg_covar) pairs by reg_folds-fold held-out likelihood (needs reg_covar "heldout")
 
     def __post_init__(self):
         check_sensing(self.sensing)
         check_noise_choice(self.reg_covar, "reg_covar")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}; given {self.selection!r}")
+        if self.selection == "joint" and self.reg_covar != "heldout":
+            raise ValueError(f"selection='joint' chooses reg_covar too: it needs reg_covar='heldout'; given {self.reg_covar!r}")
         for name in ("select_reg_covar", "kp", "kd", "duration"):
             check_positive(getattr(self, name), name)
         if isinstance(self.arc_spread, bool) or not isinstance(self.arc_spread, (int, float)) or not 0 <= self.arc_spread < 1:
@@ -162,22 +168,12 @@ def _mixture(cfg: Config, K: int, reg: float) -> tp.MixtureInteractionProMP:
 
 
 def fit_mixture(cfg: Config, H: torch.Tensor, R: torch.Tensor, gen: torch.Generator):
-    """``K`` by leave-one-out likelihood (at ``reg_covar``, or ``select_reg_covar`` when that is
-    ``"heldout"``), then ``reg_covar`` by ``reg_folds``-fold held-out likelihood of the demos'
-    weights at that ``K``: ``(model, selection scores per K, reg_covar, held-out mean per candidate or None)``."""
-    heldout = cfg.reg_covar == "heldout"
-    reg = cfg.select_reg_covar if heldout else float(cfg.reg_covar)
-    sel = _mixture(cfg, 1, reg).fit(H, R, candidates=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
-    K, model, reg_scores = int(sel.n_components), sel, None
-    if heldout:
-        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
-        choice = tp.choose_by_heldout(
-            list(cfg.reg_candidates),
-            fit=lambda d, v: _mixture(cfg, K, v).fit(*d, generator=torch.Generator().manual_seed(seed)),
-            score=lambda m, d, v: m.log_prob(*d), data=(H, R), folds=cfg.reg_folds, seed=seed)
-        reg, reg_scores = float(choice.best), [float(v) for v in choice.mean]
-        model = _mixture(cfg, K, reg).fit(H, R, generator=gen)
-    return model, [float(v) for v in sel.selection.scores], reg, reg_scores
+    """``K`` and ``reg_covar`` by :func:`.task.select_mixture` (``cfg.selection``): ``(model, selection
+    scores per K, reg_covar, held-out mean per candidate at that K or None)``."""
+    out = select_mixture(lambda k, r: _mixture(cfg, k, r), H, R, gen, max_components=cfg.max_components,
+                         reg_covar=cfg.reg_covar, select_reg_covar=cfg.select_reg_covar,
+                         reg_candidates=cfg.reg_candidates, reg_folds=cfg.reg_folds, selection=cfg.selection)
+    return out["model"], out["k_scores"], out["reg_covar"], out["reg_scores"]
 
 
 def simulate(cfg: Config) -> dict:
@@ -255,7 +251,7 @@ def evaluate(cfg: Config, sim: dict):
                "adjusted_rand_index": adjusted_rand_index(labels, found),
                "k_star_accuracy": float(np.mean([best[i] == comp_of[lab] for i, lab in enumerate(test_labels)])),
                "loo_scores": sim["loo_scores"], "sensing": cfg.sensing, "robot_coupling": cfg.robot_coupling,
-               "reg_covar_setting": cfg.reg_covar, "reg_covar": sim["reg_covar"], "reg_scores": sim["reg_scores"]}
+               "reg_covar_setting": cfg.reg_covar, "selection": cfg.selection, "reg_covar": sim["reg_covar"], "reg_scores": sim["reg_scores"]}
     for name in ("mixture (k*)", "single Gaussian"):
         key = "mixture" if name.startswith("mixture") else "single"
         sel = [r for r in rows if r["method"] == name]

@@ -32,7 +32,8 @@ from torchprim.plot import save_figure
 from torchprim.sim import ArmEnv, minimum_jerk, scene_xml
 
 from .._common import pyplot
-from .task import RobotRig, check_noise_choice, check_positive, check_sensing, mocap, sensing_rng
+from .task import (SELECTIONS, RobotRig, check_noise_choice, check_positive, check_sensing, mocap, select_mixture,
+                   sensing_rng)
 
 HOME = np.array([0.0, 0.3, 0.0, -1.6, 0.0, 1.0, 0.0])
 POLE = (0.65, 0.0)
@@ -59,10 +60,15 @@ class Config:
     reg_candidates: Tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.05, 0.1, 0.3)  # reg_covar values the held-out choice tries
     reg_folds: int = 5  # folds of the held-out choice of reg_covar (on each fold's training demos)
     select_reg_covar: float = 0.05  # reg_covar at which K is selected when reg_covar is "heldout" (the library default)
+    selection: str = "sequential"  # "sequential": K at select_reg_covar, then reg_covar; "joint": (K, reg_covar) pairs by reg_folds-fold held-out likelihood (needs reg_covar "heldout")
 
     def __post_init__(self):
         check_sensing(self.sensing)
         check_noise_choice(self.reg_covar, "reg_covar")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}; given {self.selection!r}")
+        if self.selection == "joint" and self.reg_covar != "heldout":
+            raise ValueError(f"selection='joint' chooses reg_covar too: it needs reg_covar='heldout'; given {self.reg_covar!r}")
         for name in ("select_reg_covar", "kp", "kd", "duration"):
             check_positive(getattr(self, name), name)
         if not self.reg_candidates or min(self.reg_candidates) <= 0:
@@ -144,26 +150,15 @@ def _mixture(cfg: Config, K: int, reg: float) -> tp.MixtureInteractionProMP:
 
 def fit_fold(cfg: Config, H: torch.Tensor, R: torch.Tensor, gen: torch.Generator) -> dict:
     """The mixture of one leave-one-out fold, everything chosen on its training demos ``H (B', T, 3)``,
-    ``R (B', T, 7)``: ``K`` by (nested) leave-one-out likelihood at ``reg_covar`` (or at
-    ``select_reg_covar`` when that is ``"heldout"``), then ``reg_covar`` by ``reg_folds``-fold held-out
-    likelihood of the demos' weights at that ``K`` (:func:`torchprim.choose_by_heldout`).
+    ``R (B', T, 7)`` by :func:`.task.select_mixture` (``cfg.selection``: ``K`` by nested leave-one-out
+    likelihood then ``reg_covar`` by ``reg_folds``-fold held-out likelihood, or both jointly).
 
     Returns ``{"model", "K", "reg_covar", "loo_scores" (per K), "reg_scores" (mean per candidate or None)}``."""
-    heldout = cfg.reg_covar == "heldout"
-    reg = cfg.select_reg_covar if heldout else float(cfg.reg_covar)
-    sel = _mixture(cfg, 1, reg).fit(H, R, candidates=range(1, cfg.max_components + 1), criterion="loo", generator=gen)
-    K, model, reg_scores = int(sel.n_components), sel, None
-    if heldout:
-        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))  # the choice's EM seedings: one seed per fold
-        choice = tp.choose_by_heldout(
-            list(cfg.reg_candidates),
-            fit=lambda d, v: _mixture(cfg, K, v).fit(*d, generator=torch.Generator().manual_seed(seed)),
-            score=lambda m, d, v: m.log_prob(*d),  # log p(w_i) of each held-out demo's weights
-            data=(H, R), folds=cfg.reg_folds, seed=seed)
-        reg, reg_scores = float(choice.best), [float(v) for v in choice.mean]
-        model = _mixture(cfg, K, reg).fit(H, R, generator=gen)
-    return {"model": model, "K": K, "reg_covar": reg, "loo_scores": [float(v) for v in sel.selection.scores],
-            "reg_scores": reg_scores}
+    out = select_mixture(lambda k, r: _mixture(cfg, k, r), H, R, gen, max_components=cfg.max_components,
+                         reg_covar=cfg.reg_covar, select_reg_covar=cfg.select_reg_covar,
+                         reg_candidates=cfg.reg_candidates, reg_folds=cfg.reg_folds, selection=cfg.selection)
+    out["loo_scores"] = out.pop("k_scores")
+    return out
 
 
 def simulate(cfg: Config) -> dict:
@@ -216,7 +211,7 @@ def evaluate(cfg: Config, sim: dict):
     sim.update(rows=rows, ee_paths=ee_paths)
     ks = [f["K"] for f in folds]
     regs = [f["reg_covar"] for f in folds]
-    metrics = {"n_demos": cfg.n_demos, "sensing": cfg.sensing, "reg_covar_setting": cfg.reg_covar,
+    metrics = {"n_demos": cfg.n_demos, "sensing": cfg.sensing, "reg_covar_setting": cfg.reg_covar, "selection": cfg.selection,
                "n_components": max(set(ks), key=ks.count), "k_per_fold": ks, "k_counts": {str(k): ks.count(k) for k in sorted(set(ks))},
                "reg_covar_per_fold": regs, "reg_covar_median": float(np.median(regs)),
                "loo_scores_per_fold": [f["loo_scores"] for f in folds],

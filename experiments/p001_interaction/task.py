@@ -80,3 +80,59 @@ class RobotRig:
         positions resampled by time onto ``t_ref`` ``(T, 7)`` (float64)."""
         rec = self.track(ref, t_ref)
         return resample(torch.as_tensor(rec["q"]), torch.as_tensor(rec.times["q"]), torch.as_tensor(t_ref, dtype=torch.float64))
+
+
+SELECTIONS = ("sequential", "joint")
+
+
+def select_mixture(make, H: torch.Tensor, R: torch.Tensor, gen: torch.Generator, *, max_components: int,
+                   reg_covar, select_reg_covar: float, reg_candidates, reg_folds: int,
+                   selection: str = "sequential") -> dict:
+    """The mixture's ``K`` and ``reg_covar`` chosen on demonstrations ``H (B, T, 3)``, ``R (B, T, 7)``
+    by held-out likelihood of their weights; ``make(K, reg)`` builds an unfitted
+    :class:`torchprim.MixtureInteractionProMP`.
+
+    * ``selection="sequential"``: ``K`` in ``1..max_components`` by leave-one-out likelihood at
+      ``reg_covar`` (at ``select_reg_covar`` when that is ``"heldout"``), then -- when
+      ``"heldout"`` -- ``reg_covar`` from ``reg_candidates`` by ``reg_folds``-fold held-out likelihood
+      at that ``K``.
+    * ``selection="joint"`` (needs ``reg_covar="heldout"``): every pair ``(K, reg)`` scored by the same
+      ``reg_folds``-fold held-out likelihood and the best pair taken.  A noisy recording can favour
+      ``K = 1`` at a fixed, small ``reg_covar`` -- each component's covariance is estimated from a
+      third of the demos and fits their noise -- where a larger regulariser would let ``K > 1`` win;
+      the sequential choice never sees that pair.
+
+    Returns ``{"model", "K", "reg_covar", "k_scores" (per K: leave-one-out mean, or the best pair's
+    held-out mean for that K), "reg_scores" (held-out mean per candidate at the chosen K, or None)}``.
+    """
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {SELECTIONS}; given {selection!r}")
+    heldout = reg_covar == "heldout"
+    if selection == "joint":
+        if not heldout:
+            raise ValueError(f"selection='joint' chooses reg_covar too: it needs reg_covar='heldout'; given {reg_covar!r}")
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))  # the choice's folds and EM seedings
+        pairs = [(k, float(r)) for k in range(1, max_components + 1) for r in reg_candidates]
+        choice = tp.choose_by_heldout(
+            list(range(len(pairs))),  # candidate i is the pair pairs[i]
+            fit=lambda d, i: make(*pairs[int(i)]).fit(*d, generator=torch.Generator().manual_seed(seed)),
+            score=lambda m, d, i: m.log_prob(*d), data=(H, R), folds=reg_folds, seed=seed)
+        K, reg = pairs[int(choice.best)]
+        mean = choice.mean.reshape(max_components, len(reg_candidates))  # (K, C): pairs in K-major order
+        model = make(K, reg).fit(H, R, generator=gen)
+        return {"model": model, "K": K, "reg_covar": reg, "k_scores": [float(v) for v in mean.max(dim=1).values],
+                "reg_scores": [float(v) for v in mean[K - 1]]}
+    reg = select_reg_covar if heldout else float(reg_covar)
+    sel = make(1, reg).fit(H, R, candidates=range(1, max_components + 1), criterion="loo", generator=gen)
+    K, model, reg_scores = int(sel.n_components), sel, None
+    if heldout:
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))  # the choice's EM seedings
+        choice = tp.choose_by_heldout(
+            list(reg_candidates),
+            fit=lambda d, v: make(K, v).fit(*d, generator=torch.Generator().manual_seed(seed)),
+            score=lambda m, d, v: m.log_prob(*d),  # log p(w_i) of each held-out demo's weights
+            data=(H, R), folds=reg_folds, seed=seed)
+        reg, reg_scores = float(choice.best), [float(v) for v in choice.mean]
+        model = make(K, reg).fit(H, R, generator=gen)
+    return {"model": model, "K": K, "reg_covar": reg, "k_scores": [float(v) for v in sel.selection.scores],
+            "reg_scores": reg_scores}

@@ -1,5 +1,6 @@
 """Paper 001 experiment 1's runner: the pole collision check and the config checks."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -58,6 +59,34 @@ def test_each_fold_chooses_k_and_reg_covar_on_its_training_demos():
     fixed = mp.fit_fold(mp.Config(n_demos=10, n_basis=4, max_components=2, reg_covar=0.05), H, R,
                         torch.Generator().manual_seed(0))
     assert fixed["reg_covar"] == 0.05 and fixed["reg_scores"] is None
+
+
+def test_joint_selection_scores_every_k_and_reg_covar_pair_and_takes_the_best():
+    """selection="joint": each (K, reg_covar) pair by the same k-fold held-out likelihood; the pair
+    taken is the best of the grid, and its row of scores is what choose_by_heldout gives for that K
+    alone on the same folds and EM seeding (the K-major pairing of the grid is right)."""
+    g = torch.Generator().manual_seed(0)
+    z = torch.linspace(0, 1, 20, dtype=torch.float64)[:, None].expand(10, 20, 1)  # (10, 20, 1)
+    side = torch.tensor([1.0, -1.0] * 5, dtype=torch.float64)[:, None, None]  # (10, 1, 1)
+    H = torch.cat([z, side * torch.sin(3.14 * z), z * 0], -1) + 0.01 * torch.randn(10, 20, 3, generator=g, dtype=torch.float64)
+    R = (side * torch.sin(3.14 * z)).expand(10, 20, 7) + 0.01 * torch.randn(10, 20, 7, generator=g, dtype=torch.float64)
+    cfg = mp.Config(n_demos=10, n_basis=4, max_components=2, reg_candidates=(0.01, 0.1), reg_folds=2, selection="joint")
+    fold = mp.fit_fold(cfg, H, R, torch.Generator().manual_seed(0))
+    assert fold["K"] == 2 and fold["model"].n_components == 2  # two separated modes
+    assert len(fold["loo_scores"]) == 2 and len(fold["reg_scores"]) == 2
+    best = max(fold["loo_scores"])
+    assert fold["loo_scores"][fold["K"] - 1] == best == max(fold["reg_scores"])
+    assert fold["reg_scores"][cfg.reg_candidates.index(fold["reg_covar"])] == best
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=torch.Generator().manual_seed(0)))  # the helper's draw
+    alone = tp.choose_by_heldout(
+        list(cfg.reg_candidates),
+        fit=lambda d, v: mp._mixture(cfg, 2, v).fit(*d, generator=torch.Generator().manual_seed(seed)),
+        score=lambda m, d, v: m.log_prob(*d), data=(H, R), folds=2, seed=seed)
+    np.testing.assert_allclose(fold["reg_scores"], alone.mean.numpy(), rtol=1e-12)
+    with pytest.raises(ValueError, match="selection must be one of"):
+        mp.Config(selection="both")
+    with pytest.raises(ValueError, match="needs reg_covar='heldout'; given 0.05"):
+        mp.Config(selection="joint", reg_covar=0.05)
 
 
 def test_bad_gains_duration_and_selection_regulariser_are_refused():

@@ -5,3 +5,6 @@ reproduces: "unsupervised clustering of interaction patterns and per-pattern rob
 seed: 0
 demos_per_pattern: [15, 20, 13]
 n_basis: 30
+# defaults: sensing: realistic  # ideal: the simulator's truth (ablation row)
+# defaults: reg_covar: heldout  # or 0.05 (the old hand-picked value)
+# defaults: selection: sequential  # joint: (K, reg_covar) pairs by held-out likelihood

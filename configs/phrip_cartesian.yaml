@@ -8,6 +8,7 @@ seed: 0
 # defaults: sensing: realistic  # ideal: the simulator's truth (ablation row)
 # defaults: force_noise_var: heldout  # or 0.05 (the old hand-picked value)
 # defaults: tau_convention: seconds  # paper: eq. 16 uncalibrated
+# defaults: user_correction: 0.2  # s, the user's visual correction of steady errors (null: the pure spring)
 demos_per_config: 10
 trials_per_config: 3
 n_basis: 30

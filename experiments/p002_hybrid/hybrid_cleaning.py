@@ -86,7 +86,10 @@ BOARD_HALF_DEPTH = 0.02  # the board tool is 0.20 (x) by 0.04 (y) by 0.02 m
 R_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 Q_SEED = (0.0, 0.6, 0.0, -1.3, 0.0, 0.9, 0.0)
 SENSING = ("realistic", "ideal")  # the allowed values of Config.sensing
-TARE_MAX_HOLDS = 4  # the start-pose hold is repeated up to this many times (x tare_time) until the arm is at rest
+# the start-pose hold is repeated up to this many times (x tare_time) until the arm is at rest: 20
+# (6 s) since one seed's arm needed 7 holds (its sensed speed, quantisation noise included, hovered
+# at 1-2x tare_speed); a run that settles sooner is unchanged by the limit
+TARE_MAX_HOLDS = 20
 
 
 @dataclasses.dataclass(frozen=True)

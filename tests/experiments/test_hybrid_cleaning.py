@@ -48,6 +48,17 @@ def test_both_sensings_hold_the_start_pose_and_only_realistic_tares(monkeypatch)
             assert np.abs(obs.bias).max() > 0.01  # the model's gravity error at rest, zeroed
 
 
+def test_an_arm_that_does_not_settle_stops_the_run_with_the_speed_it_had(monkeypatch):
+    """The hold is repeated up to TARE_MAX_HOLDS times; an arm still moving then is an error that
+    names the sensed speed and the threshold, not a silently mis-tared observer."""
+    cfg = hc.Config(**{**hc.QUICK, "n_parts": 3, "sensing": "realistic", "tare_speed": 1e-12})  # unreachable
+    xml = hc._scene(cfg, np.random.default_rng(0))
+    q0 = hc._home_configuration(tp.Kinematics.from_mjcf(xml, end="ee"), cfg)
+    monkeypatch.setattr(hc, "TARE_MAX_HOLDS", 2)
+    with pytest.raises(RuntimeError, match=r"did not settle at its start pose within 2 x tare_time = .* expected < tare_speed = 1e-12"):
+        hc._track(cfg, xml, q0, lambda t: (hc._forward(xml, q0), np.zeros(3)), 5)
+
+
 def _learn(sensing):
     cfg = hc.Config(**{**hc.QUICK, "n_parts": 4, "teacher_noise": 0.0, "sensing": sensing})
     kin = tp.Kinematics.from_mjcf(hc._scene(cfg, np.random.default_rng(0)), end="ee")

@@ -88,7 +88,7 @@ class Config:
     robot_coupling: str = "per_pattern"  # "per_pattern": each pattern's robot reacts to the hand's goal its own way; "shared": one coupling, pattern offsets only (control)
     observed_fraction: float = 0.5  # part of the human path observed before predicting
     obs_noise: float = 0.005  # m, std of the motion-capture noise of the human positions (an assumption, see task.py)
-    max_components: int = 5  # largest K tried by the leave-one-out selection
+    max_components: int = 5  # largest K tried by the selection (leave-one-out, or the joint k-fold one)
     kp: float = 300.0  # K_p of the demonstrating and executing PD + gravity compensation (N m/rad)
     kd: float = 30.0  # K_d of the demonstrating and executing PD (N m s/rad)
     success_radius: float = 0.05  # m, a hand-over succeeds with the end effector this close to the meeting point

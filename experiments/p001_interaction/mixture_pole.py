@@ -50,7 +50,7 @@ class Config:
     side_offset: float = 0.2  # m, via-point distance from the pole's axis
     via_height: float = 0.6  # m, height of the via points beside the pole
     point_height: float = 0.08  # m above the table top
-    max_components: int = 4  # largest K tried by the leave-one-out selection
+    max_components: int = 4  # largest K tried by the selection (leave-one-out, or the joint k-fold one)
     obs_noise: float = 0.005  # m, std of the motion-capture noise of the human positions (an assumption, see task.py)
     duration: float = 2.0  # s, length of a demonstration as the robot executes it
     kp: float = 300.0  # K_p of the demonstrating robot's PD + gravity compensation (N m/rad)
@@ -153,7 +153,9 @@ def fit_fold(cfg: Config, H: torch.Tensor, R: torch.Tensor, gen: torch.Generator
     ``R (B', T, 7)`` by :func:`.task.select_mixture` (``cfg.selection``: ``K`` by nested leave-one-out
     likelihood then ``reg_covar`` by ``reg_folds``-fold held-out likelihood, or both jointly).
 
-    Returns ``{"model", "K", "reg_covar", "loo_scores" (per K), "reg_scores" (mean per candidate or None)}``."""
+    Returns ``{"model", "K", "reg_covar", "loo_scores" (per K: the leave-one-out mean, or under
+    ``selection="joint"`` the best k-fold held-out mean over the regularisers; the key keeps its name
+    for the metrics files), "reg_scores" (mean per candidate or None)}``."""
     out = select_mixture(lambda k, r: _mixture(cfg, k, r), H, R, gen, max_components=cfg.max_components,
                          reg_covar=cfg.reg_covar, select_reg_covar=cfg.select_reg_covar,
                          reg_candidates=cfg.reg_candidates, reg_folds=cfg.reg_folds, selection=cfg.selection)

@@ -98,12 +98,15 @@ def select_mixture(make, H: torch.Tensor, R: torch.Tensor, gen: torch.Generator,
       at that ``K``.
     * ``selection="joint"`` (needs ``reg_covar="heldout"``): every pair ``(K, reg)`` scored by the same
       ``reg_folds``-fold held-out likelihood and the best pair taken.  A noisy recording can favour
-      ``K = 1`` at a fixed, small ``reg_covar`` -- each component's covariance is estimated from a
-      third of the demos and fits their noise -- where a larger regulariser would let ``K > 1`` win;
-      the sequential choice never sees that pair.
+      ``K = 1`` at a fixed, small ``reg_covar`` -- each component's covariance is estimated from its
+      share of the demos and fits their noise -- where a larger regulariser might let ``K > 1`` win;
+      the sequential choice never sees that pair.  The joint choice scores ``K`` by the same
+      ``reg_folds``-fold split, not by leave-one-out: each fold fits on fewer demos, which itself
+      penalises ``K > 1`` a little more.
 
-    Returns ``{"model", "K", "reg_covar", "k_scores" (per K: leave-one-out mean, or the best pair's
-    held-out mean for that K), "reg_scores" (held-out mean per candidate at the chosen K, or None)}``.
+    Returns ``{"model", "K", "reg_covar", "k_scores" (per K: the leave-one-out mean (sequential), or
+    the best held-out mean over the regularisers for that K (joint)), "reg_scores" (held-out mean
+    per candidate at the chosen K, or None)}``.
     """
     if selection not in SELECTIONS:
         raise ValueError(f"selection must be one of {SELECTIONS}; given {selection!r}")

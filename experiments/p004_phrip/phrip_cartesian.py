@@ -81,7 +81,7 @@ class Config:
                                                     (-0.05, 0.28, -0.08))
     block_at: Tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)  # block centre, as a fraction of the way from start to end
     block_half: Tuple[Tuple[float, float, float], ...] = ((0.03, 0.03, 0.03),) * 4  # block half sizes (m)
-    # the user's way round the block (a via-point offset, m); configuration 2's goes round the inner
+    # the user's way round the block (a via-point offset, m); the third configuration's goes round the inner
     # side (-x): round the outer side (+0.16 m, before issue 25's scene fix) the hand neared the arm's
     # full extension, where the lagging arm overshot into the stretched-elbow singularity and stuck
     ways_round: Tuple[Tuple[float, float, float], ...] = ((0.0, 0.0, 0.18), (-0.12, -0.07, 0.0), (-0.16, 0.0, 0.0),

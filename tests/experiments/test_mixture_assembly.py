@@ -46,6 +46,11 @@ def test_bad_sensing_coupling_and_regulariser_are_refused():
         ma.Config(reg_covar="best")
     with pytest.raises(ValueError, match="reg_folds"):
         ma.Config(reg_folds=1)
+    with pytest.raises(ValueError, match=r"selection must be one of \('sequential', 'joint'\); given 'both'"):
+        ma.Config(selection="both")
+    with pytest.raises(ValueError, match="needs reg_covar='heldout'; given 0.05"):
+        ma.Config(selection="joint", reg_covar=0.05)
+    assert ma.Config(selection="joint").selection == "joint"
 
 
 def test_meeting_points_follow_the_pattern_coupling():

@@ -57,3 +57,42 @@ def test_check_positive_names_the_expectation():
     for bad in (0.0, -1.0, float("inf"), float("nan"), True, "1"):
         with pytest.raises(ValueError, match="kp must be a finite number > 0; given"):
             task.check_positive(bad, "kp")
+
+
+def test_sequential_selection_draws_like_the_runners_before_it_was_shared():
+    """select_mixture(selection="sequential") makes the same fits with the same generator draws, in
+    the same order, as the pole and assembly runners' inline code did before it was shared (written
+    out here as the reference), so their earlier sweeps stay reproducible: the same K, reg_covar,
+    scores and fitted weights."""
+    import torchprim as tp
+    from torchprim_experiments.p001_interaction.task import select_mixture
+
+    g = torch.Generator().manual_seed(1)
+    z = torch.linspace(0, 1, 15, dtype=torch.float64)[:, None].expand(8, 15, 1)  # (8, 15, 1)
+    side = torch.tensor([1.0, -1.0] * 4, dtype=torch.float64)[:, None, None]  # (8, 1, 1)
+    H = torch.cat([z, side * torch.sin(3.0 * z), z * 0], -1) + 0.02 * torch.randn(8, 15, 3, generator=g, dtype=torch.float64)
+    R = (side * z).expand(8, 15, 2) + 0.02 * torch.randn(8, 15, 2, generator=g, dtype=torch.float64)
+    make = lambda k, r: tp.MixtureInteractionProMP(k, 3, 2, 4, dtype=torch.float64, n_init=2, init_select="likelihood",
+                                                   reg_covar=float(r))
+    cands = (0.01, 0.1)
+    out = select_mixture(make, H, R, torch.Generator().manual_seed(7), max_components=2, reg_covar="heldout",
+                         select_reg_covar=0.05, reg_candidates=cands, reg_folds=2)
+    # the runners' code before select_mixture (experiments/p001_interaction/mixture_pole.py at 66cc8f2)
+    gen = torch.Generator().manual_seed(7)
+    sel = make(1, 0.05).fit(H, R, candidates=range(1, 3), criterion="loo", generator=gen)
+    K = int(sel.n_components)
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
+    choice = tp.choose_by_heldout(list(cands), fit=lambda d, v: make(K, v).fit(*d, generator=torch.Generator().manual_seed(seed)),
+                                  score=lambda m, d, v: m.log_prob(*d), data=(H, R), folds=2, seed=seed)
+    model = make(K, float(choice.best)).fit(H, R, generator=gen)
+    assert out["K"] == K and out["reg_covar"] == float(choice.best)
+    assert out["k_scores"] == [float(v) for v in sel.selection.scores]
+    assert out["reg_scores"] == [float(v) for v in choice.mean]
+    for a, b in zip(out["model"].state_dict().values(), model.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)  # (unset buffers are NaN)
+    with pytest.raises(ValueError, match="selection must be one of"):
+        select_mixture(make, H, R, gen, max_components=2, reg_covar="heldout", select_reg_covar=0.05,
+                       reg_candidates=cands, reg_folds=2, selection="greedy")
+    with pytest.raises(ValueError, match="needs reg_covar='heldout'; given 0.05"):
+        select_mixture(make, H, R, gen, max_components=2, reg_covar=0.05, select_reg_covar=0.05,
+                       reg_candidates=cands, reg_folds=2, selection="joint")

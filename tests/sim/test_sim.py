@@ -481,6 +481,18 @@ def test_human_visual_correction_removes_a_steady_sag_and_keeps_it_while_moving(
     # a new reach starts without correction: the pure spring's force
     r2 = Reach(np.zeros(3), np.zeros(3), 1.0, np.zeros(3))
     np.testing.assert_allclose(h.force(r2, 0.0, x_off, np.zeros(3)), [0.0, 0.0, 3.0], atol=1e-9)
+    # time going back (a replay) restarts the correction: the spring's force again
+    h.force(r2, 0.5, x_off, np.zeros(3))  # r2 is still: b grows over 0.5 s
+    np.testing.assert_allclose(h.force(r2, 0.1, x_off, np.zeros(3)), [0.0, 0.0, 3.0], atol=1e-9)
+    # anti-windup: |b| <= max_force / K, so after a long push against a large error the correction
+    # is 10 / 300 m, and an error the other way gets the unclipped K (e + b)
+    hw = HumanPartner(stiffness=300.0, damping=30.0, max_force=10.0, correction_time=0.2)
+    still = Reach(np.zeros(3), np.zeros(3), 1.0, np.zeros(3))
+    for k in range(2000):  # 2 s held 1 m below the intent: b would reach 10 m without the cap
+        hw.force(still, k * 1e-3, np.array([0.0, 0.0, -1.0]), np.zeros(3))
+    f = hw.force(still, 2.0, np.array([0.0, 0.0, 0.01]), np.zeros(3))  # now 1 cm above (b's 1 ms step included)
+    np.testing.assert_allclose(f, [0.0, 0.0, 300.0 * (10.0 / 300.0 - 0.01 * 1e-3 / 0.2 - 0.01)], atol=1e-9)
+    np.testing.assert_allclose(HumanPartner(correction_time=np.float32(0.2)).correction_time, 0.2, rtol=1e-6)  # numpy scalars
     for bad in (0.0, -0.1, float("nan"), float("inf"), True, "0.2"):
         with pytest.raises(ValueError, match="correction_time"):
             HumanPartner(correction_time=bad)

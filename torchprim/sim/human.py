@@ -18,13 +18,18 @@ rest.  The user corrects while their intent is (nearly) still -- the intent's sp
 movement would wind up and overshoot at its end, which a person watching the handle does not
 do.  ``|b|`` is held to ``max_force / K``, the correction the clipped force can express.  The
 correction belongs to one reach: it restarts when a different :class:`Reach` is passed or time
-goes back.
+goes back.  It makes :meth:`HumanPartner.force` stateful: call it once per physics step, in time
+order, with the same ``Reach`` object throughout a movement.  For a contact point of apparent
+mass ``m`` with robot damping ``d`` the corrected hold is stable for ``m < (D + d) correction_time``
+(Routh-Hurwitz on ``m x^(3) + (D + d) x^(2) + K x^(1) + (K / T_c) x = 0``): 6 kg for the default
+``D = 30`` N s/m and ``T_c = 0.2`` s without robot damping.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Optional, Sequence
 
 import numpy as np
@@ -92,10 +97,10 @@ class HumanPartner:
                 raise ValueError(f"{name} must be finite and >= 0; given {v}")
         self.K, self.D, self.duration = float(stiffness), float(damping), float(duration)
         self.duration_std, self.target_std, self.detour_std = duration_std, target_std, detour_std
-        if correction_time is not None and (isinstance(correction_time, bool) or not isinstance(correction_time, (int, float))
+        if correction_time is not None and (isinstance(correction_time, bool) or not isinstance(correction_time, numbers.Real)
                                             or not (correction_time > 0 and math.isfinite(correction_time))):
             raise ValueError(f"correction_time must be None or a finite number > 0 (s); given {correction_time!r}")
-        if isinstance(correction_speed, bool) or not isinstance(correction_speed, (int, float)) or not (
+        if isinstance(correction_speed, bool) or not isinstance(correction_speed, numbers.Real) or not (
                 correction_speed >= 0 and math.isfinite(correction_speed)):
             raise ValueError(f"correction_speed must be a finite number >= 0 (m/s); given {correction_speed!r}")
         self.max_force = float(max_force)
@@ -118,7 +123,10 @@ class HumanPartner:
         return Reach(start, tgt, dur, self.detour_std * lateral)
 
     def force(self, reach: Reach, t: float, x: np.ndarray, xd: np.ndarray, perturbation: Optional[np.ndarray] = None) -> np.ndarray:
-        """Force ``(3,)`` the hand applies at the contact point ``x`` moving at ``xd``, at time ``t``."""
+        """Force ``(3,)`` the hand applies at the contact point ``x`` moving at ``xd``, at time ``t``.
+
+        With ``correction_time`` this updates the visual correction from the previous call's time to
+        ``t`` (see the module docstring): call it once per step, in time order."""
         xi, xdi = reach.intent(t)
         e = xi - np.asarray(x, float)  # (3,) position error towards the intent
         if self.correction_time is not None:

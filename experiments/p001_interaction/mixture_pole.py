@@ -32,7 +32,7 @@ from torchprim.plot import save_figure
 from torchprim.sim import ArmEnv, minimum_jerk, scene_xml
 
 from .._common import pyplot
-from .task import (SELECTIONS, RobotRig, check_noise_choice, check_positive, check_sensing, mocap, select_mixture,
+from .task import (RobotRig, check_noise_choice, check_positive, check_selection, check_sensing, mocap, select_mixture,
                    sensing_rng)
 
 HOME = np.array([0.0, 0.3, 0.0, -1.6, 0.0, 1.0, 0.0])
@@ -65,10 +65,7 @@ class Config:
     def __post_init__(self):
         check_sensing(self.sensing)
         check_noise_choice(self.reg_covar, "reg_covar")
-        if self.selection not in SELECTIONS:
-            raise ValueError(f"selection must be one of {SELECTIONS}; given {self.selection!r}")
-        if self.selection == "joint" and self.reg_covar != "heldout":
-            raise ValueError(f"selection='joint' chooses reg_covar too: it needs reg_covar='heldout'; given {self.reg_covar!r}")
+        check_selection(self.selection, self.reg_covar)
         for name in ("select_reg_covar", "kp", "kd", "duration"):
             check_positive(getattr(self, name), name)
         if not self.reg_candidates or min(self.reg_candidates) <= 0:

@@ -85,6 +85,15 @@ class RobotRig:
 SELECTIONS = ("sequential", "joint")
 
 
+def check_selection(selection, reg_covar) -> None:
+    """``ValueError`` unless ``selection`` is one of :data:`SELECTIONS` and, for ``"joint"`` (which
+    chooses ``reg_covar`` too), ``reg_covar`` is ``"heldout"``."""
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {SELECTIONS}; given {selection!r}")
+    if selection == "joint" and reg_covar != "heldout":
+        raise ValueError(f"selection='joint' chooses reg_covar too: it needs reg_covar='heldout'; given {reg_covar!r}")
+
+
 def select_mixture(make, H: torch.Tensor, R: torch.Tensor, gen: torch.Generator, *, max_components: int,
                    reg_covar, select_reg_covar: float, reg_candidates, reg_folds: int,
                    selection: str = "sequential") -> dict:
@@ -108,12 +117,9 @@ def select_mixture(make, H: torch.Tensor, R: torch.Tensor, gen: torch.Generator,
     the best held-out mean over the regularisers for that K (joint)), "reg_scores" (held-out mean
     per candidate at the chosen K, or None)}``.
     """
-    if selection not in SELECTIONS:
-        raise ValueError(f"selection must be one of {SELECTIONS}; given {selection!r}")
+    check_selection(selection, reg_covar)
     heldout = reg_covar == "heldout"
     if selection == "joint":
-        if not heldout:
-            raise ValueError(f"selection='joint' chooses reg_covar too: it needs reg_covar='heldout'; given {reg_covar!r}")
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))  # the choice's folds and EM seedings
         pairs = [(k, float(r)) for k in range(1, max_components + 1) for r in reg_candidates]
         choice = tp.choose_by_heldout(

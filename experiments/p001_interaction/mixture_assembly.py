@@ -39,7 +39,7 @@ from torchprim.plot import save_figure
 from torchprim.sim import arm7_xml, minimum_jerk
 
 from .._common import pyplot
-from .task import (SELECTIONS, RobotRig, check_noise_choice, check_positive, check_sensing, mocap, select_mixture,
+from .task import (RobotRig, check_noise_choice, check_positive, check_selection, check_sensing, mocap, select_mixture,
                    sensing_rng)
 
 HOME = np.array([0.0, 0.3, 0.0, -1.6, 0.0, 1.0, 0.0])
@@ -88,7 +88,7 @@ class Config:
     robot_coupling: str = "per_pattern"  # "per_pattern": each pattern's robot reacts to the hand's goal its own way; "shared": one coupling, pattern offsets only (control)
     observed_fraction: float = 0.5  # part of the human path observed before predicting
     obs_noise: float = 0.005  # m, std of the motion-capture noise of the human positions (an assumption, see task.py)
-    max_components: int = 5  # largest K tried by the leave-one-out selection
+    max_components: int = 5  # largest K tried by the selection (leave-one-out, or the joint k-fold one)
     kp: float = 300.0  # K_p of the demonstrating and executing PD + gravity compensation (N m/rad)
     kd: float = 30.0  # K_d of the demonstrating and executing PD (N m s/rad)
     success_radius: float = 0.05  # m, a hand-over succeeds with the end effector this close to the meeting point
@@ -102,10 +102,7 @@ class Config:
     def __post_init__(self):
         check_sensing(self.sensing)
         check_noise_choice(self.reg_covar, "reg_covar")
-        if self.selection not in SELECTIONS:
-            raise ValueError(f"selection must be one of {SELECTIONS}; given {self.selection!r}")
-        if self.selection == "joint" and self.reg_covar != "heldout":
-            raise ValueError(f"selection='joint' chooses reg_covar too: it needs reg_covar='heldout'; given {self.reg_covar!r}")
+        check_selection(self.selection, self.reg_covar)
         for name in ("select_reg_covar", "kp", "kd", "duration"):
             check_positive(getattr(self, name), name)
         if isinstance(self.arc_spread, bool) or not isinstance(self.arc_spread, (int, float)) or not 0 <= self.arc_spread < 1:

@@ -559,3 +559,23 @@ def test_report_command_reads_a_finished_sweep(local_sweep, tmp_path, capsys):
     (tmp_path / "bad.json").write_text("{}")
     assert main(["report", str(tmp_path / "bad.json"), "--metric", "m"]) == 2 and "written by `torchprim sweep`" in capsys.readouterr().err
     assert main(["report", str(out), "--diff", "x-1:m"]) == 2 and "expected A,B" in capsys.readouterr().err
+
+
+def test_report_diff_splits_at_the_one_comma_between_two_metrics(rng):
+    """Metric names may contain commas (paper 002's condition names): --diff then splits at the one
+    comma where both sides are metrics of the sweep, and refuses an ambiguous or unknown request."""
+    from torchprim.cli import _diff_terms
+
+    summary, a, b = _paired_summary(rng)
+    for point in summary["aggregates"].values():  # rename the metrics to comma-holding names
+        point["left, one.x"], point["right, two.x"] = point.pop("a"), point.pop("b")
+    assert _diff_terms("p-1:a,p-2:b", summary) == ("p-1:a", "p-2:b")  # one comma: as before
+    assert _diff_terms("p-1:left, one.x,p-2:right, two.x", summary) == ("p-1:left, one.x", "p-2:right, two.x")
+    assert _diff_terms("left, one.x , right, two.x", summary) == ("left, one.x", "right, two.x")
+    with pytest.raises(ValueError, match="no comma splits it into two of the sweep's metrics"):
+        _diff_terms("p-1:left, one.x,p-2:nope, two.x", summary)
+    # metrics x, "y,z", "x,y" and z: "x,y,z" splits as (x, "y,z") or ("x,y", z): ambiguous
+    agg = summary["aggregates"]["p-1"]["left, one.x"]
+    ambiguous = {**summary, "aggregates": {"p-1": {"x": agg, "y,z": agg, "x,y": agg, "z": agg}}}
+    with pytest.raises(ValueError, match="2 commas split it into two metrics"):
+        _diff_terms("x,y,z", ambiguous)

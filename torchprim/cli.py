@@ -433,15 +433,33 @@ def _cmd_report(args) -> int:
         raise ValueError(f"{path}: not a readable sweep.json ({e})") from None
     if not isinstance(summary, dict) or not {"points", "runs", "aggregates", "confidence"} <= set(summary):
         raise ValueError(f"{path}: expected a sweep.json written by `torchprim sweep` (points, runs, aggregates, confidence)")
-    diffs = []
-    for d in args.diff or []:
-        parts = d.split(",")
-        if len(parts) != 2:
-            raise ValueError(f"--diff: expected A,B (each POINT:METRIC or METRIC); given {d!r}")
-        diffs.append((parts[0].strip(), parts[1].strip()))
+    diffs = [_diff_terms(d, summary) for d in args.diff or []]
     metrics = [m for item in (args.metric or []) for m in item.split(",") if m.strip()]
     print(sw.report(summary, [m.strip() for m in metrics], points=args.point, diffs=diffs, digits=args.digits), end="")
     return 0
+
+
+def _diff_terms(text: str, summary: dict) -> tuple:
+    """``--diff A,B`` as ``(A, B)``.  A metric name may itself contain commas (paper 002's
+    ``conditions.new location: hybrid, adapted force.force_rmse``): then the split is the one comma
+    where both sides name a metric of the sweep (``POINT:METRIC`` or ``METRIC``)."""
+    parts = text.split(",")
+    if len(parts) == 2:
+        return parts[0].strip(), parts[1].strip()
+    metrics = {m for agg in summary["aggregates"].values() for m in agg}
+    points = set(summary["points"])
+
+    def known(term: str) -> bool:
+        term = term.strip()
+        point, sep, rest = term.partition(":")
+        return term in metrics or bool(sep and point in points and rest in metrics)
+
+    splits = [(",".join(parts[:i]).strip(), ",".join(parts[i:]).strip()) for i in range(1, len(parts))]
+    good = [ab for ab in splits if known(ab[0]) and known(ab[1])]
+    if len(good) != 1:
+        why = "no comma splits it into two of the sweep's metrics" if not good else f"{len(good)} commas split it into two metrics"
+        raise ValueError(f"--diff: expected A,B (each POINT:METRIC or METRIC); given {text!r} ({why})")
+    return good[0]
 
 
 def _cmd_list(args) -> int:
